@@ -1,0 +1,47 @@
+# nightsteps: two commands do all set-up on a fresh machine with Python 3.11:
+#   make repro   create .venv, install the project, run the DVC pipeline (default profile)
+#   make test    create .venv if needed, run the test suite (smoke profile, tiny fixtures)
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# Pytest options, e.g. `make test PYTEST_ARGS="-k metrics"`.
+PYTEST_ARGS ?=
+
+.PHONY: repro test bench venv nuscenes notebooks profile clean-venv
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 is required, found {sys.version}"'
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[nuscenes]'
+	# The nuScenes devkit pins numpy<2 and opencv-python-headless, which would replace our
+	# opencv-contrib-python-headless and numpy 2; its runtime needs are the `nuscenes` extra
+	# above, so the devkit itself goes in without its pins (see docs/datasets.md).
+	$(PY) -m pip install --quiet --no-deps nuscenes-devkit==1.2.0
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+nuscenes: $(STAMP)
+
+repro: $(STAMP)
+	$(VENV)/bin/dvc repro
+
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: $(STAMP)
+	$(PY) bench/run_all.py
+
+# Rewrite params.yaml from a profile (smoke | default | paper_nuscenes | paper_robotcar | paper_carla_epe).
+profile: $(STAMP)
+	$(PY) -m stages.profiles $(NAME)
+
+# Regenerate the stage notebooks from stages/notebooks.py (they are committed without outputs).
+notebooks: $(STAMP)
+	$(PY) -m stages.notebooks
+
+clean-venv:
+	rm -rf $(VENV)
