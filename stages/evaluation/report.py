@@ -1,0 +1,261 @@
+"""Results tables (markdown) and figures (PNG) from metrics files, saved predictions and the
+baselines stage's enhancement statistics.
+
+Inputs it reads:
+
+* metrics files ``<metrics_dir>/<method>.json`` written by :mod:`stages.evaluate`:
+  ``{"method", "dataset", "kind": "method"|"sanity", "<split>": {"<gt_kind>": result}}``
+  with ``result`` as returned by :func:`stages.evaluation.protocol.evaluate_predictions`;
+* saved predictions ``<predictions_dir>/<method>/<seq>__<frame>.npy`` ((h, w) float32
+  depth, metres) and optionally ``<seq>__<frame>.enhanced.png`` (the method's enhanced
+  input), with ``<predictions_dir>/index.json`` = ``{"split", "frames": [[seq, frame], ...]}``;
+* ``<baselines_dir>/enhancement.json`` from :mod:`stages.baselines`.
+
+Numbers are printed with 3 decimals; a missing value prints as "-".
+
+Figures are drawn with matplotlib's object API (``Figure`` + Agg canvas), which leaves the
+caller's pyplot state and backend alone.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import cv2
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from stages import io
+from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, align_prediction
+
+METRIC_HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
+                  "a1": "a1", "a2": "a2", "a3": "a3"}
+SANITY_ORDER = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
+REGIONS = ("normal", "under", "over")
+
+
+# ----------------------------------------------------------------------------- loading
+
+def load_metrics(metrics_dir: str | os.PathLike) -> dict[str, dict]:
+    """Every metrics file in ``metrics_dir`` keyed by its method name (files without a
+    "method" key are ignored). Errors name the file."""
+    metrics_dir = Path(metrics_dir)
+    if not metrics_dir.is_dir():
+        raise FileNotFoundError(f"missing metrics folder: {metrics_dir}")
+    out = {}
+    for path in sorted(metrics_dir.glob("*.json")):
+        data = io.read_json(path)
+        if isinstance(data, dict) and "method" in data:
+            out[data["method"]] = data
+    return out
+
+
+def order_methods(methods: Sequence[str], order: Sequence[str] = ()) -> list[str]:
+    """``order`` first (those present), then the other trained methods by name, then the
+    sanity rows (noisy GT, ground plane, constant)."""
+    first = [m for m in order if m in methods]
+    sanity = [m for m in SANITY_ORDER if m in methods and m not in first]
+    rest = sorted(m for m in methods if m not in first and m not in sanity)
+    return first + rest + sanity
+
+
+def result_of(data: Mapping, split: str, gt_kind: str) -> dict | None:
+    """The result for (split, gt_kind) in one method's metrics file, or None."""
+    node = data.get(split)
+    return node.get(gt_kind) if isinstance(node, Mapping) else None
+
+
+# ----------------------------------------------------------------------------- tables
+
+def fmt(value, decimals: int = 3) -> str:
+    """A number with ``decimals`` decimals; None/NaN -> "-"; ints as they are."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int):
+        return str(value)
+    value = float(value)
+    if not np.isfinite(value):
+        return "-"
+    return f"{value:.{decimals}f}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """A GitHub-markdown table; cells already strings or formatted with :func:`fmt`."""
+    cells = [[c if isinstance(c, str) else fmt(c) for c in row] for row in rows]
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in cells]
+    return "\n".join(lines) + "\n"
+
+
+def metrics_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: Sequence[str] = ()) -> str:
+    """Table I shape: one row per method with a result for (split, gt_kind)."""
+    rows = []
+    for m in order_methods(list(metrics), order):
+        r = result_of(metrics[m], split, gt_kind)
+        if r is not None:
+            rows.append([m] + [r.get(k) for k in METRIC_NAMES] + [r["protocol"]["n_images"]])
+    if not rows:
+        return f"_No results for {split} / {gt_kind} GT._\n"
+    return markdown_table(["Method"] + [METRIC_HEADERS[k] for k in METRIC_NAMES] + ["images"], rows)
+
+
+def dense_sparse_table(metrics: Mapping[str, dict], split: str, order: Sequence[str] = ()) -> str:
+    """Table III shape: each method scored against dense and against sparse (LiDAR) GT."""
+    rows = []
+    for m in order_methods(list(metrics), order):
+        for kind in ("dense", "sparse"):
+            r = result_of(metrics[m], split, kind)
+            if r is not None:
+                rows.append([m, kind] + [r.get(k) for k in METRIC_NAMES])
+    if not rows:
+        return f"_No dense or sparse results for {split}._\n"
+    return markdown_table(["Method", "GT"] + [METRIC_HEADERS[k] for k in METRIC_NAMES], rows)
+
+
+def region_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: Sequence[str] = ()) -> str:
+    """Per-region RMSE and AbsRel (Fig. 6 of the paper as a table), with the number of
+    images in which each region was scored."""
+    rows = []
+    for m in order_methods(list(metrics), order):
+        r = result_of(metrics[m], split, gt_kind)
+        if r is None:
+            continue
+        reg = r.get("regions", {})
+        row = [m]
+        for name in REGIONS:
+            x = reg.get(name, {})
+            row += [x.get("rmse"), x.get("abs_rel"), x.get("n_images", 0)]
+        rows.append(row)
+    if not rows:
+        return f"_No per-region results for {split} / {gt_kind} GT._\n"
+    headers = ["Method"] + [f"{h} {name}" for name in REGIONS for h in ("RMSE", "AbsRel", "n")]
+    return markdown_table(headers, rows)
+
+
+def enhancement_table(enhancement: Mapping) -> str:
+    """The baselines stage's per-method means as a table."""
+    methods = enhancement.get("methods", {})
+    if not methods:
+        return "_No enhancement results._\n"
+    rows = [[m, v.get("psnr"), v.get("ssim"), v.get("under"), v.get("over"), v.get("mh_keep")]
+            for m, v in methods.items()]
+    return markdown_table(["Method", "PSNR (dB)", "SSIM", "under share", "over share", "M_h keep share"], rows)
+
+
+def protocol_summary(metrics: Mapping[str, dict], split: str, gt_kind: str) -> str:
+    """One line stating the protocol of (split, gt_kind), or a warning when methods differ."""
+    records = {}
+    for m, data in metrics.items():
+        r = result_of(data, split, gt_kind)
+        if r is not None:
+            p = {k: v for k, v in r["protocol"].items() if k not in ("method", "n_images")}
+            records.setdefault(repr(sorted(p.items())), (p, []))[1].append(m)
+    if not records:
+        return ""
+    if len(records) > 1:
+        groups = "; ".join(f"{', '.join(ms)}: cap {p['cap_m']} m, scaling {p['median_scaling']}"
+                           for p, ms in records.values())
+        return f"**Warning: the methods were scored under different protocols** ({groups}).\n"
+    p, _ = next(iter(records.values()))
+    crop = "none" if p["crop"] is None else str(p["crop"])
+    return (
+        f"Protocol: dataset {p['dataset']}, split {p['split']}, {p['gt_kind']} GT, valid "
+        f"{p['min_depth_m']:g} < gt < {p['cap_m']:g} m, median scaling {'on' if p['median_scaling'] else 'off'}, "
+        f"prediction resized ({p['resize']}) to GT size, crop {crop}, clip {'on' if p['clip'] else 'off'}, "
+        f"mean of per-image metrics; regions from {p['region_source']}.\n"
+    )
+
+
+# ----------------------------------------------------------------------------- figures
+
+def colorize(values: np.ndarray, vmin: float, vmax: float, cmap: str = "magma",
+             mask: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) values -> (H, W, 3) uint8 RGB through a matplotlib colour map; pixels outside
+    ``mask`` are black."""
+    v = np.clip((np.asarray(values, dtype=np.float64) - vmin) / max(vmax - vmin, 1e-12), 0, 1)
+    rgb = (colormaps[cmap](v)[..., :3] * 255).round().astype(np.uint8)
+    if mask is not None:
+        rgb[~mask] = 0
+    return rgb
+
+
+def depth_to_rgb(depth: np.ndarray, cap_m: float, cmap: str = "magma") -> np.ndarray:
+    """Colour-map a depth map (metres) as inverse depth (near = bright), the usual display,
+    over [1 / cap_m, 1 / p5] so that the nearest 5 % saturate; unknown (<= 0) is black."""
+    depth = np.asarray(depth, dtype=np.float64)
+    known = depth > 0
+    inv = np.where(known, 1.0 / np.maximum(depth, 1e-6), 0.0)
+    hi = np.percentile(inv[known], 95) if known.any() else 1.0
+    return colorize(inv, 1.0 / cap_m, max(hi, 1.0 / cap_m + 1e-6), cmap, known)
+
+
+def error_to_rgb(pred: np.ndarray, gt: np.ndarray, protocol: DepthProtocol, name: str,
+                 vmax: float = 0.5) -> np.ndarray:
+    """Per-pixel abs_rel |gt - pred| / gt of the protocol-aligned prediction (same resize,
+    median scale and clip as the numbers), at GT size; 0 .. ``vmax`` mapped dark to bright,
+    pixels without valid GT black; with sparse GT (< 30 % valid) each point is drawn 3x3 (its
+    neighbourhood's largest error). (H, W, 3) uint8."""
+    aligned, mask, _ = align_prediction(pred, gt, protocol, name)
+    err = np.zeros_like(aligned)
+    gt = np.asarray(gt, dtype=np.float64)
+    err[mask] = np.abs(gt[mask] - aligned[mask]) / gt[mask]
+    if mask.mean() < 0.3:
+        # sparse GT (LiDAR): thicken the points so that they show at figure size
+        kernel = np.ones((3, 3), np.uint8)
+        grown = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+        err = cv2.dilate(err.astype(np.float32), kernel).astype(np.float64)
+        mask = grown
+    return colorize(err, 0.0, vmax, "inferno", mask)
+
+
+def image_grid(rows: Sequence[Sequence[tuple[str, np.ndarray | None]]], path: str | os.PathLike,
+               title: str = "", cell_width: int = 256) -> None:
+    """Save a grid of labelled images as a PNG, atomically.
+
+    The cells are pasted into one mosaic (nearest-neighbour resize to a common cell size) and
+    drawn as a single image with text labels: far cheaper than one matplotlib Axes per cell.
+
+    Args:
+        rows: rows of (label, (H, W, 3) uint8 RGB image or None for an empty cell).
+        path: the PNG to write.
+        title: figure title.
+        cell_width: cell width in pixels; the height follows the first image's aspect.
+    """
+    n_rows = len(rows)
+    n_cols = max((len(r) for r in rows), default=0)
+    first = next((img for row in rows for _, img in row if img is not None), None)
+    if n_rows == 0 or n_cols == 0 or first is None:
+        raise ValueError(f"image_grid: nothing to draw for {path}")
+    cw = int(cell_width)
+    ch = max(1, int(round(cw * first.shape[0] / first.shape[1])))
+    label_h, gap = 18, 4
+    height = n_rows * (ch + label_h + gap)
+    width = n_cols * (cw + gap)
+    mosaic = np.full((height, width, 3), 255, dtype=np.uint8)
+    for i, row in enumerate(rows):
+        for j, (_, img) in enumerate(row):
+            if img is None:
+                continue
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"image_grid: cell ({i}, {j}) of {path} must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
+            y, x = i * (ch + label_h + gap) + label_h, j * (cw + gap)
+            mosaic[y : y + ch, x : x + cw] = cv2.resize(img, (cw, ch), interpolation=cv2.INTER_NEAREST)
+    dpi = 100
+    top = 24 if title else 0
+    fig = Figure(figsize=(width / dpi, (height + top) / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, height / (height + top)))
+    ax.imshow(mosaic, interpolation="nearest")
+    ax.set_axis_off()
+    for i, row in enumerate(rows):
+        for j, (label, _) in enumerate(row):
+            ax.text(j * (cw + gap) + 2, i * (ch + label_h + gap) + label_h - 4, label, fontsize=8, va="bottom")
+    if title:
+        fig.text(0.01, 1 - 4 / (height + top), title, fontsize=10, va="top")
+    with io.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)

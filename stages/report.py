@@ -1,0 +1,201 @@
+"""Stage ``report``: ``results.md`` with the paper-shaped tables and a figure per method.
+
+Reads the evaluate stage's metrics files and saved predictions, and the baselines stage's
+enhancement statistics (formats in :mod:`stages.evaluation.report`). Writes in ``out_dir``:
+
+* ``results.md``: the Table I-shaped comparison (``split``, ``gt_kind``), the dense-vs-sparse
+  table, the per-region table (RMSE / AbsRel in normal, under-, over-exposed pixels), the
+  same comparison on each of ``extra_splits``, and the enhancement table;
+* ``figures/<method>.png``: for ``figure_frames`` test frames, the input, the method's
+  enhanced input (when it has an enhancer), the predicted depth, the GT and the per-pixel
+  abs_rel error of the protocol-aligned prediction.
+
+Predictions for the figures come from ``predictions`` (method -> predict_fn, run here on the
+figure frames) or else from the files the evaluate stage saved under ``predictions_dir``.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+
+from stages import io
+from stages.datasets.schema import DatasetReader
+from stages.evaluation import report as rep
+from stages.evaluation.metrics import DepthProtocol, EvaluationError
+from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Section ``report`` of params.yaml."""
+
+    title: str = field(default="nightsteps results", metadata={"help": "heading of results.md"})
+    split: str = field(default="night_test", metadata={"help": "split of the main tables and the figures"})
+    gt_kind: str = field(default="dense", metadata={"choices": ("dense", "sparse"), "help": "GT of the main table"})
+    extra_splits: tuple[str, ...] = field(default=("day_test",), metadata={"help": "further splits with a main-table copy"})
+    method_order: tuple[str, ...] = field(default=(), metadata={"help": "rows first in this order; others by name, sanity last"})
+    figure_frames: int = field(default=3, metadata={"min": 0, "help": "frames per method figure"})
+    colormap: str = field(default="magma", metadata={"help": "matplotlib colour map for depth"})
+    error_max: float = field(default=0.5, metadata={"gt": 0, "help": "abs_rel mapped to the brightest error colour"})
+
+
+def _protocol_from(result: Mapping) -> DepthProtocol:
+    rec = result["protocol"]
+    crop = rec.get("crop")
+    return DepthProtocol(cap_m=rec["cap_m"], min_depth_m=rec["min_depth_m"], median_scaling=rec["median_scaling"],
+                         resize=rec["resize"], crop=None if crop is None else tuple(crop), clip=rec["clip"],
+                         region_min_pixels=rec.get("region_min_pixels", 1))
+
+
+def _figure_frames(cfg: ReportConfig, reader: DatasetReader, predictions_dir: Path | None) -> list[tuple[str, str]]:
+    if predictions_dir is not None and (predictions_dir / "index.json").is_file():
+        index = io.read_json(predictions_dir / "index.json")
+        if index.get("split") == cfg.split:
+            return [tuple(f) for f in index["frames"]][: cfg.figure_frames]
+    if not (reader.root / "splits" / f"{cfg.split}.txt").is_file():
+        return []
+    return split_entries(reader, cfg.split, cfg.figure_frames) if cfg.figure_frames else []
+
+
+def _prediction(method: str, seq: str, frame: str, reader: DatasetReader,
+                predictions: Mapping[str, Callable], predictions_dir: Path | None):
+    """(depth (h, w) metres, enhanced (h, w, 3) uint8 or None), or None when unavailable."""
+    if method in predictions:
+        with torch.no_grad():
+            depth, enhanced = split_output(predictions[method](frame_batch(reader, seq, frame)))
+        enh = None
+        if enhanced is not None:
+            enh = (enhanced[0].clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
+        return depth[0, 0].detach().cpu().double().numpy(), enh
+    if predictions_dir is None:
+        return None
+    path = predictions_dir / method / f"{seq}__{frame}.npy"
+    if not path.is_file():
+        return None
+    enh_path = predictions_dir / method / f"{seq}__{frame}.enhanced.png"
+    return io.read_npy(path).astype(np.float64), (io.read_png(enh_path) if enh_path.is_file() else None)
+
+
+def _gt_for_figure(reader: DatasetReader, seq: str, frame: str, prefer: str) -> tuple[np.ndarray | None, str | None]:
+    for kind in (prefer, "dense", "sparse"):
+        if reader.has(seq, GT_LAYERS[kind]):
+            return getattr(reader, GT_LAYERS[kind])(seq, frame), kind
+    return None, None
+
+
+def method_figure(cfg: ReportConfig, method: str, data: Mapping, frames, reader: DatasetReader,
+                  predictions: Mapping[str, Callable], predictions_dir: Path | None, path: Path) -> bool:
+    """Draw ``path`` for one method; False when it has no prediction for any figure frame."""
+    rows = []
+    for seq, frame in frames:
+        got = _prediction(method, seq, frame, reader, predictions, predictions_dir)
+        if got is None:
+            continue
+        depth, enhanced = got
+        gt, kind = _gt_for_figure(reader, seq, frame, cfg.gt_kind)
+        result = rep.result_of(data, cfg.split, kind) if kind else None
+        protocol = _protocol_from(result) if result else DepthProtocol(cap_m=reader.info.depth_cap_m)
+        row = [(f"input {seq} {frame}", reader.rgb(seq, frame))]
+        if enhanced is not None:
+            row.append(("enhanced", enhanced))
+        row.append((f"{method} depth", rep.depth_to_rgb(depth, protocol.cap_m, cfg.colormap)))
+        if gt is not None:
+            row.append((f"GT ({kind})", rep.depth_to_rgb(gt, protocol.cap_m, cfg.colormap)))
+            try:
+                err = rep.error_to_rgb(depth, gt, protocol, f"{seq} {frame}", cfg.error_max)
+                row.append((f"abs rel error (0..{cfg.error_max:g})", err))
+            except EvaluationError:
+                row.append(("no valid GT", None))
+        rows.append(row)
+    if not rows:
+        return False
+    rep.image_grid(rows, path, title=f"{method} on {reader.info.name} {cfg.split}")
+    return True
+
+
+def run(
+    cfg: ReportConfig,
+    metrics_dir: str | os.PathLike,
+    baselines_dir: str | os.PathLike | None,
+    data_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    predictions: Mapping[str, Callable] | None = None,
+    predictions_dir: str | os.PathLike | None = None,
+) -> dict:
+    """Write ``results.md`` and ``figures/<method>.png`` in ``out_dir``.
+
+    Args:
+        cfg: the validated section.
+        metrics_dir: the evaluate stage's metrics folder.
+        baselines_dir: the baselines stage's folder (enhancement.json), or None.
+        data_dir: the dataset root (for the figure frames and GT).
+        out_dir: output folder (created).
+        predictions: method -> predict_fn used for the figures (overrides saved files).
+        predictions_dir: the evaluate stage's saved predictions, or None.
+
+    Returns:
+        {"results": path of results.md, "methods": [names], "figures": {method: path},
+        "notes": [what was missing]}.
+    """
+    out_dir = Path(out_dir)
+    reader = DatasetReader(data_dir)
+    metrics = rep.load_metrics(metrics_dir)
+    if not metrics:
+        raise FileNotFoundError(f"report: no metrics files (<method>.json) in {metrics_dir}")
+    predictions = dict(predictions or {})
+    pred_dir = Path(predictions_dir) if predictions_dir is not None else None
+    order = cfg.method_order
+    methods = rep.order_methods(list(metrics), order)
+    notes: list[str] = []
+
+    parts = [f"# {cfg.title}\n", f"Dataset: **{reader.info.name}** ({reader.info.source}). "
+             "Sanity rows: `sanity_noisy_gt` (GT with log-normal noise: the floor), "
+             "`sanity_ground_plane` (flat road from the camera height and K), `sanity_constant` "
+             "(one depth everywhere: the ceiling). A method worth reporting sits between them.\n"]
+    parts.append(f"## Depth on {cfg.split}, {cfg.gt_kind} GT (Table I)\n")
+    parts.append(rep.protocol_summary(metrics, cfg.split, cfg.gt_kind))
+    parts.append(rep.metrics_table(metrics, cfg.split, cfg.gt_kind, order))
+    parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III)\n")
+    parts.append(rep.dense_sparse_table(metrics, cfg.split, order))
+    parts.append(f"\n## Per exposure region on {cfg.split}, {cfg.gt_kind} GT (Fig. 6)\n")
+    parts.append("RMSE (m) and AbsRel within the normal, under- and over-exposed pixels; n = images "
+                 "in which the region has valid GT. Same median scale as the whole image.\n\n")
+    parts.append(rep.region_table(metrics, cfg.split, cfg.gt_kind, order))
+    for split in cfg.extra_splits:
+        parts.append(f"\n## Depth on {split}, {cfg.gt_kind} GT\n")
+        parts.append(rep.protocol_summary(metrics, split, cfg.gt_kind))
+        parts.append(rep.metrics_table(metrics, split, cfg.gt_kind, order))
+
+    parts.append("\n## Classical enhancement (stage baselines)\n")
+    enh_path = Path(baselines_dir) / "enhancement.json" if baselines_dir is not None else None
+    if enh_path is not None and enh_path.is_file():
+        enh = io.read_json(enh_path)
+        parts.append(f"{enh.get('message', '')} Split {enh.get('split')}, {enh.get('n_images')} frames.\n\n")
+        parts.append(rep.enhancement_table(enh))
+        fig = enh_path.parent / "enhancement.png"
+        if fig.is_file():
+            parts.append(f"\n![classical enhancement]({os.path.relpath(fig, out_dir)})\n")
+    else:
+        notes.append(f"no enhancement.json in {baselines_dir}")
+        parts.append("_The baselines stage's enhancement.json was not found._\n")
+
+    parts.append(f"\n## Figures ({cfg.split})\n")
+    frames = _figure_frames(cfg, reader, pred_dir)
+    figures = {}
+    for method in methods:
+        path = out_dir / "figures" / f"{method}.png"
+        if frames and method_figure(cfg, method, metrics[method], frames, reader, predictions, pred_dir, path):
+            figures[method] = str(path)
+            parts.append(f"\n### {method}\n\n![{method}](figures/{method}.png)\n")
+        else:
+            notes.append(f"no predictions to draw for {method}")
+    if notes:
+        parts.append("\n## Notes\n\n" + "".join(f"- {n}\n" for n in notes))
+    results = out_dir / "results.md"
+    io.write_text(results, "\n".join(p.rstrip("\n") + "\n" for p in parts if p))
+    return {"results": str(results), "methods": methods, "figures": figures, "notes": notes}

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+from skimage.metrics import peak_signal_noise_ratio
+
+from fixtures_tiny import make_tiny_dataset
+from stages import io
+from stages.baselines import METHODS, BaselinesConfig, enhance_image, mh_keep_share, run
+from stages.config import ConfigError, build
+from stages.datasets.schema import DatasetReader
+from stages.evaluation.regions import exposure_shares
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return make_tiny_dataset(tmp_path_factory.mktemp("ds") / "tiny")
+
+
+def test_enhance_image_every_method(tiny):
+    rgb = DatasetReader(tiny).rgb("night_000", "000000")
+    cfg = BaselinesConfig()
+    for m in METHODS:
+        out = enhance_image(rgb, m, cfg)
+        assert out.shape == rgb.shape and out.dtype == np.uint8, m
+    assert np.array_equal(enhance_image(rgb, "none", cfg), rgb)
+    with pytest.raises(ValueError, match="unknown method 'gamma'"):
+        enhance_image(rgb, "gamma", cfg)
+
+
+def test_mh_keep_share_known_value():
+    img = np.zeros((2, 2, 3), np.uint8)
+    img[0, 0] = 20
+    img[0, 1] = 100
+    img[1, 0] = 201
+    assert mh_keep_share(img, 20, 200) == pytest.approx(0.5)
+
+
+def test_run_writes_statistics(tiny, tmp_path):
+    cfg = build(BaselinesConfig, {"max_images": 2, "figure_frames": 1}, "baselines")
+    out = run(cfg, tiny, tmp_path / "b")
+    data = io.read_json(tmp_path / "b" / "enhancement.json")
+    assert data["n_images"] == 2 and data["day_reference"] is True
+    assert list(data["methods"]) == list(METHODS)
+    assert data["config"]["max_images"] == 2
+    assert out["methods"] == data["methods"]
+    reader = DatasetReader(tiny)
+    frames = reader.split("night_test")[:2]
+    psnr = np.mean([peak_signal_noise_ratio(reader.day_rgb(*f), reader.rgb(*f), data_range=255) for f in frames])
+    none = data["methods"]["none"]
+    assert none["psnr"] == pytest.approx(psnr)
+    shares = [exposure_shares(reader.rgb(*f)) for f in frames]
+    assert none["under"] == pytest.approx(np.mean([s["under"] for s in shares]))
+    assert none["over"] == pytest.approx(np.mean([s["over"] for s in shares]))
+    # on this dark scene CLAHE lifts the under-exposed pixels and gets closer to the day view
+    assert data["methods"]["clahe"]["under"] < none["under"]
+    assert data["methods"]["clahe"]["psnr"] > none["psnr"]
+    assert 0 < data["methods"]["clahe"]["ssim"] <= 1
+    md = (tmp_path / "b" / "enhancement.md").read_text()
+    assert "| nlm+clahe |" in md and f"| none | {none['psnr']:.3f} |" in md
+    png = io.read_png(tmp_path / "b" / "enhancement.png")
+    assert png.shape[0] > 50 and png.shape[1] > 50
+
+
+def test_run_without_day_reference(tmp_path):
+    root = make_tiny_dataset(tmp_path / "t")
+    meta = io.read_json(root / "sequences" / "night_000" / "meta.json")
+    meta["layers"] = [layer for layer in meta["layers"] if layer != "day_rgb"]
+    io.write_json(root / "sequences" / "night_000" / "meta.json", meta)
+    cfg = build(BaselinesConfig, {"methods": ["none", "clahe"], "max_images": 1, "figure_frames": 0}, "baselines")
+    out = run(cfg, root, tmp_path / "b")
+    assert out["day_reference"] is False
+    assert "has no day_rgb layer for sequences ['night_000']" in out["message"]
+    assert out["methods"]["clahe"]["psnr"] is None and out["methods"]["clahe"]["under"] is not None
+    assert "| clahe | - | - |" in (tmp_path / "b" / "enhancement.md").read_text()
+    assert not (tmp_path / "b" / "enhancement.png").exists()
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match=r"baselines.methods: \['he', 'retinex'\]"):
+        build(BaselinesConfig, {"methods": ["he", "retinex"]}, "baselines")
+    with pytest.raises(ConfigError, match=r"mh_low \(210.0\) must not exceed mh_high"):
+        build(BaselinesConfig, {"mh_low": 210}, "baselines")
+    with pytest.raises(ConfigError, match="under_max"):
+        build(BaselinesConfig, {"under_max": 0.95}, "baselines")
+    with pytest.raises(ConfigError, match="baselines.clahe_clip_limit"):
+        build(BaselinesConfig, {"clahe_clip_limit": 0}, "baselines")

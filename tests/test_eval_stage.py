@@ -1,0 +1,106 @@
+import numpy as np
+import pytest
+
+from fixtures_tiny import make_tiny_dataset
+from stages import io
+from stages.config import ConfigError, build
+from stages.evaluate import EvaluateConfig, run
+from stages.evaluation.metrics import METRIC_NAMES
+
+SANITY = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
+
+
+def halfway(batch):
+    """A method with an enhancer: depth = GT * 2 (perfect up to scale), enhanced = input."""
+    return {"depth": batch["depth_gt"] * 2 + 0.5, "enhanced": batch["color"][:, 0]}
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ev")
+    root = make_tiny_dataset(tmp / "tiny", depth_cap_m=30.0)
+    cfg = build(EvaluateConfig, {"max_images": 3, "save_predictions": 2}, "evaluate")
+    summary = run(cfg, root, tmp / "metrics", {"good": halfway}, tmp / "predictions")
+    return tmp, summary
+
+
+def test_layout_one_file_per_method(evaluated):
+    tmp, summary = evaluated
+    assert sorted(p.name for p in (tmp / "metrics").glob("*.json")) == sorted(f"{m}.json" for m in SANITY + ("good",))
+    data = io.read_json(tmp / "metrics" / "good.json")
+    assert data["method"] == "good" and data["dataset"] == "tiny" and data["kind"] == "method"
+    assert io.read_json(tmp / "metrics" / "sanity_constant.json")["kind"] == "sanity"
+    for split in ("night_test", "day_test"):
+        for kind in ("dense", "sparse"):
+            r = data[split][kind]
+            assert set(METRIC_NAMES) <= set(r)
+            assert r["protocol"]["split"] == split and r["protocol"]["gt_kind"] == kind
+            assert r["protocol"]["n_images"] == 3
+            assert r["protocol"]["cap_m"] == 30.0  # the dataset's cap when cap_m is null
+    assert "skipped" not in data
+    assert summary["protocol"]["cap_m"] == 30.0
+    assert len(summary["scored"]) == 4 * 2 * 2
+
+
+def test_sanity_rows_discriminate(evaluated):
+    _, summary = evaluated
+    h = summary["headline"]
+    assert h["good"] < h["sanity_noisy_gt"] < h["sanity_ground_plane"] < h["sanity_constant"]
+
+
+def test_predictions_saved_for_the_report(evaluated):
+    tmp, _ = evaluated
+    index = io.read_json(tmp / "predictions" / "index.json")
+    assert index["split"] == "night_test"
+    assert index["frames"] == [["night_000", "000000"], ["night_000", "000001"]]
+    assert index["methods"] == sorted(SANITY + ("good",))
+    depth = io.read_npy(tmp / "predictions" / "good" / "night_000__000001.npy")
+    assert depth.shape == (24, 32) and depth.dtype == np.float32
+    gt = io.read_npy(tmp / "tiny" / "sequences" / "night_000" / "depth" / "000001.npy")
+    assert np.allclose(depth, gt * 2 + 0.5)
+    enh = io.read_png(tmp / "predictions" / "good" / "night_000__000001.enhanced.png")
+    assert np.array_equal(enh, io.read_png(tmp / "tiny" / "sequences" / "night_000" / "rgb" / "000001.png"))
+    assert not (tmp / "predictions" / "sanity_constant" / "night_000__000001.enhanced.png").exists()
+    assert not (tmp / "predictions" / "good" / "night_000__000002.npy").exists()
+
+
+def test_missing_layers_and_splits_are_skipped(tmp_path):
+    root = make_tiny_dataset(tmp_path / "t")
+    meta = io.read_json(root / "sequences" / "day_000" / "meta.json")
+    meta["layers"] = ["depth"]
+    io.write_json(root / "sequences" / "day_000" / "meta.json", meta)
+    (root / "splits" / "night_test.txt").unlink()
+    cfg = build(EvaluateConfig, {"max_images": 1, "save_predictions": 0, "cap_m": 20}, "evaluate")
+    summary = run(cfg, root, tmp_path / "m")
+    assert summary["skipped"] == {
+        "night_test": f"no split file {root}/splits/night_test.txt",
+        "day_test/sparse": "dataset tiny has no 'lidar' layer for day_test",
+    }
+    data = io.read_json(tmp_path / "m" / "sanity_noisy_gt.json")
+    assert list(data["day_test"]) == ["dense"] and "night_test" not in data
+    assert data["skipped"] == summary["skipped"]
+    assert data["day_test"]["dense"]["protocol"]["cap_m"] == 20.0
+    assert not (tmp_path / "predictions").exists()
+
+
+def test_nothing_to_score_and_bad_names(tmp_path):
+    root = make_tiny_dataset(tmp_path / "t")
+    cfg = build(EvaluateConfig, {"splits": ["night_val_missing"]}, "evaluate")
+    with pytest.raises(ValueError, match="nothing to score"):
+        run(cfg, root, tmp_path / "m")
+    with pytest.raises(ValueError, match="method name 'a/b'"):
+        run(EvaluateConfig(), root, tmp_path / "m", {"a/b": halfway})
+    with pytest.raises(ValueError, match="method name 'sanity_x'"):
+        run(EvaluateConfig(), root, tmp_path / "m", {"sanity_x": halfway})
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match=r"evaluate.gt_kinds: \['dense', 'semi'\]"):
+        build(EvaluateConfig, {"gt_kinds": ["dense", "semi"]}, "evaluate")
+    with pytest.raises(ConfigError, match="evaluate.crop"):
+        build(EvaluateConfig, {"crop": [0.5, 0.4, 0.0, 1.0]}, "evaluate")
+    with pytest.raises(ConfigError, match="evaluate.cap_m"):
+        build(EvaluateConfig, {"cap_m": -1}, "evaluate")
+    cfg = build(EvaluateConfig, {"cap_m": 60, "resize": "bilinear"}, "evaluate")
+    assert cfg.protocol(40.0).cap_m == 60.0 and cfg.protocol(40.0).resize == "bilinear"
+    assert EvaluateConfig().protocol(80.0).cap_m == 80.0

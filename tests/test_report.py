@@ -1,0 +1,125 @@
+import numpy as np
+import pytest
+
+from fixtures_tiny import make_tiny_dataset
+from stages import baselines, evaluate, io
+from stages.config import ConfigError, build
+from stages.evaluation import report as rep
+from stages.evaluation.metrics import DepthProtocol
+from stages.report import ReportConfig, run
+
+
+def fake_result(abs_rel, cap=40.0, kind="dense"):
+    return {
+        **{k: abs_rel for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")},
+        "regions": {"normal": {"rmse": 1.0, "abs_rel": 0.1, "n_images": 2},
+                    "under": {"rmse": 2.5, "abs_rel": 0.25, "n_images": 1},
+                    "over": {"rmse": None, "abs_rel": None, "n_images": 0}},
+        "protocol": {"cap_m": cap, "min_depth_m": 1e-5, "median_scaling": True, "resize": "nearest", "crop": None,
+                     "clip": True, "gt_kind": kind, "split": "night_test", "dataset": "d", "n_images": 2,
+                     "method": "x", "region_source": "labels"},
+    }
+
+
+def test_fmt_and_markdown_table():
+    assert rep.fmt(0.12345) == "0.123" and rep.fmt(2) == "2" and rep.fmt(None) == "-"
+    assert rep.fmt(float("nan")) == "-" and rep.fmt(True) == "true"
+    assert rep.markdown_table(["a", "b"], [["x", 1.0], ["y", None]]) == (
+        "| a | b |\n|---|---|\n| x | 1.000 |\n| y | - |\n"
+    )
+
+
+def test_order_methods():
+    names = ["sanity_constant", "zeta", "steps", "sanity_noisy_gt", "rnw"]
+    assert rep.order_methods(names) == ["rnw", "steps", "zeta", "sanity_noisy_gt", "sanity_constant"]
+    assert rep.order_methods(names, ["steps", "missing"]) == ["steps", "rnw", "zeta", "sanity_noisy_gt",
+                                                            "sanity_constant"]
+
+
+def test_tables_from_metrics():
+    metrics = {
+        "steps": {"method": "steps", "night_test": {"dense": fake_result(0.2), "sparse": fake_result(0.3, kind="sparse")}},
+        "rnw": {"method": "rnw", "night_test": {"dense": fake_result(0.25)}},
+    }
+    table = rep.metrics_table(metrics, "night_test", "dense")
+    lines = table.splitlines()
+    assert lines[0] == "| Method | AbsRel | SqRel | RMSE | RMSElog | a1 | a2 | a3 | images |"
+    assert lines[2] == "| rnw | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 2 |"
+    assert lines[3].startswith("| steps | 0.200 |")
+    ds = rep.dense_sparse_table(metrics, "night_test").splitlines()
+    assert ds[2].startswith("| rnw | dense |") and ds[4].startswith("| steps | sparse | 0.300 |")
+    reg = rep.region_table(metrics, "night_test", "dense").splitlines()
+    assert reg[2] == "| rnw | 1.000 | 0.100 | 2 | 2.500 | 0.250 | 1 | - | - | 0 |"
+    assert "No results" in rep.metrics_table(metrics, "day_test", "dense")
+    assert "valid 1e-05 < gt < 40 m" in rep.protocol_summary(metrics, "night_test", "dense")
+    metrics["rnw"]["night_test"]["dense"] = fake_result(0.25, cap=60.0)
+    assert "different protocols" in rep.protocol_summary(metrics, "night_test", "dense")
+
+
+def test_depth_and_error_images():
+    depth = np.array([[1.0, 10.0], [0.0, 40.0]])
+    img = rep.depth_to_rgb(depth, cap_m=40.0)
+    assert img.shape == (2, 2, 3) and img.dtype == np.uint8
+    assert img[1, 0].tolist() == [0, 0, 0]  # unknown is black
+    assert img[0, 0].sum() > img[0, 1].sum() > img[1, 1].sum()  # near is bright
+    gt = np.array([[10.0, 10.0], [10.0, 0.0]])
+    pred = np.array([[10.0, 10.0], [15.0, 5.0]])
+    err = rep.error_to_rgb(pred, gt, DepthProtocol(median_scaling=False), "x", vmax=0.5)
+    assert err.shape == (2, 2, 3)
+    assert err[1, 0].sum() > err[0, 0].sum()  # 0.5 error brighter than none
+
+
+def test_image_grid_writes_png(tmp_path):
+    cell = np.zeros((10, 20, 3), np.uint8)
+    rep.image_grid([[("a", cell), ("b", None)], [("c", cell)]], tmp_path / "g.png", title="t", cell_width=40)
+    png = io.read_png(tmp_path / "g.png")
+    assert png.shape[1] == 2 * (40 + 4)
+    with pytest.raises(ValueError, match="nothing to draw"):
+        rep.image_grid([[("a", None)]], tmp_path / "h.png")
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rep")
+    root = make_tiny_dataset(tmp / "tiny")
+    baselines.run(build(baselines.BaselinesConfig, {"max_images": 1, "figure_frames": 1,
+                                                    "methods": ["none", "clahe"]}, "baselines"), root, tmp / "b")
+    cfg = build(evaluate.EvaluateConfig, {"max_images": 2, "save_predictions": 2}, "evaluate")
+    evaluate.run(cfg, root, tmp / "metrics", {"good": lambda b: b["depth_gt"] * 3}, tmp / "pred")
+    return tmp, root
+
+
+def test_report_run(pipeline):
+    tmp, root = pipeline
+    cfg = build(ReportConfig, {"figure_frames": 2, "method_order": ["good"]}, "report")
+    out = run(cfg, tmp / "metrics", tmp / "b", root, tmp / "out", predictions_dir=tmp / "pred")
+    text = (tmp / "out" / "results.md").read_text()
+    data = io.read_json(tmp / "metrics" / "sanity_ground_plane.json")["night_test"]["dense"]
+    row = "| sanity_ground_plane | " + " | ".join(rep.fmt(data[k]) for k in
+                                                 ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"))
+    assert row in text
+    assert text.index("| good |") < text.index("| sanity_noisy_gt |")
+    for heading in ("(Table I)", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Classical enhancement"):
+        assert heading in text
+    assert "| clahe |" in text and "![classical enhancement](../b/enhancement.png)" in text
+    assert set(out["figures"]) == {"good", "sanity_noisy_gt", "sanity_ground_plane", "sanity_constant"}
+    png = io.read_png(tmp / "out" / "figures" / "good.png")
+    assert png.shape[0] > 2 * 100  # two frame rows
+    assert out["notes"] == []
+
+
+def test_report_live_predictions_and_missing_inputs(pipeline):
+    tmp, root = pipeline
+    cfg = build(ReportConfig, {"figure_frames": 1, "extra_splits": []}, "report")
+    live = {"good": lambda b: {"depth": b["depth_gt"] + 1.0, "enhanced": b["color"][:, 0]}}
+    out = run(cfg, tmp / "metrics", None, root, tmp / "out2", predictions=live)
+    assert set(out["figures"]) == {"good"}  # no saved predictions given: only the live one is drawn
+    assert "no enhancement.json in None" in out["notes"]
+    assert "no predictions to draw for sanity_constant" in out["notes"]
+    text = (tmp / "out2" / "results.md").read_text()
+    assert "Depth on day_test" not in text and "## Notes" in text
+    with pytest.raises(FileNotFoundError, match="no metrics files"):
+        (tmp / "empty").mkdir()
+        run(cfg, tmp / "empty", None, root, tmp / "out3")
+    with pytest.raises(ConfigError, match="report.gt_kind"):
+        build(ReportConfig, {"gt_kind": "lidar"}, "report")
