@@ -313,3 +313,68 @@ def validate_entries(reader: DatasetReader, entries: Sequence[tuple[str, str]], 
     for seq, frame in entries:
         if frame not in reader.meta(seq).frames:
             raise SchemaError(f"{reader.root}/splits/{split}.txt: frame {seq} {frame} is not in meta.json")
+
+
+def splat_depth(u: np.ndarray, v: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Rasterise points into a sparse depth map, keeping the nearest point per pixel (z-buffer).
+
+    Args:
+        u, v: (N,) continuous pixel coordinates, integer values at pixel centres (so the
+            pixel a point falls in is ``floor(u + 0.5)``, ``floor(v + 0.5)``).
+        z: (N,) depth in metres; points with ``z <= 0`` or outside the image are dropped.
+        height, width: size of the map in pixels.
+
+    Returns:
+        (height, width) float32 metres, 0 where no point landed.
+    """
+    u, v, z = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (u, v, z))
+    if not (u.shape == v.shape == z.shape):
+        raise ValueError(f"splat_depth: u, v, z must have the same length, got {u.shape}, {v.shape}, {z.shape}")
+    col = np.floor(u + 0.5)
+    row = np.floor(v + 0.5)
+    keep = (z > 0) & np.isfinite(z) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    out = np.full((height, width), np.inf)
+    # minimum.at is unbuffered, so of several points in one pixel the nearest wins
+    np.minimum.at(out, (row[keep].astype(np.int64), col[keep].astype(np.int64)), z[keep])
+    out[np.isinf(out)] = 0.0
+    return out.astype(np.float32)
+
+
+BUILDING_MARKER = ".building"
+
+
+def reset_dataset_dir(root: str | os.PathLike) -> Path:
+    """Make ``root`` ready for a fresh build and mark it as being built.
+
+    A folder that already holds a dataset (``dataset.json``) or an interrupted build (the
+    marker file) is emptied; an empty or missing folder is created; any other non-empty
+    folder is refused so a wrong path never deletes someone's files. Write ``dataset.json``
+    last and then call :func:`finish_dataset_dir`: readers reject a folder without it.
+    """
+    import shutil
+
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise SchemaError(f"output path exists and is not a folder: {root}")
+    if root.is_dir() and any(root.iterdir()):
+        if not ((root / "dataset.json").is_file() or (root / BUILDING_MARKER).is_file()):
+            raise SchemaError(
+                f"refusing to overwrite {root}: it is not empty and holds no dataset.json "
+                f"(not a dataset written by this project)"
+            )
+        (root / "dataset.json").unlink(missing_ok=True)
+        io.write_text(root / BUILDING_MARKER, "build in progress\n")
+        for child in root.iterdir():
+            if child.name == BUILDING_MARKER:
+                continue
+            shutil.rmtree(child) if child.is_dir() else child.unlink()
+    io.write_text(root / BUILDING_MARKER, "build in progress\n")
+    return root
+
+
+def finish_dataset_dir(root: str | os.PathLike) -> None:
+    """Remove the build marker once ``dataset.json`` is written."""
+    root = Path(root)
+    if not (root / "dataset.json").is_file():
+        raise SchemaError(f"{root}: dataset.json must be written before the build is finished")
+    (root / BUILDING_MARKER).unlink(missing_ok=True)
