@@ -1,0 +1,131 @@
+"""SynthNight night frames have what they claim: exposure labels that agree with the pixels,
+signal-dependent sensor noise, frame-to-frame illumination changes, two distinct looks whose
+grayscale statistics fall in the ranges measured on real night frames."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from stages.config import build
+from stages.datasets import realism
+from stages.datasets.synthnight import camera, looks
+from stages.datasets.synthnight.sequence import build_renderer
+from stages.evaluation.regions import luminance
+from stages.generate import GenerateConfig, plan, smoke_config
+
+
+def _night_jobs(cfg):
+    return [j for j in plan(cfg) if j.condition == "night"]
+
+
+def _render(job, i, with_day=False, noise_seed=0):
+    r = build_renderer(job)
+    look = looks.NIGHT_LOOKS[job.look]
+    return r.render(i, "night", look, looks.DAY, np.random.default_rng([noise_seed, i]), with_day=with_day)
+
+
+@pytest.fixture(scope="module")
+def smoke_frames():
+    out = {}
+    for job in _night_jobs(smoke_config())[:4]:
+        out.setdefault(job.look, []).extend(_render(job, i) for i in (1, 4))
+    return out
+
+
+def test_both_looks_are_planned_and_differ(smoke_frames):
+    assert set(smoke_frames) == {"nuscenes", "robotcar"}
+    mean = {k: np.mean([f.rgb.reshape(-1, 3).mean(0) for f in v], axis=0) for k, v in smoke_frames.items()}
+    # sodium lamps: robotcar is brighter and much more orange (red over blue)
+    assert mean["robotcar"].mean() > 1.5 * mean["nuscenes"].mean()
+    red_blue = {k: m[0] / m[2] for k, m in mean.items()}
+    assert red_blue["robotcar"] > 1.3 and red_blue["robotcar"] > 1.1 * red_blue["nuscenes"], red_blue
+
+
+def test_exposure_labels_are_substantial_and_agree_with_pixels(smoke_frames):
+    for look, frames in smoke_frames.items():
+        regions = np.stack([f.regions for f in frames])
+        gray = np.stack([luminance(f.rgb) for f in frames])
+        under, over = regions == 1, regions == 2
+        assert under.mean() > (0.05 if look == "nuscenes" else 0.02), look
+        assert over.mean() > 0.001, look
+        # under-labelled pixels are dark, over-labelled ones near 255, the rest in between
+        assert np.median(gray[under]) < 0.06, look
+        assert np.median(gray[over]) > 0.93, look
+        assert (gray[over] > 0.8).mean() > 0.9, look
+        normal = regions == 0
+        assert 0.05 < np.median(gray[normal]) < 0.9, look
+
+
+def test_noise_variance_grows_with_signal():
+    job = _night_jobs(smoke_config())[1]  # robotcar: a wide range of signal levels
+    shot = looks.NIGHT_LOOKS[job.look].sensor.shot
+    frames = [_render(job, 3, noise_seed=k) for k in range(10)]
+    gamma = looks.NIGHT_LOOKS[job.look].sensor.gamma
+    lin = np.stack([(f.rgb.astype(np.float64) / 255) ** gamma for f in frames])  # (N, H, W, 3)
+    clean = frames[0].clean.astype(np.float64) ** gamma
+    assert all(np.array_equal(frames[0].clean, f.clean) for f in frames), "the scene must not change"
+    mean, var = clean.ravel(), lin.var(axis=0, ddof=1).ravel()
+    ok = (mean > 0.02) & (mean < 0.7)
+    a, b = np.polyfit(mean[ok], var[ok], 1)
+    assert a > 0
+    # the fitted slope is the sensor's shot-noise coefficient (quantisation adds a little)
+    assert 0.6 * shot < a < 1.6 * shot, (a, shot)
+    # brighter pixels are noisier
+    lo, hi = (mean > 0.02) & (mean < 0.08), (mean > 0.3) & (mean < 0.7)
+    assert var[hi].mean() > 2 * var[lo].mean()
+
+
+def test_sensor_noise_model_known_values():
+    rng = np.random.default_rng(0)
+    signal = np.full((200, 200, 3), 0.25, dtype=np.float32)
+    noisy = camera.add_noise(signal, 1e-3, 1e-4, rng)
+    assert noisy.var() == pytest.approx(1e-3 * 0.25 + 1e-4, rel=0.05)
+    assert noisy.mean() == pytest.approx(0.25, abs=1e-3)
+    # gamma and clipping of the display curve
+    np.testing.assert_allclose(camera.to_display(np.array([-1.0, 0.0, 0.25, 1.0, 2.0]), 2.0),
+                               [0.0, 0.0, 0.5, 1.0, 1.0], atol=1e-6)
+
+
+def test_illumination_changes_from_frame_to_frame():
+    job = next(j for j in _night_jobs(smoke_config()) if j.look == "robotcar")
+    r = build_renderer(job)
+    look = looks.NIGHT_LOOKS[job.look]
+    drift = [r._exposure_drift(i, look) for i in range(60)]  # a 6-second stretch
+    assert np.ptp(drift) > 0.3 * look.exposure_drift
+    assert max(abs(a - b) for a, b in zip(drift, drift[1:])) < 0.05  # slow wander, not flicker
+    assert all(np.exp(-look.exposure_drift) <= d <= np.exp(look.exposure_drift) for d in drift)
+    # with every lamp flickering, the lamps' intensities change between frames
+    flick = dataclasses.replace(look, flicker_prob=1.0)
+    gb = r.geometry(2)
+    levels = [[li.intensity for li in r.night_lights(gb, i, flick)[0] if li.glossy] for i in range(6)]
+    assert len(levels[0]) > 0
+    assert len({tuple(np.round(lv, 6)) for lv in levels}) > 1
+
+
+def test_matched_day_frame_shows_the_same_view():
+    job = next(j for j in _night_jobs(smoke_config()) if j.split == "night_test")
+    night = _render(job, 2, with_day=True)
+    r = build_renderer(job)
+    day = r.render(2, "day", None, looks.DAY, np.random.default_rng(5))
+    assert night.day_rgb is not None and night.day_rgb.shape == night.rgb.shape
+    # same scene and pose: identical geometry, the day images differ only by sensor noise
+    assert np.array_equal(night.depth, day.depth) and np.array_equal(night.pose, day.pose)
+    assert np.abs(night.day_rgb.astype(float) - day.rgb.astype(float)).mean() < 3.0
+    assert luminance(night.day_rgb).mean() > 2 * luminance(night.rgb).mean()
+
+
+def test_statistics_fall_in_the_real_ranges_per_look():
+    # the default profile's resolution: the looks are tuned there
+    cfg = build(GenerateConfig, {}, "generate")
+    jobs = [j for j in _night_jobs(cfg) if j.split in ("night_val", "night_test")]
+    per_look = {}
+    for job in jobs:
+        for i in (5, 30):
+            f = _render(job, i, noise_seed=1)
+            per_look.setdefault(job.look, []).append(realism.image_statistics(luminance(f.rgb)))
+    assert set(per_look) == {"nuscenes", "robotcar"}
+    for look, stats in per_look.items():
+        summary = realism.summarise(stats)
+        within = realism.check_against_reference(summary, look)
+        assert all(within.values()), (look, {k: (round(summary[k], 4), realism.reference_bounds(look)[k])
+                                             for k, ok in within.items() if not ok})
