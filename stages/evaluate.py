@@ -128,6 +128,7 @@ def run(
     methods: Mapping[str, Callable] | None = None,
     predictions_dir: str | os.PathLike | None = None,
     progress: bool = False,
+    checkpoints: Mapping[str, str | os.PathLike] | None = None,
 ) -> dict:
     """Score the sanity rows and ``methods`` on ``cfg.splits`` x ``cfg.gt_kinds``.
 
@@ -139,6 +140,8 @@ def run(
             (letters, digits, ``_ . + -``) and must not start with "sanity_".
         predictions_dir: where to save a few raw predictions for the report; None = don't.
         progress: tqdm bars.
+        checkpoints: trained methods as name -> checkpoint file (stages.train output),
+            rebuilt with :func:`stages.methods.predictor.load_predictor`; joined to ``methods``.
 
     Returns:
         {"dataset", "protocol" (the record without split/GT), "methods": [names],
@@ -148,6 +151,13 @@ def run(
     reader = DatasetReader(data_dir)
     metrics_dir = Path(metrics_dir)
     methods = dict(methods or {})
+    if checkpoints:
+        from stages.methods.predictor import load_predictor
+
+        for name, path in checkpoints.items():
+            if name in methods:
+                raise ValueError(f"evaluate: method {name!r} given both as a function and as checkpoint {path}")
+            methods[name] = load_predictor(path)
     for name in methods:
         if not METHOD_NAME.match(name) or name.startswith("sanity_"):
             raise ValueError(f"evaluate: method name {name!r} must match {METHOD_NAME.pattern} and not start with 'sanity_'")

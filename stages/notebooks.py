@@ -39,6 +39,9 @@ class NotebookSpec:
     display: tuple[str, ...] = ()  # display-only code cells
     variant: str | None = None  # default variant for parameterised stages (train_night)
     extra_markdown: str = ""
+    extra_params: tuple[str, ...] = ()  # further lines of the parameters cell
+    prepare: str = ""  # code before the run cell (e.g. building the run's inputs)
+    run_kwargs: tuple[str, ...] = ()  # extra keyword arguments of run_stage, as source text
 
 
 def _image_cell(path_expr: str) -> str:
@@ -52,6 +55,42 @@ def _markdown_file_cell(path_expr: str) -> str:
     return (
         "from pathlib import Path\nfrom IPython.display import Markdown, display\n"
         f"display(Markdown(Path({path_expr}).read_text()))"
+    )
+
+
+def _prepare_spec(stage: str, dataset: str, module: str) -> NotebookSpec:
+    return NotebookSpec(
+        stage=stage,
+        title=f"Prepare {dataset}",
+        purpose=f"Convert a local copy of {dataset} into the project's dataset schema "
+        "(see docs/datasets.md for the expected folder layout), so every later stage runs unchanged.",
+        inputs=f"the raw {dataset} folder (`raw.{module}` in params.yaml), section `{stage}`",
+        outputs=f"`data/{module}/`",
+        section=stage,
+        paths={"src_dir": f"/datasets/{module}", "out_dir": f"data/{module}"},
+    )
+
+
+def _train_spec(stage: str, title: str, purpose: str, section: str, paths: dict[str, str],
+                variant: str | None = None) -> NotebookSpec:
+    return NotebookSpec(
+        stage=stage,
+        title=title,
+        purpose=purpose + " Resumes from `checkpoints/last.pt` if a run was interrupted; "
+        "`best.pt` is selected on the validation split, never on test.",
+        inputs="the dataset (`data.dir`), sections `train_common` + `" + section + "`",
+        outputs="`checkpoints/{last,best}.pt`, `dvclive/` (losses, learning rates, val metrics: "
+        "`dvc plots show`), `summary.json`",
+        section="train_common + " + section,
+        paths=paths,
+        variant=variant,
+        display=(
+            "import json\nfrom pathlib import Path\nprint(json.dumps(json.loads((Path(out_dir) / 'summary.json').read_text()), indent=1))",
+            "from pathlib import Path\nfrom IPython.display import display\nfrom stages.training.tracking import plot_history\n"
+            "for group in ('train', 'val'):\n"
+            "    fig = plot_history(Path(out_dir) / 'dvclive', group)\n"
+            "    if fig is not None:\n        display(fig)",
+        ),
     )
 
 
@@ -69,6 +108,82 @@ SPECS: tuple[NotebookSpec, ...] = (
         display=(
             _image_cell("Path(figures_dir) / 'contact_sheet.png'"),
             _markdown_file_cell("Path(figures_dir) / 'realism.md'"),
+        ),
+    ),
+    _prepare_spec("prepare_nuscenes", "nuScenes (night and day, CAM_FRONT, LiDAR GT)", "nuscenes"),
+    _prepare_spec("prepare_robotcar", "Oxford RobotCar (night and day, left stereo camera)", "robotcar"),
+    _prepare_spec("prepare_carla_epe", "CARLA-EPE (photoreal night, dense GT)", "carla_epe"),
+    NotebookSpec(
+        stage="baselines",
+        title="Classical enhancement baselines",
+        purpose="Global histogram equalisation, CLAHE (OpenCV), RNW's mapping-consistent HE (MCIE) "
+        "and non-local-means denoising on the night test frames: PSNR and SSIM against the matched "
+        "day rendering, and the share of under- and over-exposed pixels before and after.",
+        inputs="the dataset (`data.dir`), section `baselines`",
+        outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`",
+        section="baselines",
+        paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight"},
+        display=(
+            _markdown_file_cell("Path(out_dir) / 'enhancement.md'"),
+            _image_cell("Path(out_dir) / 'enhancement.png'"),
+        ),
+    ),
+    _train_spec(
+        "train_day", "Daytime depth prior (Monodepth2 on day frames)",
+        "Monodepth2's self-supervised objective on day_train. The frozen result is RNW's and "
+        "STEPS's daytime prior: the discriminator learns what day disparities look like from it.",
+        "train_day", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_day"},
+    ),
+    _train_spec(
+        "pretrain_sie", "Pretrain the illumination estimator (SIE)",
+        "The SCI-style self-supervised illumination estimator alone on night frames (fidelity + "
+        "24-neighbour smoothness). Used by the `steps_separate` ablation and as the start of STEPS "
+        "when `sie_init: pretrained`.",
+        "pretrain_sie", {"data_dir": "data/synthnight", "out_dir": "artifacts/pretrain_sie"},
+    ),
+    _train_spec(
+        "train_night", "Night training (one method per variant)",
+        "One night method per `variant`: `md2` (Monodepth2 on raw night frames), `he` (histogram-"
+        "equalised inputs), `rnw` (day prior + PatchGAN + static mask + MCIE), `steps` (joint SIE "
+        "enhancement + depth with the bridge mask M_uc), and the ablations `steps_*`.",
+        "train_night.<variant>",
+        {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps",
+         "day_checkpoint": "artifacts/train_day/checkpoints/best.pt",
+         "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt"},
+        variant="steps",
+    ),
+    NotebookSpec(
+        stage="evaluate",
+        title="Evaluate depth",
+        purpose="The 7 standard metrics under the protocol named in params (cap, min depth, per-image "
+        "median scaling, resize, crop), against dense and sparse LiDAR-like GT, per exposure region, "
+        "for the sanity references and every trained method.",
+        inputs="the dataset, the trained checkpoints, section `evaluate`",
+        outputs="`artifacts/metrics/<dataset>/<method>.json`, a few saved predictions for the report",
+        section="evaluate",
+        paths={"data_dir": "data/synthnight", "metrics_dir": "artifacts/metrics/synthnight",
+               "predictions_dir": "artifacts/predictions/synthnight"},
+        extra_params=('checkpoints_root = "artifacts"',),
+        prepare="from stages.pipeline import trained_checkpoints\n"
+        "checkpoints = trained_checkpoints(params_path, checkpoints_root)\ncheckpoints",
+        run_kwargs=("checkpoints=checkpoints", "progress=True"),
+    ),
+    NotebookSpec(
+        stage="report",
+        title="Report",
+        purpose="The comparison table in the shape of the paper's Table I, dense vs sparse GT, "
+        "per-region errors, the enhancement table, and a figure grid per method.",
+        inputs="metrics, saved predictions, baselines, section `report`",
+        outputs="`artifacts/report/results.md`, `artifacts/report/figures/`",
+        section="report",
+        paths={"metrics_dir": "artifacts/metrics/synthnight", "baselines_dir": "artifacts/baselines/synthnight",
+               "data_dir": "data/synthnight", "out_dir": "artifacts/report",
+               "predictions_dir": "artifacts/predictions/synthnight"},
+        display=(
+            _markdown_file_cell("Path(out_dir) / 'results.md'"),
+            "from IPython.display import Image, display\nfrom pathlib import Path\n"
+            "for path in sorted((Path(out_dir) / 'figures').glob('*.png')):\n"
+            "    print(path.stem)\n    display(Image(filename=str(path)))",
         ),
     ),
 )
@@ -96,6 +211,7 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
     if spec.variant is not None:
         params_lines.append(f'variant = "{spec.variant}"')
     params_lines += [f'{name} = "{default}"' for name, default in spec.paths.items()]
+    params_lines += list(spec.extra_params)
     params_cell = nbformat.v4.new_code_cell("\n".join(params_lines))
     params_cell.metadata["tags"] = ["parameters"]
     variant_arg = ", variant=variant" if spec.variant is not None else ""
@@ -105,8 +221,8 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
         f'cfg = load_stage_config("{spec.stage}", params_path, overrides{variant_arg})\n'
         "to_dict(cfg)"
     )
-    path_kwargs = ", ".join(f"{name}={name}" for name in spec.paths)
-    run_cell = f'result = run_stage("{spec.stage}", cfg, {path_kwargs})\nresult'
+    kwargs = ", ".join([f"{name}={name}" for name in spec.paths] + list(spec.run_kwargs))
+    run_cell = (spec.prepare + "\n" if spec.prepare else "") + f'result = run_stage("{spec.stage}", cfg, {kwargs})\nresult'
     cells = [
         nbformat.v4.new_markdown_cell(header),
         params_cell,

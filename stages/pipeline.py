@@ -65,14 +65,19 @@ def spec(stage: str) -> StageSpec:
 
 def load_stage_config(
     stage: str,
-    params_path: str | os.PathLike = "params.yaml",
+    params_path: str | os.PathLike | Mapping[str, Any] = "params.yaml",
     overrides: Mapping[str, Any] | None = None,
     variant: str | None = None,
 ) -> Any:
     """Read the stage's params sections, apply ``overrides`` (papermill-injected mapping for
-    this stage's merged section) and validate into the stage's config dataclass."""
+    this stage's merged section) and validate into the stage's config dataclass.
+
+    ``params_path`` may also be an already-loaded params mapping (profiles, tests)."""
     s = spec(stage)
-    params = read_params(params_path)
+    if isinstance(params_path, Mapping):
+        params, params_path = params_path, "<params>"
+    else:
+        params = read_params(params_path)
     merged: dict = {}
     names = []
     for section in s.sections:
@@ -91,3 +96,22 @@ def run_stage(stage: str, cfg: Any, **paths: Any) -> Any:
     """Run the stage's ``run(cfg, **paths)``."""
     module = importlib.import_module(spec(stage).module)
     return module.run(cfg, **paths)
+
+
+def trained_checkpoints(params_path: str | os.PathLike = "params.yaml", root: str | os.PathLike = "artifacts") -> dict[str, str]:
+    """The depth checkpoints the evaluate stage scores: ``day`` (the train_day prior) and each
+    method listed in ``night_methods`` of params.yaml, by the paths dvc.yaml gives them."""
+    from pathlib import Path
+
+    params = read_params(params_path)
+    methods = params.get("night_methods")
+    if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
+        raise ConfigError(f"{params_path}: night_methods must be a list of variant names, got {methods!r}")
+    unknown = [m for m in methods if m not in (params.get("train_night") or {})]
+    if unknown:
+        raise ConfigError(f"{params_path}: night_methods {unknown} have no section under train_night")
+    root = Path(root)
+    out = {"day": str(root / "train_day" / "checkpoints" / "best.pt")}
+    out.update({m: str(root / "train_night" / m / "checkpoints" / "best.pt") for m in methods})
+    return out
+

@@ -29,7 +29,8 @@ HEADER = (
 
 
 def available(profiles_dir: Path = PROFILES_DIR) -> list[str]:
-    return sorted(p.stem for p in profiles_dir.glob("*.yaml"))
+    # files starting with "_" are fragments, not profiles
+    return sorted(p.stem for p in profiles_dir.glob("*.yaml") if not p.stem.startswith("_"))
 
 
 def render(name: str, profiles_dir: Path = PROFILES_DIR) -> dict:

@@ -121,3 +121,22 @@ class DvcLiveLogger:
         if self._live is not None:
             self._live.end()
             self._live = None
+
+
+def plot_history(live_dir: str | os.PathLike, group: str = "train", max_panels: int = 6):
+    """A matplotlib figure with one panel per metric logged under ``group`` (e.g. "train",
+    "val"), for the stage notebooks; None when nothing was logged under it."""
+    import matplotlib.pyplot as plt
+
+    folder = Path(live_dir) / "plots" / "metrics" / group
+    paths = sorted(folder.glob("*.tsv"))[:max_panels] if folder.is_dir() else []
+    if not paths:
+        return None
+    fig, axes = plt.subplots(1, len(paths), figsize=(3.2 * len(paths), 2.6), squeeze=False)
+    for ax, path in zip(axes[0], paths):
+        steps, values = zip(*read_history(live_dir, f"{group}/{path.stem}"))
+        ax.plot(steps, values)
+        ax.set_title(f"{group}/{path.stem}", fontsize=9)
+        ax.set_xlabel("step")
+    fig.tight_layout()
+    return fig

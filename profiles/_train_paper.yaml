@@ -1,0 +1,50 @@
+# Train sections of the paper profile: the STEPS release's hyper-parameters for nuScenes-night
+# (METHOD.md sections 2-4), for GPUs and the real datasets. Launch a stage on 8 GPUs with
+# torchrun (the engine reads WORLD_SIZE / RANK): batch 1 per GPU x 8 as released.
+# RobotCar differs as released: data 320x576 (centre crop 640x1152 first, done by the
+# prepare stage), loss.sie_weight 0.1, mask none (the released RobotCar config switches M_uc
+# off), loss.static_mask false, engine.batch_size 4 (x 8 GPUs), input_enhancement none for RNW.
+# ImageNet weights cannot be downloaded here: put a local torchvision ResNet-50 / ResNet-18
+# state dict in model.imagenet_weights / model.pose_imagenet_weights for the day model, as the
+# release starts from ImageNet; every night method then starts from the day model (init: day).
+train_common:
+  init: day
+  model: {encoder_layers: 50, encoder_width: 1.0, pose_layers: 18, pose_width: 1.0, num_scales: 5,
+          min_depth: 0.1, max_depth: 100.0, disc_width: 1.0, pool_size: 50,
+          imagenet_weights: "", pose_imagenet_weights: ""}
+  loss: {ssim_alpha: 0.85, smoothness: 1.0e-3, automask: true, gan_weight: 4.0e-4, sie_weight: 0.15,
+         mask_a: 0.1, mask_b: 0.9, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92,
+         static_quantile: 0.2, static_momentum: 0.98}
+  data: {height: 384, width: 768, frame_ids: [0, -1, 1], augment: true, max_val_images: 200}
+  sie: {stages: 3, lr: 1.0e-4, weight_decay: 3.0e-4, smooth_sigma: 10.0}
+  unit: epochs
+  engine: {seed: 1024, batch_size: 1, num_workers: 4, optimizer: adam, lr: 1.0e-4, weight_decay: 0.0,
+           schedule: step, step_at: [15], gamma: 0.5, max_steps: 30, device: cuda, amp: false,
+           ckpt_every: 2000, val_every: 2000, log_every: 50}
+train_day:
+  method: md2
+  init: scratch
+  data: {train_split: day_train, val_split: day_test, day_split: ""}
+  # the release trains the day prior 20 epochs
+  engine: {max_steps: 20, step_at: [15]}
+pretrain_sie:
+  method: sie
+  data: {train_split: night_train, val_split: night_val}
+  engine: {max_steps: 5, step_at: [4], batch_size: 8}
+train_denoiser:
+  method: denoiser
+  data: {train_split: night_train, val_split: night_val}
+  denoiser: {width: 128, num_blocks: 9, train_stride: 5, test_stride: 2, refine_steps: 8, crop_size: 160, lr: 1.0e-4}
+  engine: {max_steps: 10, step_at: [8], batch_size: 8}
+train_night:
+  md2: {method: md2}
+  he: {method: md2, input_enhancement: he}
+  rnw: {method: rnw, input_enhancement: mcie, loss: {static_mask: true}}
+  # STEPS as released trains the SIE from scratch, jointly, with M_uc
+  steps: {method: steps, mask: muc, joint: true, sie_init: scratch, loss: {static_mask: true}}
+  steps_nomask: {method: steps, mask: none, joint: true, sie_init: scratch, loss: {static_mask: true}}
+  steps_mh: {method: steps, mask: mh, joint: true, sie_init: scratch, loss: {static_mask: true}}
+  steps_separate: {method: steps, mask: none, joint: false, sie_init: pretrained, loss: {static_mask: true}}
+  # the paper's last ablation row / headline: + the denoiser (nuScenes 0.302 -> 0.292)
+  steps_denoise: {method: steps, mask: muc, joint: true, sie_init: scratch, denoise: true,
+                  loss: {static_mask: true}}

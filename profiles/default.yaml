@@ -1,0 +1,158 @@
+# The default profile: `make repro` on a laptop CPU (2 cores), the whole DAG in about
+# half an hour. Complete: every other profile is an overlay on this file.
+data: {name: synthnight, dir: data/synthnight}
+raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
+night_methods: [md2, he, rnw, steps]
+generate:
+  seed: 0
+  height: 96
+  width: 320
+  fps: 10.0
+  speed_mps: [6.0, 11.0]
+  day_train_sequences: 8
+  night_train_sequences: 8
+  night_val_sequences: 2
+  night_test_sequences: 4
+  day_test_sequences: 2
+  train_frames: 80
+  eval_frames: 50
+  robotcar_share: 0.5
+  curvature_max: 0.006666666666666667
+  max_depth_m: 250.0
+  depth_cap_m: 40.0
+  lidar_beams: 32
+  lidar_azimuth_step_deg: 0.3
+  workers: 2
+  contact_rows: 4
+  realism_stride: 5
+prepare_nuscenes:
+  version: v1.0-trainval
+  name: nuscenes
+  camera: CAM_FRONT
+  selection: release
+  splits_dir: ''
+  frames: all
+  width: 768
+  height: 384
+  resize_width: 768
+  resize_height: 432
+  crop_left: 0
+  crop_top: 48
+  night_val_count: 4
+  night_val_scenes: []
+  heldout_test_scenes: 1
+  max_scenes: 0
+  max_frames_per_scene: 0
+  max_test_images: 0
+  test_context: 0
+  lidar_for: eval
+  min_depth_m: 1.0
+  max_lidar_dt_s: 0.05
+  depth_cap_m: 60.0
+  allow_missing: false
+prepare_robotcar:
+  name: robotcar
+  day_session: 2014-12-09-13-21-02
+  night_session: 2014-12-16-18-44-24
+  image_dir: stereo/left
+  depth_dir: depth
+  depth_format: auto
+  splits_dir: ''
+  fx: 983.044006
+  fy: 983.044006
+  cx: 643.646973
+  cy: 493.378998
+  intrinsics_file: ''
+  crop_width: 1152
+  crop_height: 640
+  width: 576
+  height: 320
+  night_val_count: 1
+  night_val_chunks: []
+  val_stride: 5
+  max_chunks: 0
+  max_frames_per_chunk: 0
+  max_test_images: 0
+  test_gap_s: 0.2
+  fps: 16.0
+  depth_cap_m: 60.0
+  allow_missing: false
+prepare_carla_epe:
+  name: carla_epe
+  rgb_dir: rgb
+  depth_dir: depth
+  depth_format: auto
+  fov_deg: 90.0
+  resize_width: 960
+  resize_height: 540
+  width: 768
+  height: 384
+  block_frames: 0
+  day_sequences: []
+  val_sequences: []
+  test_sequences: []
+  val_fraction: 0.1
+  test_fraction: 0.1
+  eval_stride: 1
+  max_sequences: 0
+  max_frames_per_sequence: 0
+  fps: 10.0
+  depth_cap_m: 40.0
+baselines:
+  methods: [none, he, clahe, mcie, nlm, nlm+clahe]
+  split: night_test
+  he_mode: luma
+  clahe_clip_limit: 2.0
+  clahe_grid: 8
+  mcie_clip: 0.004
+  nlm_strength: 10.0
+  mh_low: 20.0
+  mh_high: 200.0
+  under_max: 0.05
+  over_min: 0.9
+  max_images: 0
+  figure_frames: 3
+train_common:
+  model: {encoder_layers: 18, encoder_width: 0.5, pose_layers: 18, pose_width: 0.5, num_scales: 4, disc_width: 0.5}
+  data: {height: 64, width: 192, max_val_images: 24}
+  engine: {seed: 1024, batch_size: 8, lr: 0.0002, max_steps: 300, device: auto, ckpt_every: 100, val_every: 100,
+    log_every: 10}
+train_night:
+  md2: {method: md2}
+  he: {method: md2, input_enhancement: he}
+  rnw:
+    method: rnw
+    input_enhancement: mcie
+    loss: {static_mask: true}
+  steps:
+    method: steps
+    mask: muc
+    loss: {static_mask: true}
+evaluate:
+  cap_m: null
+  min_depth_m: 1.0e-05
+  median_scaling: true
+  resize: nearest
+  crop: null
+  clip: true
+  region_min_pixels: 1
+  under_max: 0.05
+  over_min: 0.9
+  camera_height_m: 1.5
+  ground_far_m: null
+  constant_depth_m: 10.0
+  noise_sigma: 0.1
+  noise_seed: 0
+  splits: [night_test, day_test]
+  gt_kinds: [dense, sparse]
+  max_images: 0
+  save_predictions: 4
+report:
+  title: nightsteps results
+  split: night_test
+  gt_kind: dense
+  extra_splits: [day_test]
+  method_order: [day, md2, he, rnw, steps]
+  figure_frames: 3
+  colormap: magma
+  error_max: 0.5

@@ -1,0 +1,74 @@
+# Paper profile for robotcar (overlay on default.yaml): the release's hyper-parameters (GPU).
+# Prepare the data first: see docs/datasets.md.
+data: {name: robotcar, dir: data/robotcar}
+train_common:
+  init: day
+  model: {encoder_layers: 50, encoder_width: 1.0, pose_layers: 18, pose_width: 1.0, num_scales: 5, min_depth: 0.1,
+    max_depth: 100.0, disc_width: 1.0, pool_size: 50, imagenet_weights: '', pose_imagenet_weights: ''}
+  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1,
+    mask_b: 0.9, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92, static_quantile: 0.2, static_momentum: 0.98}
+  data:
+    height: 384
+    width: 768
+    frame_ids: [0, -1, 1]
+    augment: true
+    max_val_images: 200
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0}
+  unit: epochs
+  engine:
+    seed: 1024
+    batch_size: 1
+    num_workers: 4
+    optimizer: adam
+    lr: 0.0001
+    weight_decay: 0.0
+    schedule: step
+    step_at: [15]
+    gamma: 0.5
+    max_steps: 30
+    device: cuda
+    amp: false
+    ckpt_every: 2000
+    val_every: 2000
+    log_every: 50
+train_night:
+  md2: {method: md2}
+  he: {method: md2, input_enhancement: he}
+  rnw:
+    method: rnw
+    input_enhancement: mcie
+    loss: {static_mask: true}
+  steps:
+    method: steps
+    mask: muc
+    joint: true
+    sie_init: scratch
+    loss: {static_mask: true}
+  steps_nomask:
+    method: steps
+    mask: none
+    joint: true
+    sie_init: scratch
+    loss: {static_mask: true}
+  steps_mh:
+    method: steps
+    mask: mh
+    joint: true
+    sie_init: scratch
+    loss: {static_mask: true}
+  steps_separate:
+    method: steps
+    mask: none
+    joint: false
+    sie_init: pretrained
+    loss: {static_mask: true}
+  steps_denoise:
+    method: steps
+    mask: muc
+    joint: true
+    sie_init: scratch
+    denoise: true
+    loss: {static_mask: true}
+evaluate:
+  cap_m: 60.0
+  splits: [night_test, day_test]

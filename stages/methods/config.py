@@ -1,0 +1,248 @@
+"""The settings of every trained stage, in one validated, frozen dataclass.
+
+:class:`TrainStageConfig` is what the ``train_day``, ``pretrain_sie``, ``train_denoiser`` and
+``train_night.<variant>`` stages read (params sections ``train_common`` merged with the
+stage's own section, see :mod:`stages.pipeline`). It is defined here, beside the methods that
+read it, and re-exported by :mod:`stages.train` (the stage module), so that the method
+modules can import it without importing the stage.
+
+Sections (each a nested mapping in params.yaml)::
+
+    method              md2 | rnw | steps | sie | denoiser
+    init                scratch | day   (depth + pose nets of a night method start from the
+                        day model; see TrainStageConfig.init)
+    input_enhancement   none | he | clahe | mcie   (applied to the triplet before the nets)
+    mask                none | mh | muc            (STEPS's photometric pixel weight)
+    joint               STEPS: train the SIE with the depth losses (false = "separate")
+    sie_init            pretrained | scratch       (STEPS: start the SIE from pretrain_sie)
+    denoise             run the frozen denoiser on night frames before everything
+    unit                steps | epochs             (unit of engine.max_steps and engine.step_at)
+    model               networks (ModelConfig)
+    loss                loss weights and mask settings (LossConfig)
+    data                splits, resolution, validation subset (DataConfig)
+    enhancement         classical input-enhancement settings (EnhancementConfig)
+    sie                 the SIE network / loss (stages.enhance.sie.SIEConfig)
+    denoiser            the blind-spot denoiser (stages.enhance.denoiser.DenoiserConfig)
+    engine              the training loop (stages.training.TrainConfig)
+
+Every number's origin is METHOD.md sections 2-4 (the release's values are the defaults where
+the release has one).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping
+
+from stages.config import ConfigError, build, to_dict
+from stages.depth.nets import MAX_SCALES
+from stages.enhance.denoiser import DenoiserConfig
+from stages.enhance.sie import SIEConfig
+from stages.training import TrainConfig
+
+METHODS = ("md2", "rnw", "steps", "sie", "denoiser")
+DEPTH_METHODS = ("md2", "rnw", "steps")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Depth, pose and discriminator networks (METHOD.md section 2)."""
+
+    encoder_layers: int = field(default=18, metadata={"choices": (18, 34, 50),
+                                                      "help": "depth encoder ResNet depth (release: 50)"})
+    encoder_width: float = field(default=1.0, metadata={"gt": 0, "max": 4,
+                                                        "help": "depth net channel multiplier (1 = release)"})
+    pose_layers: int = field(default=18, metadata={"choices": (18, 34, 50), "help": "pose encoder depth (release: 18)"})
+    pose_width: float = field(default=1.0, metadata={"gt": 0, "max": 4, "help": "pose net channel multiplier"})
+    num_scales: int = field(default=4, metadata={"min": 1, "max": MAX_SCALES,
+                                                 "help": "disparity scales in the loss (release: 5 nets outputs, 4 in MD2)"})
+    min_depth: float = field(default=0.1, metadata={"gt": 0, "help": "depth at disparity 1, metres"})
+    max_depth: float = field(default=100.0, metadata={"gt": 0, "help": "depth at disparity 0, metres"})
+    imagenet_weights: str = field(default="", metadata={"help": "torchvision-format ResNet .pth for the depth "
+                                                        "encoder ('' = none; needs width 1)"})
+    pose_imagenet_weights: str = field(default="", metadata={"help": "same for the pose encoder ('' = none)"})
+    pose_init_translation: tuple[float, float, float] = field(
+        default=(0.0, 0.0, 0.0),
+        metadata={"help": "initial pose-net translation (x, y, z) in time order, depth-net units; "
+                          "(0, 0, -0.01) = 'the camera moves forward' (0 = as released)"})
+    disc_width: float = field(default=1.0, metadata={"gt": 0, "max": 4,
+                                                     "help": "discriminator width on 64-128-256-512 (release: 1)"})
+    pool_size: int = field(default=50, metadata={"min": 0, "help": "pool of past fakes for D (release: 50)"})
+
+    def validate(self, section: str) -> None:
+        if not self.min_depth < self.max_depth:
+            raise ConfigError(f"{section}.min_depth ({self.min_depth}) must be below max_depth ({self.max_depth})")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and mask parameters (METHOD.md sections 3 and 4)."""
+
+    ssim_alpha: float = field(default=0.85, metadata={"min": 0, "max": 1, "help": "SSIM share of the photometric error"})
+    smoothness: float = field(default=1e-3, metadata={"min": 0, "help": "edge-aware smoothness weight (divided by 2^s)"})
+    automask: bool = field(default=True, metadata={"help": "Monodepth2 identity automasking"})
+    gan_weight: float = field(default=4e-4, metadata={"min": 0, "help": "RNW/STEPS GAN weight for G and D (0 = no prior)"})
+    sie_weight: float = field(default=0.15, metadata={"min": 0, "help": "STEPS: S_weight of the SIE loss (0.15 nuScenes, 0.1 RobotCar)"})
+    mask_a: float = field(default=0.1, metadata={"min": 0, "max": 1, "help": "M_uc: la = min + a (median - min)"})
+    mask_b: float = field(default=0.9, metadata={"min": 0, "max": 1, "help": "M_uc: lb = max - b (max - median)"})
+    mask_p: float = field(default=5.0, metadata={"min": 0, "help": "M_uc fall-off below la"})
+    mask_q: float = field(default=5.0, metadata={"min": 0, "help": "M_uc fall-off above lb"})
+    mask_lb_floor: float = field(default=0.92, metadata={"min": 0, "help": "M_uc: lb is floored here (release: 0.92)"})
+    mh_low: float = field(default=20.0, metadata={"min": 0, "max": 255, "help": "M_h: lowest kept grey level (0..255)"})
+    mh_high: float = field(default=200.0, metadata={"min": 0, "max": 255, "help": "M_h: highest kept grey level"})
+    static_mask: bool = field(default=False, metadata={"help": "RNW's static mask on the identity errors"})
+    static_quantile: float = field(default=0.2, metadata={"min": 0, "max": 1, "help": "static mask: per-image quantile (0.2 nuScenes)"})
+    static_momentum: float = field(default=0.98, metadata={"min": 0, "max": 0.9999, "help": "static mask: EWMA momentum"})
+
+    def validate(self, section: str) -> None:
+        if self.mh_low > self.mh_high:
+            raise ConfigError(f"{section}.mh_low ({self.mh_low}) must not exceed mh_high ({self.mh_high})")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which frames a stage trains and validates on, at which resolution."""
+
+    train_split: str = field(default="night_train", metadata={"help": "split the task trains on"})
+    val_split: str = field(default="night_val", metadata={"help": "split for model selection ('' = none; never a test split for night methods)"})
+    day_split: str = field(default="day_train", metadata={"help": "unpaired day frames for the GAN prior (rnw, steps)"})
+    height: int = field(default=96, metadata={"gt": 0, "help": "network input height (multiple of 32)"})
+    width: int = field(default=320, metadata={"gt": 0, "help": "network input width (multiple of 32)"})
+    frame_ids: tuple[int, ...] = field(default=(0, -1, 1), metadata={"help": "frames per sample, 0 first (the target)"})
+    augment: bool = field(default=False, metadata={"help": "flip + colour jitter (consistent over the triplet)"})
+    max_val_images: int = field(default=16, metadata={"min": 0, "help": "N frames spread evenly over val_split (0 = all)"})
+    val_gt: str = field(default="auto", metadata={"choices": ("auto", "dense", "sparse"),
+                                                  "help": "GT for validation abs_rel (auto: dense when present)"})
+
+    def validate(self, section: str) -> None:
+        if not self.frame_ids or self.frame_ids[0] != 0 or len(set(self.frame_ids)) != len(self.frame_ids):
+            raise ConfigError(f"{section}.frame_ids: {list(self.frame_ids)} must start with 0 and have no repeats")
+        if self.height % 32 or self.width % 32 or self.height < 64 or self.width < 64:
+            raise ConfigError(
+                f"{section}.height/width: {self.height}x{self.width} must be multiples of 32 (the encoder's stride) "
+                "and at least 64 (the decoder's reflect padding needs 2 pixels at 1/32)"
+            )
+
+
+@dataclass(frozen=True)
+class EnhancementConfig:
+    """Classical input enhancement (stages.enhance.classical) when input_enhancement != none."""
+
+    he_mode: str = field(default="luma", metadata={"choices": ("luma", "rgb"), "help": "HE/CLAHE on luma or per channel"})
+    clahe_clip_limit: float = field(default=2.0, metadata={"gt": 0, "help": "OpenCV CLAHE clip limit"})
+    clahe_grid: int = field(default=8, metadata={"min": 1, "help": "OpenCV CLAHE tiles per side"})
+    mcie_clip_ratio: float = field(default=0.004, metadata={"gt": 0, "max": 1, "help": "MCIE bin clip (share of pixels)"})
+
+
+# Keys that do not change what is trained (compared on resume only through the rest).
+_FREE_KEYS = ("data.max_val_images", "data.val_split", "data.val_gt")
+
+
+@dataclass(frozen=True)
+class TrainStageConfig:
+    """One trained stage: which method, how it is built, trained and validated.
+
+    ``init`` decides how the depth and pose nets of a *night* method start: "scratch" (or the
+    ImageNet file in ``model.imagenet_weights``) or "day" (copied from the train_day
+    checkpoint, the same start for every night method; the stand-in for the release's
+    ImageNet initialisation, which cannot be downloaded here, see METHOD.md section 8).
+    The default is "day": on the default SynthNight profile a 3-minute night run from scratch
+    stays near the sanity predictors, while from the day start the night methods separate
+    (figures in the report of this stage's author; profiles/_train_default.yaml).
+    """
+
+    method: str = field(default="md2", metadata={"choices": METHODS, "help": "what to train"})
+    init: str = field(default="day", metadata={"choices": ("scratch", "day"),
+                                               "help": "depth+pose start for night methods (train_day itself: scratch)"})
+    input_enhancement: str = field(default="none", metadata={"choices": ("none", "he", "clahe", "mcie"),
+                                                             "help": "classical enhancement of the triplet before the nets"})
+    mask: str = field(default="none", metadata={"choices": ("none", "mh", "muc"), "help": "STEPS photometric pixel weight"})
+    joint: bool = field(default=True, metadata={"help": "STEPS: depth losses train the SIE (false = frozen, 'separate')"})
+    sie_init: str = field(default="pretrained", metadata={"choices": ("pretrained", "scratch"),
+                                                          "help": "STEPS: SIE from the pretrain_sie checkpoint or scratch"})
+    denoise: bool = field(default=False, metadata={"help": "frozen denoiser on night frames first (needs its checkpoint)"})
+    unit: str = field(default="steps", metadata={"choices": ("steps", "epochs"),
+                                                 "help": "unit of engine.max_steps and engine.step_at"})
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    enhancement: EnhancementConfig = field(default_factory=EnhancementConfig)
+    sie: SIEConfig = field(default_factory=SIEConfig)
+    denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
+    engine: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self, section: str) -> None:
+        m = self.method
+        if m != "steps":
+            if self.mask == "muc":
+                raise ConfigError(f"{section}.mask: 'muc' needs the SIE's illumination, i.e. method 'steps' (got {m!r})")
+            if not self.joint:
+                raise ConfigError(f"{section}.joint: false only applies to method 'steps' (got {m!r})")
+        if m == "steps" and not self.joint and self.sie_init != "pretrained":
+            raise ConfigError(f"{section}.joint: false (separate) freezes the SIE, so sie_init must be "
+                              f"'pretrained', got {self.sie_init!r}")
+        if m in ("sie", "denoiser"):
+            for key, default in (("input_enhancement", "none"), ("mask", "none")):
+                if getattr(self, key) != default:
+                    raise ConfigError(f"{section}.{key}: {getattr(self, key)!r} has no meaning for method {m!r}")
+            if m == "denoiser" and self.denoise:
+                raise ConfigError(f"{section}.denoise: method 'denoiser' trains the denoiser; it cannot also apply one")
+        if self.unit == "epochs" and self.engine.warmup_steps:
+            pass  # warm-up stays in steps (documented in TrainStageConfig)
+
+    @property
+    def is_depth(self) -> bool:
+        return self.method in DEPTH_METHODS
+
+    @property
+    def uses_prior(self) -> bool:
+        """RNW and STEPS regularise with the frozen day depth net (unless gan_weight is 0)."""
+        return self.method in ("rnw", "steps") and self.loss.gan_weight > 0
+
+
+def flatten(mapping: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (lists stay values)."""
+    out: dict[str, Any] = {}
+    for key, value in mapping.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def unflatten(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """Inverse of :func:`flatten`."""
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def task_hparams(cfg: TrainStageConfig) -> dict[str, Any]:
+    """The stage config without the engine section, flattened (``"model.encoder_layers"``),
+    as stored in every checkpoint (``state["task"]``): the engine refuses to resume when one
+    of these differs and names the key, and :func:`config_from_hparams` rebuilds the config
+    from it (the engine stores its own section as ``state["config"]``). The keys in
+    ``_FREE_KEYS`` only change validation and are left out of the resume comparison."""
+    plain = to_dict(cfg)
+    plain.pop("engine")
+    flat = flatten(plain)
+    return {k: v for k, v in flat.items() if k not in _FREE_KEYS}
+
+
+def config_from_hparams(hparams: Mapping[str, Any], engine: Mapping[str, Any] | None = None,
+                        where: str = "checkpoint") -> TrainStageConfig:
+    """Rebuild a :class:`TrainStageConfig` from :func:`task_hparams` (+ the engine section)."""
+    data = unflatten(hparams)
+    if engine is not None:
+        data["engine"] = dict(engine)
+    known = {f.name for f in fields(TrainStageConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{where}: stage config has unknown section(s) {unknown}; was it written by another version?")
+    return build(TrainStageConfig, data, where)

@@ -1,0 +1,290 @@
+"""Monodepth2 (``md2``) as a task of the training engine, and the multi-scale photometric
+objective that every depth method (MD2, HE+MD2, RNW, STEPS) is built on.
+
+The objective (Monodepth2 as the STEPS/RNW release uses it, METHOD.md section 4), per
+output scale s = 0 .. S-1:
+
+1. the disparity disp_s (B, 1, H/2^s, W/2^s) is upsampled bilinearly to the full input
+   size and turned into depth with :func:`~stages.depth.nets.disp_to_depth` (0.1-100 m);
+2. each source frame (ids -1, +1) is warped into frame 0 with that depth, the predicted pose
+   ``T_target_to_source`` and the full-resolution K (bilinear, border padding);
+3. per-pixel photometric errors pe = 0.85 SSIM-dissimilarity + 0.15 robust L1 of the warped
+   sources and of the un-warped sources (identity, automasking), optionally times a pixel
+   weight (STEPS's M_uc / M_h, *before* the minimum) and with RNW's static mask on the
+   identity terms; the per-pixel minimum, averaged over pixels (not renormalised);
+4. plus ``smoothness / 2^s`` times the edge-aware smoothness of the mean-normalised disp_s
+   against frame 0 resized to scale s (never masked).
+
+The loss is the mean over scales. Frames are whatever the method feeds its nets: raw for
+MD2, HE/CLAHE/MCIE-enhanced for the HE row and RNW, I' for STEPS (:mod:`stages.methods.common`).
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from stages.depth.geometry import pose_from_axis_angle, warp
+from stages.depth.losses import StaticMask, edge_aware_smoothness, min_reprojection_loss, photometric_error
+from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
+from stages.enhance.masks import hard_band_mask
+from stages.enhance.sie import to_gray
+from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError, aggregate, evaluate_image
+from stages.methods.common import build_depth_net, build_pose_net, frame0_inference, frames_of, preprocess
+from stages.methods.config import TrainStageConfig, task_hparams
+from stages.training import TaskBase
+
+
+def pose_pairs(target: torch.Tensor, sources: Sequence[torch.Tensor], frame_ids: Sequence[int]) -> torch.Tensor:
+    """The pose net's inputs for all sources in one batch, in time order as released (the
+    same order as :meth:`PoseNet.pose`): [source, target] for negative ids, [target, source]
+    for positive ones.
+
+    Args:
+        target: (B, 3, H, W) frame 0.
+        sources: N frames (B, 3, H, W).
+        frame_ids: their N non-zero ids.
+
+    Returns:
+        (N * B, 6, H, W), source-major.
+    """
+    if len(sources) != len(frame_ids) or any(i == 0 for i in frame_ids):
+        raise ValueError(f"pose_pairs: need one non-zero frame id per source, got {list(frame_ids)}")
+    return torch.cat([torch.cat([s, target] if i < 0 else [target, s], dim=1)
+                      for s, i in zip(sources, frame_ids)], dim=0)
+
+
+def poses_from_output(axisangle: torch.Tensor, translation: torch.Tensor,
+                      frame_ids: Sequence[int]) -> list[torch.Tensor]:
+    """Split the pose net's (N * B, 3) outputs for :func:`pose_pairs` into N (B, 4, 4)
+    ``T_target_to_source``: the net maps earlier -> later, so negative ids are inverted."""
+    n = len(frame_ids)
+    aa, tr = axisangle.chunk(n, dim=0), translation.chunk(n, dim=0)
+    return [pose_from_axis_angle(a, t, invert_pose=i < 0) for a, t, i in zip(aa, tr, frame_ids)]
+
+
+def multiscale_photometric_loss(
+    target: torch.Tensor,
+    sources: Sequence[torch.Tensor],
+    disps: Sequence[torch.Tensor],
+    poses: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    *,
+    alpha: float = 0.85,
+    smoothness: float = 1e-3,
+    automask: bool = True,
+    min_depth: float = 0.1,
+    max_depth: float = 100.0,
+    pixel_weight: torch.Tensor | None = None,
+    identity_mask: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Monodepth2's self-supervised objective over all scales (see the module docstring).
+
+    Args:
+        target: (B, 3, H, W) frame 0 in [0, 1].
+        sources: N source frames (B, 3, H, W) in [0, 1].
+        disps: S disparities, disps[s] (B, 1, H/2^s, W/2^s) in [0, 1].
+        poses: N poses (B, 4, 4) ``T_target_to_source``.
+        K: (B, 3, 3) intrinsics at full resolution (H, W), pixels.
+        alpha: SSIM weight of the photometric error (0.85).
+        smoothness: smoothness weight at scale 0 (1e-3), divided by 2^s at scale s.
+        automask: include the identity (un-warped) errors in the per-pixel minimum.
+        min_depth, max_depth: disparity-to-depth range, metres.
+        pixel_weight: (B, 1, H, W) in [0, 1] multiplying every photometric term (warped and
+            identity) before the minimum (STEPS's M_uc or M_h), or None.
+        identity_mask: (B, N or 1, H, W) in {0, 1}, RNW's static mask on the identity terms.
+
+    Returns:
+        "loss" (scalar, the mean over scales of photometric + weighted smoothness),
+        "photometric" and "smoothness" (their means over scales, the latter weighted), and
+        "automask" (share of pixels at scale 0 learned from a warped source).
+    """
+    if len(sources) != len(poses) or not sources:
+        raise ValueError(f"multiscale_photometric_loss: {len(sources)} sources but {len(poses)} poses")
+    if not disps:
+        raise ValueError("multiscale_photometric_loss: no disparities")
+    h, w = target.shape[-2:]
+    inv_K = torch.linalg.inv(K.float()).to(target.dtype)
+    identity = None
+    if automask:
+        identity = torch.cat([photometric_error(s, target, alpha) for s in sources], dim=1)
+    elif identity_mask is not None:
+        raise ValueError("multiscale_photometric_loss: identity_mask (static mask) needs automask=True")
+    total = target.new_zeros(())
+    photo_sum = target.new_zeros(())
+    smooth_sum = target.new_zeros(())
+    auto_share = target.new_zeros(())
+    for s, disp in enumerate(disps):
+        up = disp if disp.shape[-2:] == (h, w) else F.interpolate(disp, size=(h, w), mode="bilinear",
+                                                                   align_corners=False)
+        depth = disp_to_depth(up, min_depth, max_depth)
+        errors = []
+        for src, T in zip(sources, poses):
+            warped, _ = warp(src, depth, T, K, padding="border", inv_K=inv_K)
+            errors.append(photometric_error(warped, target, alpha))
+        photo, auto = min_reprojection_loss(torch.cat(errors, dim=1), identity, pixel_weight, identity_mask)
+        scaled_target = target if disp.shape[-2:] == (h, w) else F.interpolate(target, size=disp.shape[-2:], mode="area")
+        smooth = smoothness / (2 ** s) * edge_aware_smoothness(disp, scaled_target)
+        total = total + photo + smooth
+        photo_sum = photo_sum + photo.detach()
+        smooth_sum = smooth_sum + smooth.detach()
+        if s == 0:
+            auto_share = auto.mean().detach()
+    n = len(disps)
+    return {"loss": total / n, "photometric": photo_sum / n, "smoothness": smooth_sum / n, "automask": auto_share}
+
+
+class Monodepth2Task(TaskBase):
+    """MonoDepth2 on (optionally classically enhanced / denoised) frames: ``method: md2``,
+    also the day prior (``train_day``: the same task on day_train) and the HE+MonoDepth2 row
+    (``input_enhancement: he``).
+
+    Modules: "depth" (:class:`DepthNet`), "pose" (:class:`PoseNet`), and the frozen
+    "denoiser" when ``cfg.denoise``. One optimiser "G". Selection: median-scaled abs_rel on
+    the validation subset (lower is better).
+
+    Args:
+        cfg: the stage config.
+        depth, pose: networks to train (default: built from ``cfg.model``), e.g. already
+            initialised from the day model.
+        denoiser: the trained denoiser (required when ``cfg.denoise``).
+        protocol: the evaluation protocol for validation (the dataset's cap).
+
+    Batch (the triplet dataset's): "color" (B, F, 3, H, W) in ``cfg.data.frame_ids`` order,
+    "K" (B, S, 3, 3); validation batches (frame_ids (0,)) add "depth_gt" / "lidar_gt".
+    """
+
+    selection_metric = "abs_rel"
+    selection_mode = "min"
+
+    def __init__(self, cfg: TrainStageConfig, *, depth: DepthNet | None = None, pose: PoseNet | None = None,
+                 denoiser: nn.Module | None = None, protocol: DepthProtocol | None = None):
+        super().__init__()
+        if cfg.denoise and denoiser is None:
+            raise ValueError("denoise: true needs the trained denoiser (denoiser_checkpoint)")
+        self.cfg = cfg
+        self.depth = depth if depth is not None else build_depth_net(cfg.model)
+        self.pose = pose if pose is not None else build_pose_net(cfg.model)
+        if self.depth.num_scales < cfg.model.num_scales:
+            raise ValueError(f"depth net has {self.depth.num_scales} scales, model.num_scales is {cfg.model.num_scales}")
+        self.denoiser = denoiser if cfg.denoise else None
+        self.protocol = protocol or DepthProtocol()
+        self.static = StaticMask(cfg.loss.static_quantile, cfg.loss.static_momentum) if cfg.loss.static_mask else None
+
+    # ------------------------------------------------------------------ engine protocol
+
+    def modules(self) -> dict[str, nn.Module]:
+        mods: dict[str, nn.Module] = {"depth": self.depth, "pose": self.pose}
+        if self.denoiser is not None:
+            mods["denoiser"] = self.denoiser
+        return mods
+
+    def frozen_modules(self) -> set[str]:
+        return {"denoiser"} if self.denoiser is not None else set()
+
+    def depth_params(self) -> list[nn.Parameter]:
+        return [*self.depth.parameters(), *self.pose.parameters()]
+
+    def param_groups(self) -> dict[str, list[dict]]:
+        return {"G": [{"params": self.depth_params(), "name": "depth_pose"}]}
+
+    def setup(self, device: torch.device) -> None:
+        super().setup(device)
+        if self.static is not None:
+            self.static.to(device)
+
+    def hparams(self) -> dict:
+        return task_hparams(self.cfg)
+
+    def extra_state(self) -> dict:
+        return {"static_threshold": self.static.threshold.detach().cpu().clone()} if self.static is not None else {}
+
+    def load_extra_state(self, state: Mapping[str, Any]) -> None:
+        if self.static is not None and "static_threshold" in state:
+            self.static.threshold.copy_(state["static_threshold"].to(self.static.threshold.device))
+
+    # ------------------------------------------------------------------ training
+
+    def prepare(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """The frames the nets and the loss see: {"frames": (B, F, 3, H, W) in [0, 1]}."""
+        return {"frames": preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))}
+
+    def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
+        """(B, 1, H, W) weight of the photometric terms, or None. ``mask: mh`` gives M_h on the
+        enhanced target's grayscale; STEPS adds M_uc."""
+        if self.cfg.mask == "mh":
+            return hard_band_mask(to_gray(prep["frames"][:, 0]), self.cfg.loss.mh_low, self.cfg.loss.mh_high)
+        return None
+
+    def depth_loss(self, prep: Mapping[str, Any], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Depth + pose forward and :func:`multiscale_photometric_loss`; adds "disps"."""
+        frames = prep["frames"]
+        ids = list(self.cfg.data.frame_ids[1:])
+        if frames.shape[1] != len(ids) + 1:
+            raise ValueError(f"batch has {frames.shape[1]} frames, data.frame_ids {list(self.cfg.data.frame_ids)}")
+        target = frames[:, 0]
+        sources = [frames[:, i] for i in range(1, frames.shape[1])]
+        disps = self.nets["depth"](target)[: self.cfg.model.num_scales]
+        axisangle, translation = self.nets["pose"](pose_pairs(target, sources, ids))
+        poses = poses_from_output(axisangle, translation, ids)
+        identity_mask = None
+        if self.static is not None:
+            self.static.update(sources, target)
+            identity_mask = torch.cat([self.static(s, target) for s in sources], dim=1)
+        loss = self.cfg.loss
+        out = multiscale_photometric_loss(
+            target, sources, disps, poses, batch["K"][:, 0],
+            alpha=loss.ssim_alpha, smoothness=loss.smoothness, automask=loss.automask,
+            min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth,
+            pixel_weight=self.pixel_weight(prep), identity_mask=identity_mask)
+        out["disps"] = disps  # type: ignore[assignment]
+        if identity_mask is not None:
+            out["static_share"] = identity_mask.mean().detach()
+        return out
+
+    def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Any]:
+        prep = self.prepare(batch)
+        d = self.depth_loss(prep, batch)
+        logs = {k: v for k, v in d.items() if k not in ("loss", "disps")}
+        return {"G": d["loss"], "depth_loss": d["loss"].detach(), **logs}
+
+    # ------------------------------------------------------------------ validation
+
+    def infer(self, batch: Mapping[str, Any] | torch.Tensor, with_mask: bool = False) -> dict[str, torch.Tensor]:
+        """The method's prediction for frame 0 with the current (bound) networks."""
+        return frame0_inference(frames_of(batch), self.cfg, self.nets["depth"], sie=self.nets.get("sie"),
+                                denoiser=self.nets.get("denoiser", self.denoiser), with_mask=with_mask)
+
+    @torch.no_grad()
+    def validate(self, val_batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+        """Median-scaled depth metrics (stages.evaluation) of frame 0 against the batch's
+        "depth_gt" (or "lidar_gt", per ``data.val_gt``), averaged over images. Images without
+        a valid GT pixel are skipped and counted ("skipped")."""
+        per_image, skipped = [], 0
+        want = self.cfg.data.val_gt
+        for batch in val_batches:
+            if want == "sparse" or (want == "auto" and "depth_gt" not in batch):
+                key = "lidar_gt"
+            else:
+                key = "depth_gt"
+            if key not in batch:
+                raise KeyError(f"validation batch has no '{key}' (keys {sorted(batch)}): the val split "
+                               f"'{self.cfg.data.val_split}' needs depth GT (or set data.val_split: '')")
+            depth = self.infer(batch)["depth"]
+            gt = batch[key]
+            for i in range(depth.shape[0]):
+                name = f"{batch['seq'][i]} {batch['frame'][i]}" if "seq" in batch else f"image {len(per_image)}"
+                try:
+                    per_image.append(evaluate_image(depth[i, 0].detach().double().cpu().numpy(), gt[i, 0].cpu().numpy(),
+                                                    self.protocol, None, name))
+                except EvaluationError:
+                    skipped += 1
+        if not per_image:
+            raise EvaluationError(f"validation: none of the {skipped} images of '{self.cfg.data.val_split}' "
+                                  "has a valid GT pixel")
+        agg = aggregate(per_image)
+        metrics = {k: agg[k] for k in METRIC_NAMES}
+        metrics["skipped"] = float(skipped)
+        return metrics

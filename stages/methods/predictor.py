@@ -1,0 +1,128 @@
+"""Checkpoint -> predictor: rebuild a trained depth method from its checkpoint file alone
+and run exactly the preprocessing it trained with.
+
+Every checkpoint written by :mod:`stages.train` stores the resolved stage config (as the
+task's hparams, see :func:`~stages.methods.config.task_hparams`), so the networks, the
+input resolution, the classical enhancement, the denoiser and the SIE are all rebuilt from
+it; no params file is needed.
+
+Example::
+
+    predictor = load_predictor("artifacts/train_night/steps/checkpoints/best.pt")
+    out = predictor(batch)            # batch["color"]: (B, F, 3, h, w) or (B, 3, h, w) in [0, 1]
+    out["depth"]                      # (B, 1, H, W) metres (up to scale), H x W = trained size
+
+A predictor is also a ``predict_fn`` for :func:`stages.evaluation.protocol.evaluate_predictions`
+(it returns a dict with "depth" and, for methods with an enhancer, "enhanced").
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from stages.methods.common import (build_denoiser, build_depth_net, build_sie, frame0_inference, frames_of,
+                                   resolve_checkpoint)
+from stages.methods.config import TrainStageConfig
+from stages.methods.factory import without_weight_files, checkpoint_config
+from stages.training import CheckpointError, load_checkpoint
+
+
+class Predictor:
+    """A trained depth method in inference mode.
+
+    Args:
+        cfg: the stage config it was trained with.
+        depth: the trained depth net (copied into the fast inference form when ``fast``).
+        sie: the trained SIE (STEPS), else None.
+        denoiser: the trained denoiser (``cfg.denoise``), else None.
+        device: where to run.
+        fast: use :meth:`DepthNet.fuse_for_inference` (BatchNorm folded, channels-last,
+            scale 0 only); False runs the plain net in eval mode (same output to rounding).
+        with_mask: STEPS: also return the bridge mask M_uc (runs the SIE's three stages).
+        info: checkpoint metadata (file, step, kind, best, metrics).
+
+    :meth:`predict` returns (all at the network input size H x W = ``cfg.data.height x
+    cfg.data.width``; the input frame is resized to it by area averaging when it differs):
+    "depth" (B, 1, H, W) metres (up to the monocular scale), "disp" (B, 1, H, W) in [0, 1],
+    and, for methods with an enhancer (STEPS's SIE, classical input enhancement, denoiser),
+    "enhanced" (B, 3, H, W) in [0, 1] (the frame the depth net saw); STEPS adds
+    "illumination" x (B, 1, H, W) (stage 1) and "bridge_mask" M_uc (B, 1, H, W) in (0, 1].
+    """
+
+    def __init__(self, cfg: TrainStageConfig, depth: nn.Module, sie: nn.Module | None = None,
+                 denoiser: nn.Module | None = None, device: str | torch.device = "cpu", fast: bool = True,
+                 with_mask: bool = True, info: Mapping[str, Any] | None = None):
+        if not cfg.is_depth:
+            raise ValueError(f"Predictor: method {cfg.method!r} is not a depth method")
+        self.cfg = cfg
+        self.device = torch.device(device)
+        depth = depth.to(self.device).eval()
+        self.depth = depth.fuse_for_inference((0,)) if fast else depth
+        self.sie = sie.to(self.device).eval() if sie is not None else None
+        self.denoiser = denoiser.to(self.device).eval() if denoiser is not None else None
+        self.with_mask = with_mask and cfg.method == "steps"
+        self.info = dict(info or {})
+
+    @property
+    def method(self) -> str:
+        return self.cfg.method
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(H, W) of the network input."""
+        return self.cfg.data.height, self.cfg.data.width
+
+    @torch.no_grad()
+    def predict(self, batch: Mapping[str, Any] | torch.Tensor) -> dict[str, torch.Tensor]:
+        """See the class docstring. ``batch``: a triplet-dataset batch (frame 0 of "color" is
+        used) or a (B, 3, h, w) / (B, F, 3, h, w) tensor."""
+        color = frames_of(batch).to(self.device, torch.float32)
+        out = frame0_inference(color, self.cfg, self.depth, sie=self.sie, denoiser=self.denoiser,
+                               with_mask=self.with_mask)
+        out.pop("input")
+        return out
+
+    __call__ = predict
+
+
+def _load_module(module: nn.Module, state: Mapping[str, Any], name: str, file: Path) -> nn.Module:
+    saved = state.get("modules", {})
+    if name not in saved:
+        raise CheckpointError(f"{file}: has no module '{name}' (it has {sorted(saved)})")
+    try:
+        module.load_state_dict(saved[name])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{file}: module '{name}' does not fit the network rebuilt from its own config: {exc}") from exc
+    return module
+
+
+def load_predictor(checkpoint_path: str | os.PathLike, device: str | torch.device = "cpu", fast: bool = True,
+                   with_mask: bool = True) -> Predictor:
+    """Rebuild a trained depth method (md2 / he / rnw / steps ...) from one checkpoint.
+
+    Args:
+        checkpoint_path: a ``best.pt`` / ``last.pt`` written by :mod:`stages.train`, or the
+            stage's output folder (then ``checkpoints/best.pt``, else ``last.pt``).
+        device: "cpu", "cuda", ...
+        fast: see :class:`Predictor`.
+        with_mask: see :class:`Predictor`.
+
+    Raises:
+        CheckpointError: missing or foreign file, no stored config, a non-depth method (SIE /
+            denoiser checkpoints), or weights that do not fit; the message names the file.
+    """
+    file = resolve_checkpoint(checkpoint_path, "checkpoint")
+    state = load_checkpoint(file)
+    cfg = without_weight_files(checkpoint_config(state, file))
+    if not cfg.is_depth:
+        raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not a depth model (md2, rnw, steps)")
+    depth = _load_module(build_depth_net(cfg.model), state, "depth", file)
+    sie = _load_module(build_sie(cfg.sie), state, "sie", file) if cfg.method == "steps" else None
+    den = _load_module(build_denoiser(cfg.denoiser), state, "denoiser", file) if cfg.denoise else None
+    info = {"file": str(file), "step": state.get("step"), "kind": state.get("kind"), "best": state.get("best"),
+            "metrics": state.get("metrics")}
+    return Predictor(cfg, depth, sie, den, device=device, fast=fast, with_mask=with_mask, info=info)

@@ -1,0 +1,99 @@
+"""STEPS (Zheng et al., ICRA 2023) as a task of the training engine: ``method: steps``.
+
+RNW's frame (:class:`~stages.methods.rnw.RNWTask`: MonoDepth2 + frozen day prior + PatchGAN)
+with the self-supervised illumination estimator (SIE) in front of the depth and pose nets
+(METHOD.md sections 1-4):
+
+* every frame of the triplet (after the optional frozen denoiser) goes through the SIE as
+  grayscale: illumination x = Phi_E(gray) per stage; the enhanced colour triplet
+  I' = clamp(I / x_stage1, 0, 1) feeds the depth net, the pose net and the photometric loss;
+* ``joint: true``: I' is not detached, so the depth losses train the SIE too, and the SIE's
+  own loss (fidelity + 24-neighbour smoothness over its stages, on all frames) is added with
+  ``loss.sie_weight`` (S_weight, 0.15 nuScenes); the SIE is its own param group (weight
+  decay ``sie.weight_decay`` = 3e-4, lr ``sie.lr``) in optimiser G.
+  ``joint: false`` ("separate" in the ablation): the SIE is loaded from the pretrain_sie
+  checkpoint, frozen (eval mode, no gradient) and its loss is not added;
+* ``mask: muc``: the bridge mask M_uc of frame 0's last-stage illumination (before the
+  upper clamp, detached) multiplies every per-pixel photometric term (warped and identity)
+  before the per-pixel minimum at all scales (mean not renormalised; smoothness not masked);
+  ``mask: mh`` the hard band M_h on the enhanced grayscale; ``mask: none`` nothing;
+* the GAN prior exactly as RNW (on I'-driven night disparities).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from stages.enhance.masks import bridge_mask
+from stages.enhance.sie import SIE, enhance, sie_loss_from_config, to_gray
+from stages.methods.common import build_sie, frames_of, preprocess
+from stages.methods.config import TrainStageConfig
+from stages.methods.rnw import RNWTask
+
+
+class STEPSTask(RNWTask):
+    """Modules: "depth", "pose", "sie" (trained when ``joint``, else frozen), "disc",
+    "day_prior" (frozen), ["denoiser"] (frozen). Optimisers "G" (depth + pose, and the SIE
+    group when joint) then "D".
+
+    Args:
+        cfg: the stage config (``method: steps``).
+        sie: the SIE to use (default: built from ``cfg.sie``), e.g. pretrained.
+        **kwargs: see :class:`RNWTask` (``day_prior``) and :class:`Monodepth2Task`.
+    """
+
+    def __init__(self, cfg: TrainStageConfig, *, sie: SIE | None = None, **kwargs: Any):
+        super().__init__(cfg, **kwargs)
+        self.sie = sie if sie is not None else build_sie(cfg.sie)
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {**super().modules(), "sie": self.sie}
+
+    def frozen_modules(self) -> set[str]:
+        return super().frozen_modules() | (set() if self.cfg.joint else {"sie"})
+
+    def param_groups(self) -> dict[str, list[dict]]:
+        groups = super().param_groups()
+        if self.cfg.joint:
+            groups["G"].append({"params": list(self.sie.parameters()), "name": "sie",
+                                "lr": self.cfg.sie.lr, "weight_decay": self.cfg.sie.weight_decay})
+        return groups
+
+    def prepare(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """{"frames": I' (B, F, 3, H, W), "raw": the SIE's input frames, "sie": SIEOutput
+        over the B * F frames (frame-major per sample), "mask_illumination": frame 0's
+        (B, 1, H, W)}."""
+        raw = preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))
+        b, f = raw.shape[:2]
+        flat = raw.reshape(b * f, *raw.shape[2:])
+        gray = to_gray(flat)
+        sie = self.nets["sie"]
+        if self.cfg.joint:
+            out = sie(gray)
+        else:
+            with torch.no_grad():
+                out = sie(gray)
+        enhanced = enhance(flat, out.illumination[0]).reshape(raw.shape)
+        mask_x = out.mask_illumination.reshape(b, f, *out.mask_illumination.shape[1:])[:, 0]
+        return {"frames": enhanced, "raw": raw, "sie": out, "mask_illumination": mask_x}
+
+    def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
+        if self.cfg.mask == "muc":
+            loss = self.cfg.loss
+            return bridge_mask(prep["mask_illumination"], loss.mask_a, loss.mask_b, loss.mask_p, loss.mask_q,
+                               loss.mask_lb_floor)
+        return super().pixel_weight(prep)
+
+    def extra_generator_loss(self, prep: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor | None, dict]:
+        out = prep["sie"]
+        logs = {"illumination_mean": out.illumination[0].detach().mean(),
+                "enhanced_mean": prep["frames"].detach().mean()}
+        if self.cfg.mask == "muc":
+            logs["bridge_mask_mean"] = self.pixel_weight(prep).mean()  # type: ignore[union-attr]
+        if not self.cfg.joint:
+            return None, logs
+        terms = sie_loss_from_config(out, self.cfg.sie)
+        logs["sie_loss"] = terms["loss"].detach()
+        return self.cfg.loss.sie_weight * terms["loss"], logs

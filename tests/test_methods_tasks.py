@@ -1,0 +1,271 @@
+"""The method layer: the multi-scale photometric objective (known values, masks), and the
+MD2 / HE / RNW / STEPS tasks (finite losses, where gradients go, frozen modules, errors)."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from stages.depth.geometry import pose_from_axis_angle
+from stages.depth.nets import DepthNet, PoseNet
+from stages.evaluation.metrics import EvaluationError
+from stages.methods import steps as steps_mod
+from stages.methods.factory import build_task
+from stages.methods.monodepth2 import (Monodepth2Task, multiscale_photometric_loss, pose_pairs,
+                                       poses_from_output)
+from stages.methods.rnw import RNWTask
+from stages.methods.steps import STEPSTask
+from stages.training import CheckpointError, Trainer
+from test_methods_config import H, W, TinyTriplets, batch, tiny_cfg
+
+
+def _prior(cfg) -> DepthNet:
+    torch.manual_seed(5)
+    return DepthNet(18, 0.125, 2).eval()
+
+
+def _task(method: str, **overrides):
+    cfg = tiny_cfg(method=method, **overrides)
+    if method == "md2":
+        task = Monodepth2Task(cfg)
+    elif method == "rnw":
+        task = RNWTask(cfg, day_prior=_prior(cfg))
+    else:
+        task = STEPSTask(cfg, day_prior=_prior(cfg))
+    frozen = task.frozen_modules()
+    for name, m in task.modules().items():
+        if name in frozen:
+            m.requires_grad_(False).eval()
+        else:
+            m.train()
+    task.bind(task.modules())
+    return task
+
+
+def _has_grad(module: torch.nn.Module) -> bool:
+    return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+
+# ----------------------------------------------------------------------------- objective
+
+
+def test_pose_pairs_match_posenet_pose():
+    net = PoseNet(18, 0.125).eval()
+    tgt, prev, nxt = torch.rand(3, 2, 3, 64, 64).unbind(0)
+    aa, tr = net(pose_pairs(tgt, [prev, nxt], [-1, 1]))
+    batched = poses_from_output(aa, tr, [-1, 1])
+    assert torch.allclose(batched[0], net.pose(tgt, prev, -1), atol=1e-6)
+    assert torch.allclose(batched[1], net.pose(tgt, nxt, 1), atol=1e-6)
+    with pytest.raises(ValueError, match="non-zero frame id"):
+        pose_pairs(tgt, [prev], [0])
+
+
+def _identity_setup(scales: int = 2):
+    target = torch.rand(1, 3, 32, 32)
+    K = torch.tensor([[[20.0, 0, 15.5], [0, 20.0, 15.5], [0, 0, 1]]])
+    disps = [torch.full((1, 1, 32 // 2**s, 32 // 2**s), 0.3) for s in range(scales)]
+    eye = torch.eye(4)[None]
+    return target, K, disps, eye
+
+
+def test_identity_warp_gives_the_robust_l1_floor():
+    # source = target, identity pose: SSIM term 0, robust L1 sqrt(0 + 1e-6) = 1e-3 per pixel,
+    # so pe = 0.15e-3 everywhere; constant disparity: smoothness 0
+    target, K, disps, eye = _identity_setup()
+    for automask in (False, True):
+        out = multiscale_photometric_loss(target, [target.clone(), target.clone()], disps, [eye, eye], K,
+                                          automask=automask)
+        assert out["photometric"] == pytest.approx(0.15e-3, rel=1e-3)
+        assert out["smoothness"] == pytest.approx(0.0, abs=1e-9)
+        assert out["automask"] == pytest.approx(1.0)  # the warped source wins the 1e-5-offset tie
+
+
+def test_pixel_weight_multiplies_every_term():
+    target, K, disps, eye = _identity_setup()
+    sources = [torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)]
+    T = pose_from_axis_angle(torch.tensor([[0.0, 0.02, 0.0]]), torch.tensor([[0.05, 0.0, 0.1]]))
+    base = multiscale_photometric_loss(target, sources, disps, [T, eye], K)
+    half = multiscale_photometric_loss(target, sources, disps, [T, eye], K,
+                                       pixel_weight=torch.full((1, 1, 32, 32), 0.5))
+    zero = multiscale_photometric_loss(target, sources, disps, [T, eye], K,
+                                       pixel_weight=torch.zeros(1, 1, 32, 32))
+    assert float(base["photometric"]) > 0.05
+    # min(c a, c b) = c min(a, b): the mean is not renormalised
+    assert float(half["photometric"]) == pytest.approx(0.5 * float(base["photometric"]), rel=1e-5)
+    assert float(zero["photometric"]) == 0.0
+    assert float(zero["loss"]) == pytest.approx(float(zero["smoothness"]))
+
+
+def test_smoothness_is_weighted_by_scale():
+    target, K, _, eye = _identity_setup()
+    ramp = torch.linspace(0.1, 0.9, 32).view(1, 1, 1, 32).expand(1, 1, 32, 32).contiguous()
+    disps = [ramp, torch.nn.functional.interpolate(ramp, size=(16, 16), mode="area")]
+    out = multiscale_photometric_loss(target, [target.clone()], disps, [eye], K, smoothness=1.0)
+    from stages.depth.losses import edge_aware_smoothness
+    small = torch.nn.functional.interpolate(target, size=(16, 16), mode="area")
+    expected = (edge_aware_smoothness(disps[0], target) + 0.5 * edge_aware_smoothness(disps[1], small)) / 2
+    assert float(out["smoothness"]) == pytest.approx(float(expected), rel=1e-5)
+
+
+def test_photometric_loss_gradcheck():
+    torch.manual_seed(0)
+    target = torch.rand(1, 3, 8, 8, dtype=torch.float64)
+    source = torch.rand(1, 3, 8, 8, dtype=torch.float64)
+    K = torch.tensor([[[6.0, 0, 3.5], [0, 6.0, 3.5], [0, 0, 1]]], dtype=torch.float64)
+    T = pose_from_axis_angle(torch.tensor([[0.0, 0.01, 0.0]], dtype=torch.float64),
+                             torch.tensor([[0.02, 0.0, 0.05]], dtype=torch.float64))
+    disp = (0.2 + 0.3 * torch.rand(1, 1, 8, 8, dtype=torch.float64)).requires_grad_(True)
+
+    def fn(d):
+        return multiscale_photometric_loss(target, [source], [d], [T], K, automask=False)["loss"]
+
+    assert torch.autograd.gradcheck(fn, (disp,), eps=1e-6, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- tasks
+
+
+@pytest.mark.parametrize("method, overrides", [
+    ("md2", {}),
+    ("md2", {"input_enhancement": "he"}),
+    ("rnw", {"input_enhancement": "mcie", "loss": {"static_mask": True}}),
+    ("steps", {"mask": "muc", "loss": {"static_mask": True}, "sie_init": "scratch"}),
+    ("steps", {"mask": "mh", "sie_init": "scratch"}),
+])
+def test_training_step_is_finite_and_reaches_every_trainable_module(method, overrides):
+    task = _task(method, **overrides)
+    out = task.training_step(batch(2, dark=0.3), 0)
+    assert torch.isfinite(out["G"]) and float(out["G"].detach()) > 0
+    out["G"].backward()
+    trainable = [n for n in task.modules() if n not in task.frozen_modules() and n != "disc"]
+    for name in trainable:
+        assert _has_grad(task.modules()[name]), f"no gradient reached '{name}'"
+    if "D" in out:
+        for p in task.disc.parameters():
+            p.grad = None
+        loss_d = out["D"]()
+        assert torch.isfinite(loss_d)
+        loss_d.backward()
+        assert _has_grad(task.disc)
+        assert all(p.grad is None for p in task.day_prior.parameters())
+    for key, value in out.items():
+        if key not in ("G", "D"):
+            assert torch.isfinite(torch.as_tensor(value)), key
+
+
+def test_steps_joint_depth_loss_reaches_the_sie_and_separate_does_not():
+    b = batch(2, dark=0.3)
+    joint = _task("steps", sie_init="scratch", loss={"sie_weight": 0.0, "gan_weight": 0.0})
+    out = joint.training_step(b, 0)
+    assert "sie_loss" in out
+    out["G"].backward()
+    assert _has_grad(joint.sie.illumination_net), "the depth loss must train the SIE (joint)"
+
+    separate = _task("steps", joint=False, loss={"gan_weight": 0.0})
+    assert "sie" in separate.frozen_modules()
+    assert "sie" not in [g.get("name") for g in separate.param_groups()["G"]]
+    out = separate.training_step(b, 0)
+    assert "sie_loss" not in out
+    out["G"].backward()
+    assert all(p.grad is None for p in separate.sie.parameters())
+    assert _has_grad(separate.depth)
+
+
+def test_steps_sie_param_group_has_its_weight_decay():
+    task = _task("steps", sie_init="scratch", sie={"weight_decay": 3e-4, "lr": 2e-4})
+    groups = {g["name"]: g for g in task.param_groups()["G"]}
+    assert groups["sie"]["weight_decay"] == 3e-4 and groups["sie"]["lr"] == 2e-4
+    assert "weight_decay" not in groups["depth_pose"]
+
+
+def test_zero_bridge_mask_gives_zero_photometric_loss(monkeypatch):
+    task = _task("steps", mask="muc", sie_init="scratch", loss={"gan_weight": 0.0})
+    b = batch(2, dark=0.3)
+    normal = task.training_step(b, 0)
+    assert float(normal["photometric"]) > 0
+    monkeypatch.setattr(steps_mod, "bridge_mask", lambda x, *a, **k: torch.zeros_like(x))
+    masked = task.training_step(b, 0)
+    assert float(masked["photometric"]) == 0.0
+    # smoothness is not masked
+    assert float(masked["smoothness"]) > 0
+
+
+def test_bridge_mask_is_taken_from_frame0_last_stage_illumination(monkeypatch):
+    task = _task("steps", mask="muc", sie_init="scratch", loss={"gan_weight": 0.0})
+    seen = {}
+
+    def spy(x, *args, **kwargs):
+        seen["x"] = x
+        return torch.ones_like(x)
+
+    monkeypatch.setattr(steps_mod, "bridge_mask", spy)
+    b = batch(2, dark=0.3)
+    task.sie.eval()  # BatchNorm running statistics: the SIE's output per frame does not depend on F
+    task.training_step(b, 0)
+    from stages.enhance.sie import to_gray
+    with torch.no_grad():
+        expected = task.sie(to_gray(b["color"][:, 0])).mask_illumination
+    assert seen["x"].shape == (2, 1, H, W)
+    assert torch.allclose(seen["x"], expected, atol=1e-6)
+
+
+def test_frozen_prior_and_separate_sie_stay_bit_identical(tmp_path):
+    cfg = tiny_cfg(method="steps", joint=False, input_enhancement="mcie",
+                   engine={"max_steps": 2, "ckpt_every": 10})
+    prior = _prior(cfg)
+    task = STEPSTask(cfg, day_prior=prior)
+    before = {n: {k: v.clone() for k, v in task.modules()[n].state_dict().items()} for n in ("day_prior", "sie")}
+    depth_before = [p.clone() for p in task.depth.parameters()]
+    Trainer(task, cfg.engine, tmp_path, TinyTriplets(4, dark=0.3), logger="none", progress=False).fit()
+    for name, state in before.items():
+        after = task.modules()[name].state_dict()
+        assert all(torch.equal(state[k], after[k]) for k in state), f"frozen '{name}' changed"
+        assert all(p.grad is None for p in task.modules()[name].parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(depth_before, task.depth.parameters()))
+
+
+def test_rnw_extra_state_round_trips():
+    task = _task("rnw", loss={"static_mask": True})
+    b = batch(2)
+    task.training_step(b, 0)["D"]()
+    state = task.extra_state()
+    assert torch.isfinite(state["static_threshold"]) and len(task.pool) == 2
+    other = _task("rnw", loss={"static_mask": True})
+    other.load_extra_state(state)
+    assert torch.equal(other.static.threshold, task.static.threshold)
+    assert len(other.pool) == 2
+
+
+def test_rnw_without_day_frames_says_what_is_missing():
+    task = _task("rnw")
+    b = batch(2)
+    b.pop("day_color")
+    with pytest.raises(KeyError, match="day_color"):
+        task.training_step(b, 0)
+
+
+def test_missing_checkpoints_are_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="day_checkpoint"):
+        build_task(tiny_cfg(method="rnw"))
+    with pytest.raises(CheckpointError, match="init: day"):
+        build_task(tiny_cfg(method="md2", init="day"))
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(CheckpointError, match="nope.pt"):
+        build_task(tiny_cfg(method="rnw"), day_checkpoint=missing)
+    with pytest.raises(CheckpointError, match="sie_checkpoint"):
+        build_task(tiny_cfg(method="steps", loss={"gan_weight": 0.0}))
+    with pytest.raises(CheckpointError, match="denoiser_checkpoint"):
+        build_task(tiny_cfg(method="md2", denoise=True))
+    with pytest.raises(CheckpointError, match="neither"):
+        build_task(tiny_cfg(method="rnw"), day_checkpoint=tmp_path)
+
+
+def test_validate_reports_median_scaled_abs_rel():
+    task = _task("md2")
+    for m in task.modules().values():
+        m.eval()
+    b = batch(2, with_gt=True, frame_ids=(0,))
+    metrics = task.validate([b])
+    assert 0 < metrics["abs_rel"] < 5 and metrics["skipped"] == 0
+    b["depth_gt"].zero_()
+    with pytest.raises(EvaluationError, match="valid GT"):
+        task.validate([b])

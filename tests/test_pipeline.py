@@ -1,0 +1,95 @@
+"""Pipeline mechanics: notebooks committed clean and in sync with their specification,
+profiles render, every stage's params section validates, dvc.yaml names what exists."""
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from stages import notebooks, pipeline, profiles
+from stages.config import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _tracked_notebooks():
+    out = subprocess.run(["git", "ls-files", "*.ipynb"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    return [ROOT / p for p in out] or sorted(ROOT.glob("notebooks/*.ipynb"))
+
+
+def test_notebooks_have_no_outputs():
+    files = _tracked_notebooks()
+    assert files, "no notebooks found"
+    for path in files:
+        nb = json.loads(path.read_text())
+        for cell in nb["cells"]:
+            assert not cell.get("outputs"), f"{path} has outputs: strip them"
+            assert not cell.get("execution_count"), f"{path} has execution counts: strip them"
+
+
+def test_stage_notebooks_match_their_specification():
+    assert notebooks.stale() == [], "run `make notebooks` and commit the result"
+
+
+def test_stage_notebooks_have_a_parameters_cell():
+    for spec in notebooks.SPECS:
+        nb = json.loads(notebooks.render(spec))
+        tagged = [c for c in nb["cells"] if "parameters" in c.get("metadata", {}).get("tags", [])]
+        assert len(tagged) == 1, spec.stage
+
+
+def test_params_yaml_is_the_default_profile():
+    rendered = profiles.render("default")
+    on_disk = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert on_disk == rendered, "params.yaml differs from profiles/default.yaml: run `make profile NAME=default`"
+
+
+@pytest.mark.parametrize("name", profiles.available())
+def test_every_profile_validates_every_stage(name):
+    params = profiles.render(name)
+    for stage in pipeline.STAGES:
+        variants = params["night_methods"] if stage == "train_night" else [None]
+        for variant in variants:
+            cfg = pipeline.load_stage_config(stage, params, variant=variant)
+            assert cfg is not None
+
+
+def test_profile_errors_are_clear(tmp_path):
+    with pytest.raises(ConfigError, match="unknown profile 'nope'"):
+        profiles.render("nope")
+    (tmp_path / "default.yaml").write_text("a: {x: 1}\n")
+    (tmp_path / "bad.yaml").write_text("b: {x: 2}\n")
+    with pytest.raises(ConfigError, match=r"sections \['b'\] are not in profiles/default.yaml"):
+        profiles.render("bad", tmp_path)
+
+
+def test_bad_override_names_section_key_and_value():
+    with pytest.raises(ConfigError, match=r"generate\.\w+|unknown key"):
+        pipeline.load_stage_config("generate", ROOT / "params.yaml", {"no_such_key": 1})
+    with pytest.raises(ConfigError, match="needs a variant"):
+        pipeline.load_stage_config("train_night", ROOT / "params.yaml")
+
+
+def test_trained_checkpoints_follow_night_methods(tmp_path):
+    params = profiles.render("default")
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    ckpts = pipeline.trained_checkpoints(path, "artifacts")
+    assert list(ckpts) == ["day", *params["night_methods"]]
+    assert ckpts["day"] == "artifacts/train_day/checkpoints/best.pt"
+    params["night_methods"] = ["nope"]
+    path.write_text(yaml.safe_dump(params))
+    with pytest.raises(ConfigError, match=r"night_methods \['nope'\] have no section"):
+        pipeline.trained_checkpoints(path)
+
+
+def test_dvc_yaml_stage_notebooks_exist():
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    for name, stage in dvc["stages"].items():
+        body = stage.get("do", stage)
+        nb = body["cmd"].split()[2]
+        assert (ROOT / nb).is_file(), f"dvc.yaml stage {name}: {nb} missing"
+        for dep in body.get("deps", []):
+            if "${" not in dep and not dep.startswith("artifacts/"):
+                assert (ROOT / dep).exists(), f"dvc.yaml stage {name}: dependency {dep} missing"
