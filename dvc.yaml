@@ -13,7 +13,7 @@
 stages:
   generate:
     cmd: >-
-      papermill --no-progress-bar notebooks/generate.ipynb artifacts/notebooks/generate.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/generate.ipynb artifacts/notebooks/generate.ipynb
       -p params_path params.yaml -p out_dir data/synthnight -p figures_dir artifacts/generate
     deps:
       - notebooks/generate.ipynb
@@ -32,7 +32,7 @@ stages:
 
   prepare_nuscenes:
     cmd: >-
-      papermill --no-progress-bar notebooks/prepare_nuscenes.ipynb artifacts/notebooks/prepare_nuscenes.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/prepare_nuscenes.ipynb artifacts/notebooks/prepare_nuscenes.ipynb
       -p params_path params.yaml -p src_dir ${raw.nuscenes} -p out_dir data/nuscenes
     deps:
       - notebooks/prepare_nuscenes.ipynb
@@ -49,7 +49,7 @@ stages:
 
   prepare_robotcar:
     cmd: >-
-      papermill --no-progress-bar notebooks/prepare_robotcar.ipynb artifacts/notebooks/prepare_robotcar.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/prepare_robotcar.ipynb artifacts/notebooks/prepare_robotcar.ipynb
       -p params_path params.yaml -p src_dir ${raw.robotcar} -p out_dir data/robotcar
     deps:
       - notebooks/prepare_robotcar.ipynb
@@ -66,7 +66,7 @@ stages:
 
   prepare_carla_epe:
     cmd: >-
-      papermill --no-progress-bar notebooks/prepare_carla_epe.ipynb artifacts/notebooks/prepare_carla_epe.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/prepare_carla_epe.ipynb artifacts/notebooks/prepare_carla_epe.ipynb
       -p params_path params.yaml -p src_dir ${raw.carla_epe} -p out_dir data/carla_epe
     deps:
       - notebooks/prepare_carla_epe.ipynb
@@ -82,7 +82,7 @@ stages:
 
   baselines:
     cmd: >-
-      papermill --no-progress-bar notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/baselines/${data.name}
     deps:
       - notebooks/baselines.ipynb
@@ -104,7 +104,7 @@ stages:
 
   train_day:
     cmd: >-
-      papermill --no-progress-bar notebooks/train_day.ipynb artifacts/notebooks/train_day.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_day.ipynb artifacts/notebooks/train_day.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/train_day
     deps:
       - notebooks/train_day.ipynb
@@ -129,7 +129,7 @@ stages:
 
   pretrain_sie:
     cmd: >-
-      papermill --no-progress-bar notebooks/pretrain_sie.ipynb artifacts/notebooks/pretrain_sie.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/pretrain_sie.ipynb artifacts/notebooks/pretrain_sie.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/pretrain_sie
     deps:
       - notebooks/pretrain_sie.ipynb
@@ -155,7 +155,7 @@ stages:
     foreach: ${night_methods}
     do:
       cmd: >-
-        papermill --no-progress-bar notebooks/train_night.ipynb artifacts/notebooks/train_night_${item}.ipynb
+        mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_night.ipynb artifacts/notebooks/train_night_${item}.ipynb
         -p params_path params.yaml -p variant ${item} -p data_dir ${data.dir}
         -p out_dir artifacts/train_night/${item}
         -p day_checkpoint artifacts/train_day/checkpoints/best.pt
@@ -186,7 +186,7 @@ stages:
 
   evaluate:
     cmd: >-
-      papermill --no-progress-bar notebooks/evaluate.ipynb artifacts/notebooks/evaluate.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/evaluate.ipynb artifacts/notebooks/evaluate.ipynb
       -p params_path params.yaml -p data_dir ${data.dir}
       -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
       -p checkpoints_root artifacts
@@ -211,7 +211,7 @@ stages:
 
   report:
     cmd: >-
-      papermill --no-progress-bar notebooks/report.ipynb artifacts/notebooks/report.ipynb
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/report.ipynb artifacts/notebooks/report.ipynb
       -p params_path params.yaml -p data_dir ${data.dir}
       -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
       -p baselines_dir artifacts/baselines/${data.name} -p out_dir artifacts/report

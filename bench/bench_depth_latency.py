@@ -17,9 +17,9 @@ ratios, and look at the load average printed at the start and the end.
 OpenMP wait policy: unless the environment sets ``OMP_WAIT_POLICY``, this script sets it to
 PASSIVE before importing torch. With the default (spinning) policy and 2 threads on a 2-core
 machine where other processes run, every parallel region waits for a descheduled thread, and
-the networks measured 4-8x slower (e.g. ResNet-50 at 96x320: 850-990 ms against 125-150 ms
-with PASSIVE, one run each, load average ~3.8). ``--omp-wait-policy default`` keeps
-the library default.
+the networks measured about 4x slower (ResNet-50 at 96x320, optimised path: 853 ms with the
+default policy against 197 ms with PASSIVE, this script, load average 2-3 from other jobs).
+``--omp-wait-policy default`` keeps the library default.
 
     .venv/bin/python bench/bench_depth_latency.py                 # 2 threads, CPU
     .venv/bin/python bench/bench_depth_latency.py --large         # also 384x768 for ResNet-50

@@ -117,6 +117,16 @@ train_common:
   data: {height: 64, width: 192, max_val_images: 24}
   engine: {seed: 1024, batch_size: 8, lr: 0.0002, max_steps: 300, device: auto, ckpt_every: 100, val_every: 100,
     log_every: 10}
+train_day:
+  method: md2
+  init: scratch
+  data: {train_split: day_train, val_split: night_val, day_split: ''}
+pretrain_sie:
+  method: sie
+  data: {train_split: night_train, val_split: night_val}
+train_denoiser:
+  method: denoiser
+  data: {train_split: night_train, val_split: night_val}
 train_night:
   md2: {method: md2}
   he: {method: md2, input_enhancement: he}
@@ -127,6 +137,19 @@ train_night:
   steps:
     method: steps
     mask: muc
+    loss: {static_mask: true}
+  steps_nomask:
+    method: steps
+    mask: none
+    loss: {static_mask: true}
+  steps_mh:
+    method: steps
+    mask: mh
+    loss: {static_mask: true}
+  steps_separate:
+    method: steps
+    mask: muc
+    joint: false
     loss: {static_mask: true}
 evaluate:
   cap_m: null

@@ -31,6 +31,28 @@ train_common:
     ckpt_every: 2000
     val_every: 2000
     log_every: 50
+train_day:
+  method: md2
+  init: scratch
+  data: {train_split: day_train, val_split: day_test, day_split: ''}
+  engine:
+    max_steps: 20
+    step_at: [15]
+pretrain_sie:
+  method: sie
+  data: {train_split: night_train, val_split: night_val}
+  engine:
+    max_steps: 5
+    step_at: [4]
+    batch_size: 8
+train_denoiser:
+  method: denoiser
+  data: {train_split: night_train, val_split: night_val}
+  denoiser: {width: 128, num_blocks: 9, train_stride: 5, test_stride: 2, refine_steps: 8, crop_size: 160, lr: 0.0001}
+  engine:
+    max_steps: 10
+    step_at: [8]
+    batch_size: 8
 train_night:
   md2: {method: md2}
   he: {method: md2, input_enhancement: he}

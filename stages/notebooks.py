@@ -46,7 +46,7 @@ class NotebookSpec:
 
 def _image_cell(path_expr: str) -> str:
     return (
-        "from IPython.display import Image, display\n"
+        "from pathlib import Path\nfrom IPython.display import Image, display\n"
         f"display(Image(filename=str({path_expr})))"
     )
 
