@@ -113,17 +113,27 @@ baselines:
   max_images: 0
   figure_frames: 3
 train_common:
-  model: {encoder_layers: 18, encoder_width: 0.5, pose_layers: 18, pose_width: 0.5, num_scales: 4, disc_width: 0.5}
+  init: day
+  model:
+    encoder_layers: 18
+    encoder_width: 0.5
+    pose_layers: 18
+    pose_width: 0.5
+    num_scales: 4
+    disc_width: 0.5
+    pose_init_translation: [0.0, 0.0, -0.01]
   data: {height: 64, width: 192, max_val_images: 24}
-  engine: {seed: 1024, batch_size: 8, lr: 0.0002, max_steps: 300, device: auto, ckpt_every: 100, val_every: 100,
+  engine: {seed: 1024, batch_size: 4, lr: 0.0005, max_steps: 300, device: auto, ckpt_every: 100, val_every: 100,
     log_every: 10}
 train_day:
   method: md2
   init: scratch
   data: {train_split: day_train, val_split: night_val, day_split: ''}
+  engine: {max_steps: 600}
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
+  engine: {max_steps: 150}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}
