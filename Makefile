@@ -29,7 +29,7 @@ nuscenes: $(STAMP)
 # PASSIVE: OpenMP threads sleep instead of spinning while they wait, which is several times
 # faster on a 2-core machine that also runs anything else (see bench/bench_depth_latency.py).
 repro: $(STAMP)
-	OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE} $(VENV)/bin/dvc repro report
+	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE} $(VENV)/bin/dvc repro report
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)

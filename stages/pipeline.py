@@ -115,3 +115,60 @@ def trained_checkpoints(params_path: str | os.PathLike = "params.yaml", root: st
     out.update({m: str(root / "train_night" / m / "checkpoints" / "best.pt") for m in methods})
     return out
 
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one stage without a notebook, e.g. under torchrun on several GPUs::
+
+        torchrun --standalone --nproc_per_node 8 -m stages.pipeline train_night --variant steps \\
+            --path data_dir=data/nuscenes --path out_dir=artifacts/train_night/steps \\
+            --path day_checkpoint=artifacts/train_day/checkpoints/best.pt \\
+            --path sie_checkpoint=artifacts/pretrain_sie/checkpoints/best.pt
+
+    The config is validated exactly as in the notebook (params file + ``--set`` overrides).
+    """
+    import argparse
+    import json
+
+    import yaml
+
+    parser = argparse.ArgumentParser(prog="python -m stages.pipeline", description=main.__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("stage", choices=sorted(STAGES))
+    parser.add_argument("--variant", default=None, help="train_night variant (md2, he, rnw, steps, ...)")
+    parser.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a key of the stage's merged section, dotted (engine.max_steps=10); "
+                             "the value is read as YAML")
+    parser.add_argument("--path", action="append", default=[], metavar="NAME=PATH",
+                        help="a path argument of the stage's run() (data_dir, out_dir, ...)")
+    args = parser.parse_args(argv)
+
+    overrides: dict = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--set expects KEY=VALUE, got {item!r}")
+        node = overrides
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(value)
+    paths = {}
+    for item in args.path:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            parser.error(f"--path expects NAME=PATH, got {item!r}")
+        paths[name] = value
+    try:
+        cfg = load_stage_config(args.stage, args.params, overrides, variant=args.variant)
+    except ConfigError as exc:
+        parser.exit(2, f"error: {exc}\n")
+    result = run_stage(args.stage, cfg, **paths)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(result, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

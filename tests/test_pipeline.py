@@ -88,8 +88,25 @@ def test_dvc_yaml_stage_notebooks_exist():
     dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
     for name, stage in dvc["stages"].items():
         body = stage.get("do", stage)
-        nb = body["cmd"].split()[2]
+        words = body["cmd"].split()
+        nb = words[words.index("papermill") + 2]  # papermill [--no-progress-bar] <notebook> <output>
         assert (ROOT / nb).is_file(), f"dvc.yaml stage {name}: {nb} missing"
         for dep in body.get("deps", []):
             if "${" not in dep and not dep.startswith("artifacts/"):
                 assert (ROOT / dep).exists(), f"dvc.yaml stage {name}: dependency {dep} missing"
+
+
+def test_stage_cli_validates_and_runs(tmp_path, capsys):
+    from fixtures_tiny import make_tiny_dataset
+
+    data = make_tiny_dataset(tmp_path / "tiny")
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(profiles.render("smoke")))
+    with pytest.raises(SystemExit) as info:
+        pipeline.main(["baselines", "--params", str(params), "--set", "clahe_grid=0",
+                       "--path", f"data_dir={data}", "--path", f"out_dir={tmp_path / 'b'}"])
+    assert info.value.code == 2
+    assert "baselines.clahe_grid: 0 is below the minimum 1" in capsys.readouterr().err
+    assert pipeline.main(["baselines", "--params", str(params), "--set", "max_images=2",
+                          "--path", f"data_dir={data}", "--path", f"out_dir={tmp_path / 'b'}"]) == 0
+    assert (tmp_path / "b" / "enhancement.json").is_file()
