@@ -120,23 +120,44 @@ train_common:
     pose_layers: 18
     pose_width: 0.5
     num_scales: 4
+    min_depth: 0.1
+    max_depth: 100.0
+    pose_init_translation: [0.0, 0.0, -0.1]
     disc_width: 0.5
-    pose_init_translation: [0.0, 0.0, -0.01]
-  data: {height: 64, width: 192, max_val_images: 24}
-  engine: {seed: 1024, batch_size: 4, lr: 0.0005, max_steps: 300, device: auto, ckpt_every: 100, val_every: 100,
-    log_every: 10}
+    pool_size: 50
+  loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9,
+    mask_p: 5.0, mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98}
+  data:
+    height: 64
+    width: 192
+    frame_ids: [0, -1, 1]
+    augment: false
+    max_val_images: 24
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003}
+  denoiser: {width: 16, num_blocks: 2}
+  unit: steps
+  engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 200,
+    device: auto, deterministic: true, ckpt_every: 50, val_every: 50, log_every: 10}
 train_day:
   method: md2
   init: scratch
   data: {train_split: day_train, val_split: night_val, day_split: ''}
-  engine: {max_steps: 600}
+  engine:
+    lr: 0.0005
+    max_steps: 500
+    schedule: step
+    step_at: [400]
+    gamma: 0.5
+    val_every: 100
+    ckpt_every: 100
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
-  engine: {max_steps: 150}
+  engine: {batch_size: 8, max_steps: 150}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}
+  engine: {batch_size: 4, max_steps: 200, val_every: 100}
 train_night:
   md2: {method: md2}
   he: {method: md2, input_enhancement: he}
@@ -147,19 +168,26 @@ train_night:
   steps:
     method: steps
     mask: muc
+    joint: true
+    sie_init: pretrained
     loss: {static_mask: true}
   steps_nomask:
     method: steps
     mask: none
+    joint: true
+    sie_init: pretrained
     loss: {static_mask: true}
   steps_mh:
     method: steps
     mask: mh
+    joint: true
+    sie_init: pretrained
     loss: {static_mask: true}
   steps_separate:
     method: steps
-    mask: muc
+    mask: none
     joint: false
+    sie_init: pretrained
     loss: {static_mask: true}
 evaluate:
   cap_m: null

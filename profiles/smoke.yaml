@@ -8,15 +8,7 @@ train_common:
   data: {height: 64, width: 96, max_val_images: 2, augment: false}
   sie: {calibration_channels: 4}
   denoiser: {width: 4, num_blocks: 1}
-  engine:
-    batch_size: 2
-    max_steps: 2
-    val_every: 0
-    ckpt_every: 1
-    log_every: 1
-    step_at: []
-    schedule: constant
-    device: cpu
+  engine: {batch_size: 2, max_steps: 2, val_every: 0, ckpt_every: 1, log_every: 1, device: cpu}
 train_day:
   engine: {max_steps: 3}
 pretrain_sie:
