@@ -136,8 +136,8 @@ train_common:
   sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003}
   denoiser: {width: 16, num_blocks: 2}
   unit: steps
-  engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 200,
-    device: auto, deterministic: true, ckpt_every: 50, val_every: 50, log_every: 10}
+  engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 120,
+    device: auto, deterministic: true, ckpt_every: 40, val_every: 40, log_every: 10}
 train_day:
   method: md2
   init: scratch
@@ -153,7 +153,7 @@ train_day:
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
-  engine: {batch_size: 8, max_steps: 150}
+  engine: {batch_size: 8, max_steps: 80}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}

@@ -181,3 +181,32 @@ def test_training_draws_change_per_visit_and_are_reproducible(data):
     others = [visit(s) for s in range(2, 8)]
     assert any(not torch.equal(first["color"], o["color"]) for o in others)
     assert any(not torch.equal(first["day_color"], o["day_color"]) for o in others)
+
+
+def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
+    """profiles/_train_smoke.yaml over _train_default.yaml: every section validates, and the
+    day -> SIE -> STEPS chain runs through stages.pipeline in seconds."""
+    from pathlib import Path
+
+    import yaml
+
+    from stages.config import read_params
+    from stages.pipeline import load_stage_config, run_stage
+
+    profiles = Path(__file__).resolve().parent.parent / "profiles"
+    params = deep_merge(read_params(profiles / "_train_default.yaml"), read_params(profiles / "_train_smoke.yaml"))
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    for variant in params["train_night"]:
+        load_stage_config("train_night", path, variant=variant)
+    paper = read_params(profiles / "_train_paper.yaml")
+    for variant in paper["train_night"]:
+        c = build(TrainStageConfig, deep_merge(paper["train_common"], paper["train_night"][variant]), variant)
+        assert c.model.encoder_layers == 50 and c.data.height == 384 and c.engine.seed == 1024
+    day = run_stage("train_day", load_stage_config("train_day", path), data_dir=data, out_dir=tmp_path / "day")
+    sie = run_stage("pretrain_sie", load_stage_config("pretrain_sie", path), data_dir=data, out_dir=tmp_path / "sie")
+    steps = run_stage("train_night", load_stage_config("train_night", path, variant="steps"), data_dir=data,
+                      out_dir=tmp_path / "steps", day_checkpoint=tmp_path / "day" / "checkpoints" / "best.pt",
+                      sie_checkpoint=tmp_path / "sie" / "checkpoints" / "best.pt", progress=False)
+    assert day["steps"] == 3 and sie["steps"] == 2 and steps["steps"] == 2
+    assert steps["best"]["metric"] == "abs_rel"

@@ -142,12 +142,15 @@ class TrainStageConfig:
     """One trained stage: which method, how it is built, trained and validated.
 
     ``init`` decides how the depth and pose nets of a *night* method start: "scratch" (or the
-    ImageNet file in ``model.imagenet_weights``) or "day" (copied from the train_day
-    checkpoint, the same start for every night method; the stand-in for the release's
-    ImageNet initialisation, which cannot be downloaded here, see METHOD.md section 8).
-    The default is "day": on the default SynthNight profile a 3-minute night run from scratch
-    stays near the sanity predictors, while from the day start the night methods separate
-    (figures in the report of this stage's author; profiles/_train_default.yaml).
+    ImageNet files in ``model.imagenet_weights`` / ``model.pose_imagenet_weights``) or "day"
+    (copied from the train_day checkpoint). "day" is the default and the stand-in for the
+    release's ImageNet initialisation, which cannot be downloaded here (METHOD.md section 8):
+    every night method gets the same start. Evidence (default SynthNight, 64x192, ResNet-18
+    x0.5, batch 4): MonoDepth2 from scratch needs ~300 steps to get below the ground-plane
+    sanity row on day_test (abs_rel 0.55 at 100 steps, 0.50 at 200, 0.35 at 300, 0.32 at
+    600; ground plane 0.475, constant 0.61), i.e. the whole 3-minute night budget, while the
+    day model at step 600 already scores 0.353 on night_val (ground plane 0.49, constant 0.52),
+    so the night methods differ by what they add, not by how far they got from noise.
     """
 
     method: str = field(default="md2", metadata={"choices": METHODS, "help": "what to train"})
@@ -161,7 +164,8 @@ class TrainStageConfig:
                                                           "help": "STEPS: SIE from the pretrain_sie checkpoint or scratch"})
     denoise: bool = field(default=False, metadata={"help": "frozen denoiser on night frames first (needs its checkpoint)"})
     unit: str = field(default="steps", metadata={"choices": ("steps", "epochs"),
-                                                 "help": "unit of engine.max_steps and engine.step_at"})
+                                                 "help": "unit of engine.max_steps and engine.step_at (the "
+                                                         "other engine counts stay in steps)"})
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -186,8 +190,6 @@ class TrainStageConfig:
                     raise ConfigError(f"{section}.{key}: {getattr(self, key)!r} has no meaning for method {m!r}")
             if m == "denoiser" and self.denoise:
                 raise ConfigError(f"{section}.denoise: method 'denoiser' trains the denoiser; it cannot also apply one")
-        if self.unit == "epochs" and self.engine.warmup_steps:
-            pass  # warm-up stays in steps (documented in TrainStageConfig)
 
     @property
     def is_depth(self) -> bool:

@@ -61,7 +61,8 @@ class Predictor:
         self.cfg = cfg
         self.device = torch.device(device)
         depth = depth.to(self.device).eval()
-        self.depth = depth.fuse_for_inference((0,)) if fast else depth
+        cpu = self.device.type == "cpu"
+        self.depth = depth.fuse_for_inference((0,), channels_last=cpu, prepack=cpu) if fast else depth
         self.sie = sie.to(self.device).eval() if sie is not None else None
         self.denoiser = denoiser.to(self.device).eval() if denoiser is not None else None
         self.with_mask = with_mask and cfg.method == "steps"

@@ -88,9 +88,10 @@ class RNWTask(Monodepth2Task):
         """The frozen day net's scale-0 disparity (B, 1, H, W) on day frames (B, 3, H, W),
         through its inference copy (BatchNorm folded, scale 0 only: the same function)."""
         if self._prior_fast is None:
-            self._prior_fast = self.day_prior.fuse_for_inference((0,), channels_last=day_color.device.type == "cpu")  # type: ignore[union-attr]
-            self._prior_fast.to(day_color.device)
-        return self._prior_fast(day_color)[0]
+            cpu = day_color.device.type == "cpu"
+            # the prior already sits on the training device; its copy is made there
+            self._prior_fast = self.day_prior.fuse_for_inference((0,), channels_last=cpu, prepack=cpu)  # type: ignore[union-attr]
+        return self._prior_fast(day_color.float())[0].to(day_color.dtype)
 
     def gan_terms(self, night_disp: torch.Tensor, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Any, dict]:
         """(G's weighted GAN loss, D's loss callable, logs) for the scale-0 night disparity."""
