@@ -1,7 +1,7 @@
 """Training throughput of the night methods (md2, he, rnw, steps) through the real engine.
 
 For each variant the stage config is the default profile's (``train_common`` merged with
-``train_night.<variant>`` from profiles/_train_default.yaml, or --profile), with
+``train_night.<variant>`` from profiles/default.yaml, or --profile), with
 ``init: scratch`` and a random day prior / SIE so that no checkpoint is needed (the weights do
 not change the cost). Batches come from an in-memory synthetic dataset of the configured
 size (textured frames, shifted sources, a day frame), so the figure is the optimisation step
@@ -119,7 +119,7 @@ def measure(cfg: TrainStageConfig, warmup: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--profile", default=str(ROOT / "profiles" / "_train_default.yaml"))
+    parser.add_argument("--profile", default=str(ROOT / "profiles" / "default.yaml"))
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=5, help="timed steps per method")

@@ -184,8 +184,8 @@ def test_training_draws_change_per_visit_and_are_reproducible(data):
 
 
 def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
-    """profiles/_train_smoke.yaml over _train_default.yaml: every section validates, and the
-    day -> SIE -> STEPS chain runs through stages.pipeline in seconds."""
+    """The smoke profile: every train section validates, and the day -> SIE -> STEPS chain
+    runs through stages.pipeline in seconds; the paper profile has the release's numbers."""
     from pathlib import Path
 
     import yaml
@@ -193,13 +193,14 @@ def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
     from stages.config import read_params
     from stages.pipeline import load_stage_config, run_stage
 
-    profiles = Path(__file__).resolve().parent.parent / "profiles"
-    params = deep_merge(read_params(profiles / "_train_default.yaml"), read_params(profiles / "_train_smoke.yaml"))
+    from stages import profiles
+
+    params = profiles.render("smoke")
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
     for variant in params["train_night"]:
         load_stage_config("train_night", path, variant=variant)
-    paper = read_params(profiles / "_train_paper.yaml")
+    paper = profiles.render("paper_nuscenes")
     for variant in paper["train_night"]:
         c = build(TrainStageConfig, deep_merge(paper["train_common"], paper["train_night"][variant]), variant)
         assert c.model.encoder_layers == 50 and c.data.height == 384 and c.engine.seed == 1024
