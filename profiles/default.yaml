@@ -133,7 +133,7 @@ train_common:
     frame_ids: [0, -1, 1]
     augment: false
     max_val_images: 24
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003}
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target}  # stages 2-3 on frame 0 only; paper profiles: all
   denoiser: {width: 16, num_blocks: 2}
   unit: steps
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 120, device: auto,

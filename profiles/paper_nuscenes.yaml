@@ -13,7 +13,9 @@ train_common:
     frame_ids: [0, -1, 1]
     augment: true
     max_val_images: 200
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0}
+  # train_frames all: the SIE (all 3 stages, its loss) on every frame of the triplet; the CPU
+  # default runs stages 2-3 on frame 0 only (the only frame whose M_uc is used), 3x cheaper
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: all}
   unit: epochs
   engine:
     seed: 1024

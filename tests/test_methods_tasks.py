@@ -269,3 +269,36 @@ def test_validate_reports_median_scaled_abs_rel():
     b["depth_gt"].zero_()
     with pytest.raises(EvaluationError, match="valid GT"):
         task.validate([b])
+
+
+@pytest.mark.parametrize("frames", ["target", "all"])
+def test_steps_enhances_every_frame_with_its_stage1_illumination(frames):
+    from stages.enhance.sie import enhance, to_gray
+    task = _task("steps", sie_init="scratch", sie={"train_frames": frames}, loss={"gan_weight": 0.0})
+    task.sie.eval()  # running BatchNorm statistics: per-frame results do not depend on batching
+    b = batch(2, dark=0.3)
+    with torch.no_grad():
+        prep = task.prepare(b)
+        for k in range(3):
+            x = task.sie.estimate_illumination(to_gray(b["color"][:, k]))
+            assert torch.allclose(prep["frames"][:, k], enhance(b["color"][:, k], x), atol=1e-6)
+    # the SIE loss covers frame 0 only ("target") or every frame ("all")
+    assert prep["sie"].illumination[0].shape[0] == (2 if frames == "target" else 6)
+    assert prep["mask_illumination"].shape == (2, 1, H, W)
+
+
+def test_pose_init_translation_is_the_untrained_motion():
+    from stages.methods.common import build_pose_net
+    cfg = tiny_cfg(model={"pose_init_translation": [0.0, 0.0, -0.1]})
+    torch.manual_seed(0)
+    net = build_pose_net(cfg.model).eval()
+    torch.manual_seed(0)
+    plain = build_pose_net(tiny_cfg().model).eval()
+    pair = torch.rand(2, 6, H, W)
+    with torch.no_grad():
+        (_, t), (_, t_plain) = net(pair), plain(pair)
+    assert torch.allclose(t - t_plain, torch.tensor([0.0, 0.0, -0.1]).expand(2, 3), atol=1e-6)
+    # in T_target_to_source terms: source +1 (later) sees the scene 0.1 closer, source -1 farther
+    with torch.no_grad():
+        T = poses_from_output(*net(pose_pairs(pair[:, :3], [pair[:, 3:], pair[:, 3:]], [1, -1])), [1, -1])
+    assert float(T[0][0, 2, 3]) == pytest.approx(-0.1, abs=0.01) and float(T[1][0, 2, 3]) == pytest.approx(0.1, abs=0.01)

@@ -50,10 +50,10 @@ def _cfg(steps: int, batch_size: int):
                     log_every=1, val_every=5)
 
 
-def _launch(out: Path) -> None:
+def _launch(out: Path, *worker_args: str) -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Path(__file__).resolve()), str(out)]
+           str(Path(__file__).resolve()), str(out), *worker_args]
     proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
@@ -87,5 +87,56 @@ def test_two_gloo_processes_agree_resume_and_match_one_process(tmp_path):
             torch.testing.assert_close(r0["modules"][name][k], v, rtol=1e-4, atol=1e-5)
 
 
+def _steps_worker(out: str) -> None:
+    """Two STEPS steps (joint SIE called twice per forward, GAN, M_uc) under DDP."""
+    sys.path.insert(0, str(HERE))
+    sys.path.insert(0, str(REPO))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+
+    from stages.training import Trainer
+    from test_methods_config import TinyTriplets, tiny_cfg
+    from test_methods_tasks import _prior
+
+    dist.init_process_group("gloo")
+    cfg = tiny_cfg(method="steps", sie_init="scratch", engine={"max_steps": 2, "ckpt_every": 2})
+    from stages.methods.steps import STEPSTask
+
+    torch.manual_seed(0)
+    task = STEPSTask(cfg, day_prior=_prior(cfg))
+    Trainer(task, cfg.engine, out, TinyTriplets(4, dark=0.3), logger="none", progress=False).fit()
+    # parameters only: BatchNorm running statistics are broadcast from rank 0 at each forward and
+    # then updated locally, so after the last step they differ by one rank-local update
+    torch.save({n: dict(m.named_parameters()) for n, m in task.modules().items()},
+               Path(out) / f"steps{dist.get_rank()}.pt")
+    dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_steps_trains_under_two_gloo_processes(tmp_path):
+    """The STEPS task calls the DDP-wrapped SIE twice per forward (stage 1 on the sources, all
+    stages on the target): DDP must accept it and both ranks must end identical."""
+    out = tmp_path / "ddp_steps"
+    _launch(out, "steps")
+    r0 = torch.load(out / "steps0.pt", weights_only=True)
+    r1 = torch.load(out / "steps1.pt", weights_only=True)
+    initial = _fresh_sie_parameters()
+    assert any(not torch.equal(v, initial[k]) for k, v in r0["sie"].items()), "the joint SIE did not train"
+    for name, sd in r0.items():
+        for k, v in sd.items():
+            assert torch.equal(v, r1[name][k]), f"{name}.{k} differs across ranks"
+
+
+def _fresh_sie_parameters() -> dict:
+    from test_methods_config import tiny_cfg
+
+    from stages.methods.steps import STEPSTask
+    from test_methods_tasks import _prior
+
+    cfg = tiny_cfg(method="steps", sie_init="scratch")
+    torch.manual_seed(0)
+    return dict(STEPSTask(cfg, day_prior=_prior(cfg)).modules()["sie"].named_parameters())
+
+
 if __name__ == "__main__":
-    _worker(sys.argv[1])
+    (_steps_worker if sys.argv[2:] == ["steps"] else _worker)(sys.argv[1])

@@ -89,7 +89,7 @@ class SIEConfig:
     weight_decay: float = field(default=3e-4, metadata={"min": 0, "help": "weight decay of the SIE group (released: 3e-4)"})
     train_frames: str = field(
         default="target",
-        metadata={"choices": ("target", "all"), "help": "frames of a triplet batch the SIE task trains on"},
+        metadata={"choices": ("target", "all"), "help": "target: all stages and the SIE loss on frame 0, stage 1 only on the sources (STEPS); all: every frame"},
     )
     crop_size: int = field(
         default=0, metadata={"min": 0, "help": "random square crop per SIE training step (0 = whole frame; 3-stage SIE is costly)"}

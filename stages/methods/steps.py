@@ -5,10 +5,12 @@ with the self-supervised illumination estimator (SIE) in front of the depth and 
 (METHOD.md sections 1-4):
 
 * every frame of the triplet (after the optional frozen denoiser) goes through the SIE as
-  grayscale: illumination x = Phi_E(gray) per stage; the enhanced colour triplet
-  I' = clamp(I / x_stage1, 0, 1) feeds the depth net, the pose net and the photometric loss;
+  grayscale: illumination x = Phi_E(gray); the enhanced colour triplet
+  I' = clamp(I / x_stage1, 0, 1) feeds the depth net, the pose net and the photometric loss
+  (the training-only stages 2-3 run on frame 0, whose loss and M_uc use them, unless
+  ``sie.train_frames: all``; see :meth:`STEPSTask.illumination`);
 * ``joint: true``: I' is not detached, so the depth losses train the SIE too, and the SIE's
-  own loss (fidelity + 24-neighbour smoothness over its stages, on all frames) is added with
+  own loss (fidelity + 24-neighbour smoothness over its stages) is added with
   ``loss.sie_weight`` (S_weight, 0.15 nuScenes); the SIE is its own param group (weight
   decay ``sie.weight_decay`` = 3e-4, lr ``sie.lr``) in optimiser G.
   ``joint: false`` ("separate" in the ablation): the SIE is loaded from the pretrain_sie
@@ -67,17 +69,39 @@ class STEPSTask(RNWTask):
         (B, 1, H, W)}."""
         raw = preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))
         b, f = raw.shape[:2]
+        with torch.set_grad_enabled(self.cfg.joint and torch.is_grad_enabled()):
+            out, x1 = self.illumination(raw)
         flat = raw.reshape(b * f, *raw.shape[2:])
-        gray = to_gray(flat)
-        sie = self.nets["sie"]
-        if self.cfg.joint:
-            out = sie(gray)
+        enhanced = enhance(flat, x1.reshape(b * f, *x1.shape[2:])).reshape(raw.shape)
+        if self._target_only(f):
+            mask_x = out.mask_illumination
         else:
-            with torch.no_grad():
-                out = sie(gray)
-        enhanced = enhance(flat, out.illumination[0]).reshape(raw.shape)
-        mask_x = out.mask_illumination.reshape(b, f, *out.mask_illumination.shape[1:])[:, 0]
+            mask_x = out.mask_illumination.reshape(b, f, *out.mask_illumination.shape[1:])[:, 0]
         return {"frames": enhanced, "raw": raw, "sie": out, "mask_illumination": mask_x}
+
+    def _target_only(self, num_frames: int) -> bool:
+        return self.cfg.sie.train_frames == "target" and num_frames > 1
+
+    def illumination(self, raw: torch.Tensor):
+        """The SIE on the frames (B, F, 3, H, W): (SIEOutput for its loss and M_uc, stage-1
+        illumination (B, F, 1, H, W) for the enhancement).
+
+        ``sie.train_frames: target`` (default, as in pretrain_sie): all stages on frame 0 only
+        (its loss and its stage-3 illumination for M_uc are all the method uses), stage 1 alone
+        on the sources (their enhancement), which makes the training-only self-calibration
+        three times cheaper. ``all``: all stages on every frame, the SIE loss over all frames.
+        The DDP-wrapped SIE is called so that its last call covers every parameter.
+        """
+        b, f = raw.shape[:2]
+        sie = self.nets["sie"]
+        gray = to_gray(raw.reshape(b * f, *raw.shape[2:])).reshape(b, f, 1, *raw.shape[-2:])
+        if self._target_only(f):
+            sources = sie(gray[:, 1:].reshape(b * (f - 1), *gray.shape[2:]), stages=1).illumination[0]
+            out = sie(gray[:, 0])
+            x1 = torch.cat([out.illumination[0][:, None], sources.reshape(b, f - 1, *sources.shape[1:])], dim=1)
+            return out, x1
+        out = sie(gray.reshape(b * f, *gray.shape[2:]))
+        return out, out.illumination[0].reshape(b, f, *out.illumination[0].shape[1:])
 
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
         if self.cfg.mask == "muc":
