@@ -30,10 +30,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from stages import io
-from stages.config import ConfigError, to_dict
+from stages.config import ConfigError
 from stages.datasets import carla_epe as ce
-from stages.datasets import schema, splits
+from stages.datasets import prepared, schema, splits
 
 SECTION = "prepare_carla_epe"
 
@@ -69,9 +68,7 @@ class PrepareCarlaEpeConfig:
                 f"{section}.width/height: {self.width}x{self.height} is larger than the resized "
                 f"{self.resize_width}x{self.resize_height}"
             )
-        for key in ("width", "height"):
-            if getattr(self, key) % 32:
-                raise ConfigError(f"{section}.{key}: {getattr(self, key)} must be a multiple of 32 (the depth network downsamples by 32)")
+        prepared.check_stored_size(self, section)
 
 
 @dataclass
@@ -164,7 +161,7 @@ def run(cfg: PrepareCarlaEpeConfig, src_dir: str, out_dir: str) -> dict:
             ce.depth_path(seq.folder, frame, cfg.depth_dir, cfg.depth_format)
 
     out = schema.reset_dataset_dir(out_dir)
-    entries: dict[str, list] = {name: [] for name in schema.SPLITS}
+    split_lists = prepared.SplitLists()
     n_frames = 0
     order = {"test": 0, "val": 1, "train": 2}
     for seq in tqdm(sorted(seqs, key=lambda s: order[s.role]), desc="prepare_carla_epe", unit="seq"):
@@ -182,7 +179,7 @@ def run(cfg: PrepareCarlaEpeConfig, src_dir: str, out_dir: str) -> dict:
                                depth=_resize_crop(cfg, depth, cv2.INTER_NEAREST_EXACT))
         schema.write_sequence_meta(out, seq.name, schema.SequenceMeta(
             condition=seq.condition,
-            K=tuple(tuple(float(v) for v in row) for row in K),
+            K=prepared.K_tuple(K),
             frames=tuple(seq.frames),
             fps=cfg.fps,
             layers=("depth",),
@@ -190,33 +187,23 @@ def run(cfg: PrepareCarlaEpeConfig, src_dir: str, out_dir: str) -> dict:
         ))
         n_frames += len(seq.frames)
         if seq.role == "train":
-            entries[f"{seq.condition}_train"] += [(seq.name, f) for f in seq.frames[1:-1]]
+            split_lists.add_train(seq.condition, seq.name, seq.frames)
         else:
-            entries[f"night_{seq.role}"] += [(seq.name, f) for f in seq.frames[::cfg.eval_stride]]
-    for name, split_entries in entries.items():
-        schema.write_split(out, name, split_entries)
+            split_lists.add(f"night_{seq.role}", seq.name, seq.frames[::cfg.eval_stride])
+    test_seqs = [s.name for s in seqs if s.role == "test"]
+    val_seqs = [s.name for s in seqs if s.role == "val"]
     summary = {
-        "dataset": str(out),
         "sequences": len(seqs),
         "frames": n_frames,
-        "splits": {k: len(v) for k, v in entries.items()},
-        "test_sequences": [s.name for s in seqs if s.role == "test"],
-        "val_sequences": [s.name for s in seqs if s.role == "val"],
+        "test_sequences": test_seqs,
+        "val_sequences": val_seqs,
         "native_size": [native_w, native_h],
         "K": K.tolist(),
-        "size": [cfg.width, cfg.height],
-        "seconds": round(time.time() - start, 2),
     }
-    io.write_json(out / "prepare.json", {"config": to_dict(cfg), "summary": summary})
     left, top = crop_box(cfg)
-    schema.write_dataset_info(out, schema.DatasetInfo(
-        name=cfg.name,
+    return prepared.finish_prepared(
+        out, cfg, split_lists, summary,
         source=f"CARLA-EPE at {src.name} (native {native_w}x{native_h}, fov {cfg.fov_deg} deg)",
-        height=cfg.height,
-        width=cfg.width,
-        depth_cap_m=cfg.depth_cap_m,
         notes=(f"resize {cfg.resize_width}x{cfg.resize_height} then centre crop at ({left}, {top}); dense GT "
-               f"(nearest resize), sky at 1000 m; test {summary['test_sequences']}, val {summary['val_sequences']}"),
-    ))
-    schema.finish_dataset_dir(out)
-    return summary
+               f"(nearest resize), sky at 1000 m; test {test_seqs}, val {val_seqs}"),
+        start=start)

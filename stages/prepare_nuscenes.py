@@ -38,10 +38,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from stages import io
-from stages.config import ConfigError, to_dict
+from stages.config import ConfigError
 from stages.datasets import nuscenes as nk
-from stages.datasets import schema, splits
+from stages.datasets import prepared, schema, splits
 
 SECTION = "prepare_nuscenes"
 
@@ -90,9 +89,7 @@ class PrepareNuScenesConfig:
             raise ConfigError(
                 f"{section}.crop_top + height = {self.crop_top + self.height} exceeds resize_height {self.resize_height}"
             )
-        for key in ("width", "height"):
-            if getattr(self, key) % 32:
-                raise ConfigError(f"{section}.{key}: {getattr(self, key)} must be a multiple of 32 (the depth network downsamples by 32)")
+        prepared.check_stored_size(self, section)
 
 
 @dataclass
@@ -289,7 +286,7 @@ def _write_sequence(cfg: PrepareNuScenesConfig, nusc, out: Path, seq: _Sequence)
     fps = 1e6 / float(np.median(np.diff(stamps))) if len(stamps) > 1 else (2.0 if cfg.frames == "keyframes" else 12.0)
     schema.write_sequence_meta(out, seq.name, schema.SequenceMeta(
         condition=seq.condition,
-        K=tuple(tuple(float(v) for v in row) for row in K),
+        K=prepared.K_tuple(K),
         frames=tuple(frames),
         fps=round(fps, 3),
         layers=("lidar",) if seq.lidar else (),
@@ -336,40 +333,21 @@ def run(cfg: PrepareNuScenesConfig, src_dir: str, out_dir: str) -> dict:
             raise nk.NuScenesError(f"nothing left for {need[0]}_{need[1]} after skipping missing files: {skipped[:3]}")
 
     out = schema.reset_dataset_dir(out_dir)
-    entries: dict[str, list] = {name: [] for name in schema.SPLITS}
+    split_lists = prepared.SplitLists()
     n_frames = 0
     for seq in tqdm(kept, desc="prepare_nuscenes", unit="seq"):
         n_frames += _write_sequence(cfg, nusc, out, seq)
         frames = [str(sd["timestamp"]) for sd in seq.records]
         if seq.role == "train":
-            entries[f"{seq.condition}_train"] += [(seq.name, f) for f in frames[1:-1]]
-        elif seq.role == "val":
-            entries["night_val"] += [(seq.name, frames[i]) for i in seq.eval_index]
+            split_lists.add_train(seq.condition, seq.name, frames)
         else:
-            entries[f"{seq.condition}_test"] += [(seq.name, frames[i]) for i in seq.eval_index]
-    for name, split_entries in entries.items():
-        schema.write_split(out, name, split_entries)
-    summary = {
-        "dataset": str(out),
-        "version": cfg.version,
-        "sequences": len(kept),
-        "frames": n_frames,
-        "splits": {k: len(v) for k, v in entries.items()},
-        **notes,
-        "skipped": skipped,
-        "size": [cfg.width, cfg.height],
-        "seconds": round(time.time() - start, 2),
-    }
-    io.write_json(out / "prepare.json", {"config": to_dict(cfg), "summary": summary})
-    schema.write_dataset_info(out, schema.DatasetInfo(
-        name=cfg.name,
+            split = "night_val" if seq.role == "val" else f"{seq.condition}_test"
+            split_lists.add(split, seq.name, [frames[i] for i in seq.eval_index])
+    summary = {"version": cfg.version, "sequences": len(kept), "frames": n_frames, **notes, "skipped": skipped}
+    return prepared.finish_prepared(
+        out, cfg, split_lists, summary,
         source=f"nuScenes {cfg.version} {cfg.camera} via nuscenes-devkit {nk.DEVKIT_VERSION}",
-        height=cfg.height,
-        width=cfg.width,
-        depth_cap_m=cfg.depth_cap_m,
         notes=(f"resize {cfg.resize_width}x{cfg.resize_height} then crop at ({cfg.crop_left}, {cfg.crop_top}); "
                f"GT: LIDAR_TOP projected (nearest point per pixel, min depth {cfg.min_depth_m} m); "
                f"splits: {notes['protocol']}; night_val scenes {notes['night_val_scenes']}"),
-    ))
-    schema.finish_dataset_dir(out)
-    return summary
+        start=start)

@@ -31,10 +31,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from stages import io
-from stages.config import ConfigError, to_dict
+from stages.config import ConfigError
 from stages.datasets import robotcar as rc
-from stages.datasets import schema, splits
+from stages.datasets import prepared, schema, splits
 
 SECTION = "prepare_robotcar"
 
@@ -74,9 +73,7 @@ class PrepareRobotCarConfig:
         w, h = rc.NATIVE_SIZE
         if self.crop_width > w or self.crop_height > h:
             raise ConfigError(f"{section}.crop_width/crop_height: {self.crop_width}x{self.crop_height} exceeds the native {w}x{h}")
-        for key in ("width", "height"):
-            if getattr(self, key) % 32:
-                raise ConfigError(f"{section}.{key}: {getattr(self, key)} must be a multiple of 32 (the depth network downsamples by 32)")
+        prepared.check_stored_size(self, section)
 
 
 @dataclass
@@ -209,7 +206,7 @@ def run(cfg: PrepareRobotCarConfig, src_dir: str, out_dir: str) -> dict:
     seqs, val_idx = plan(cfg, src, skipped)
 
     out = schema.reset_dataset_dir(out_dir)
-    entries: dict[str, list] = {name: [] for name in schema.SPLITS}
+    split_lists = prepared.SplitLists()
     n_frames = 0
     for seq in tqdm(seqs, desc="prepare_robotcar", unit="seq"):
         image_dir = src / seq.session / cfg.image_dir
@@ -222,7 +219,7 @@ def run(cfg: PrepareRobotCarConfig, src_dir: str, out_dir: str) -> dict:
             schema.write_frame(out, seq.name, ts, rgb, lidar=lidar)
         schema.write_sequence_meta(out, seq.name, schema.SequenceMeta(
             condition=seq.condition,
-            K=tuple(tuple(float(v) for v in row) for row in K),
+            K=prepared.K_tuple(K),
             frames=tuple(seq.frames),
             fps=cfg.fps,
             layers=("lidar",) if seq.gt else (),
@@ -231,35 +228,23 @@ def run(cfg: PrepareRobotCarConfig, src_dir: str, out_dir: str) -> dict:
         ))
         n_frames += len(seq.frames)
         if seq.role == "train":
-            entries[f"{seq.condition}_train"] += [(seq.name, f) for f in seq.frames[1:-1]]
+            split_lists.add_train(seq.condition, seq.name, seq.frames)
         elif seq.role == "val":
-            entries["night_val"] += [(seq.name, f) for f in seq.frames[::cfg.val_stride]]
+            split_lists.add("night_val", seq.name, seq.frames[::cfg.val_stride])
         else:
-            entries[f"{seq.condition}_test"] += [(seq.name, f) for f in seq.frames]
-    for name, split_entries in entries.items():
-        schema.write_split(out, name, split_entries)
+            split_lists.add(f"{seq.condition}_test", seq.name, seq.frames)
     summary = {
-        "dataset": str(out),
         "sequences": len(seqs),
         "frames": n_frames,
-        "splits": {k: len(v) for k, v in entries.items()},
         "night_val_chunks": val_idx,
         "night_val_has_gt": any(s.role == "val" and s.gt for s in seqs),
         "K": K.tolist(),
         "skipped": skipped,
-        "size": [cfg.width, cfg.height],
-        "seconds": round(time.time() - start, 2),
     }
-    io.write_json(out / "prepare.json", {"config": to_dict(cfg), "summary": summary})
     left, top = crop_box(cfg)
-    schema.write_dataset_info(out, schema.DatasetInfo(
-        name=cfg.name,
+    return prepared.finish_prepared(
+        out, cfg, split_lists, summary,
         source=f"Oxford RobotCar {cfg.day_session} (day), {cfg.night_session} (night), left stereo camera",
-        height=cfg.height,
-        width=cfg.width,
-        depth_cap_m=cfg.depth_cap_m,
         notes=(f"centre crop {cfg.crop_width}x{cfg.crop_height} at ({left}, {top}) then resize; GT resampled to the "
                f"stored grid, nearest return per pixel; night_val chunks {val_idx}"),
-    ))
-    schema.finish_dataset_dir(out)
-    return summary
+        start=start)
