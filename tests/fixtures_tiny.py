@@ -9,8 +9,9 @@
 * layers: dense ``depth`` (metres), sparse ``lidar`` (every third row of the dense depth),
   and for the night sequence ``regions`` (labels from the luminance thresholds of
   :mod:`stages.evaluation.regions`) and ``day_rgb`` (the same view lit by day).
-* splits: the night frames in night_train / night_val / night_test, the day frames in
-  day_train / day_test.
+* splits: every night frame in night_val / night_test and every day frame in day_test;
+  night_train / day_train list the interior frames only (as every prepare stage writes them:
+  a training target needs both neighbours).
 
 Everything is deterministic (seeded) and takes well under a second.
 """
@@ -126,7 +127,7 @@ def make_tiny_dataset(
         schema.write_poses(root, seq, poses)
     night = [("night_000", f) for f in frames]
     day = [("day_000", f) for f in frames]
-    for split, entries in (("night_train", night), ("night_val", night), ("night_test", night),
-                           ("day_train", day), ("day_test", day)):
+    for split, entries in (("night_train", night[1:-1]), ("night_val", night), ("night_test", night),
+                           ("day_train", day[1:-1]), ("day_test", day)):
         schema.write_split(root, split, entries)
     return root

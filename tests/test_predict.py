@@ -14,7 +14,6 @@ import torch
 from fixtures_tiny import make_tiny_dataset
 from stages import io, train
 from stages.config import ConfigError, build, deep_merge
-from stages.datasets import schema
 from stages.methods.config import TrainStageConfig
 from stages.methods.predictor import load_predictor
 from stages.predict import PredictError, collect_inputs, colorize_depth, main, predict
@@ -38,7 +37,6 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
     on a 3-frame tiny dataset, through the real train stage."""
     root = tmp_path_factory.mktemp("predict_ckpt")
     data = make_tiny_dataset(root / "data", height=NET, width=NET, n_frames=3)
-    schema.write_split(data, "night_train", [("night_000", "000001")])  # the one frame with both neighbours
     out = {}
     for method, extra in (("md2", {}), ("steps", {"sie_init": "scratch", "mask": "muc", "loss": {"gan_weight": 0.0}})):
         cfg = build(TrainStageConfig, deep_merge(TINY, {"method": method, **extra}), "test")
