@@ -6,6 +6,7 @@
 #   make repro                      = dvc repro report   (main job on the current profile)
 #   dvc repro prepare_nuscenes      (real data: see docs/datasets.md)
 #   dvc exp run -S train_night.steps.loss.sie_weight=0.1
+#   dvc exp run -S 'denoised_night_methods=[steps_dn]'   (adds train_denoiser + the denoised STEPS)
 #
 # The prepare_* stages read folders outside the repo (not hashed by DVC: they are the
 # user's read-only copies of nuScenes, RobotCar, CARLA-EPE); they run only when `data.dir`
@@ -184,6 +185,67 @@ stages:
             x: step
             cache: false
 
+  train_denoiser:
+    cmd: >-
+      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_denoiser.ipynb artifacts/notebooks/train_denoiser.ipynb
+      -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/train_denoiser
+    deps:
+      - notebooks/train_denoiser.ipynb
+      - stages/train.py
+      - stages/enhance/denoiser.py
+      - stages/training
+      - ${data.dir}
+    params:
+      - train_common
+      - train_denoiser
+    outs:
+      - artifacts/train_denoiser/checkpoints
+      - artifacts/train_denoiser/summary.json:
+          cache: false
+      - artifacts/notebooks/train_denoiser.ipynb:
+          cache: false
+    plots:
+      - artifacts/train_denoiser/dvclive/plots/metrics:
+          x: step
+          cache: false
+
+  # The variants with `denoise: true` (none in the default profile): the same training as
+  # train_night, on frames passed through the frozen train_denoiser model first.
+  train_night_denoised:
+    foreach: ${denoised_night_methods}
+    do:
+      cmd: >-
+        mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_night.ipynb artifacts/notebooks/train_night_${item}.ipynb
+        -p params_path params.yaml -p variant ${item} -p data_dir ${data.dir}
+        -p out_dir artifacts/train_night/${item}
+        -p day_checkpoint artifacts/train_day/checkpoints/best.pt
+        -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+        -p denoiser_checkpoint artifacts/train_denoiser/checkpoints/best.pt
+      deps:
+        - notebooks/train_night.ipynb
+        - stages/train.py
+        - stages/methods
+        - stages/depth
+        - stages/enhance
+        - stages/training
+        - ${data.dir}
+        - artifacts/train_day/checkpoints
+        - artifacts/pretrain_sie/checkpoints
+        - artifacts/train_denoiser/checkpoints
+      params:
+        - train_common
+        - train_night.${item}
+      outs:
+        - artifacts/train_night/${item}/checkpoints
+        - artifacts/train_night/${item}/summary.json:
+            cache: false
+        - artifacts/notebooks/train_night_${item}.ipynb:
+            cache: false
+      plots:
+        - artifacts/train_night/${item}/dvclive/plots/metrics:
+            x: step
+            cache: false
+
   evaluate:
     cmd: >-
       mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/evaluate.ipynb artifacts/notebooks/evaluate.ipynb
@@ -195,12 +257,14 @@ stages:
       - stages/evaluate.py
       - stages/evaluation
       - stages/methods
+      - stages/pipeline.py
       - ${data.dir}
       - artifacts/train_day/checkpoints
       - artifacts/train_night
     params:
       - evaluate
       - night_methods
+      - denoised_night_methods
     outs:
       - artifacts/predictions/${data.name}
       - artifacts/notebooks/evaluate.ipynb:

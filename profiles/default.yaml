@@ -3,6 +3,8 @@
 data: {name: synthnight, dir: data/synthnight}
 raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
 night_methods: [md2, he, rnw, steps]
+# variants with denoise: true (stage train_night_denoised, after train_denoiser); none by default
+denoised_night_methods: []
 generate:
   seed: 0
   height: 96
@@ -188,6 +190,13 @@ train_night:
     mask: none
     joint: false
     sie_init: pretrained
+    loss: {static_mask: true}
+  steps_denoise:
+    method: steps
+    mask: muc
+    joint: true
+    sie_init: pretrained
+    denoise: true
     loss: {static_mask: true}
 evaluate:
   cap_m: null

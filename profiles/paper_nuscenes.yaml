@@ -1,6 +1,8 @@
 # Paper profile for nuscenes (overlay on default.yaml): the release's hyper-parameters (GPU).
 # Prepare the data first: see docs/datasets.md.
 data: {name: nuscenes, dir: data/nuscenes}
+# the paper's nuScenes STEPS row uses denoised frames (AbsRel 0.292; 0.303 without)
+denoised_night_methods: [steps_denoise]
 train_common:
   init: day
   model: {encoder_layers: 50, encoder_width: 1.0, pose_layers: 18, pose_width: 1.0, num_scales: 5, min_depth: 0.1,

@@ -30,6 +30,10 @@ train_night:
     engine: {max_steps: 2}
   steps_separate:
     engine: {max_steps: 2}
+  steps_denoise:
+    engine: {max_steps: 2}
+# the smoke DAG runs the denoised branch too (train_denoiser, train_night_denoised)
+denoised_night_methods: [steps_denoise]
 baselines: {figure_frames: 1}
 evaluate: {max_images: 3, save_predictions: 1}
 report: {figure_frames: 1}

@@ -149,8 +149,17 @@ SPECS: tuple[NotebookSpec, ...] = (
         "train_night.<variant>",
         {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps",
          "day_checkpoint": "artifacts/train_day/checkpoints/best.pt",
-         "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt"},
+         "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
+         "denoiser_checkpoint": ""},
         variant="steps",
+    ),
+    _train_spec(
+        "train_denoiser", "Train the blind-spot denoiser",
+        "The self-supervised blind-spot denoiser (AP-BSN style: pixel-shuffle downsampling, "
+        "centre-masked convolutions) on night frames, no clean images needed. Variants with "
+        "`denoise: true`, listed in `denoised_night_methods`, pass their night frames through it, "
+        "frozen, before anything else.",
+        "train_denoiser", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_denoiser"},
     ),
     NotebookSpec(
         stage="evaluate",

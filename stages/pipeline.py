@@ -100,21 +100,44 @@ def run_stage(stage: str, cfg: Any, **paths: Any) -> Any:
 
 def trained_checkpoints(params_path: str | os.PathLike = "params.yaml", root: str | os.PathLike = "artifacts") -> dict[str, str]:
     """The depth checkpoints the evaluate stage scores: ``day`` (the train_day prior) and each
-    method listed in ``night_methods`` of params.yaml, by the paths dvc.yaml gives them."""
+    variant listed in ``night_methods`` (stage train_night) or ``denoised_night_methods``
+    (stage train_night_denoised) of params.yaml, by the paths dvc.yaml gives them.
+
+    Raises:
+        ConfigError: a list is malformed, names a variant without a ``train_night`` section,
+            names a variant twice, or puts a ``denoise: true`` variant in ``night_methods``
+            (whose stage passes no denoiser) or a ``denoise: false`` one in
+            ``denoised_night_methods``.
+    """
     from pathlib import Path
 
+    from stages.config import deep_merge
+
     params = read_params(params_path)
-    methods = params.get("night_methods")
-    if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
-        raise ConfigError(f"{params_path}: night_methods must be a list of variant names, got {methods!r}")
-    unknown = [m for m in methods if m not in (params.get("train_night") or {})]
-    if unknown:
-        raise ConfigError(f"{params_path}: night_methods {unknown} have no section under train_night")
+    variants = params.get("train_night") or {}
+    lists = {}
+    for key in ("night_methods", "denoised_night_methods"):
+        methods = params.get(key, [] if key == "denoised_night_methods" else None)
+        if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
+            raise ConfigError(f"{params_path}: {key} must be a list of variant names, got {methods!r}")
+        unknown = [m for m in methods if m not in variants]
+        if unknown:
+            raise ConfigError(f"{params_path}: {key} {unknown} have no section under train_night")
+        for m in methods:
+            denoise = bool(deep_merge(params.get("train_common") or {}, variants[m] or {}).get("denoise", False))
+            if denoise != (key == "denoised_night_methods"):
+                other = "denoised_night_methods" if denoise else "night_methods"
+                raise ConfigError(f"{params_path}: {key} lists {m!r}, whose train_night.{m}.denoise is "
+                                  f"{str(denoise).lower()}: list it under {other}")
+        lists[key] = methods
+    every = lists["night_methods"] + lists["denoised_night_methods"]
+    repeated = sorted({m for m in every if every.count(m) > 1})
+    if repeated:
+        raise ConfigError(f"{params_path}: {repeated} listed more than once in night_methods / denoised_night_methods")
     root = Path(root)
     out = {"day": str(root / "train_day" / "checkpoints" / "best.pt")}
-    out.update({m: str(root / "train_night" / m / "checkpoints" / "best.pt") for m in methods})
+    out.update({m: str(root / "train_night" / m / "checkpoints" / "best.pt") for m in every})
     return out
-
 
 
 def main(argv: list[str] | None = None) -> int:

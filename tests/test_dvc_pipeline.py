@@ -49,12 +49,18 @@ def test_smoke_dag_end_to_end(tmp_path):
     assert "Running stage 'generate'" in out and "Running stage 'report'" in out
 
     results = (repo / "artifacts/report/results.md").read_text()
-    for row in ("sanity_constant", "sanity_ground_plane", "md2", "steps"):
+    for row in ("sanity_constant", "sanity_ground_plane", "md2", "steps", "steps_denoise"):
         assert row in results, row
+    # the smoke profile lists steps_denoise under denoised_night_methods: its frames went
+    # through the train_denoiser model
+    assert "Running stage 'train_denoiser'" in out and "Running stage 'train_night_denoised@steps_denoise'" in out
+    denoised = json.loads((repo / "artifacts/train_night/steps_denoise/summary.json").read_text())
+    assert denoised["method"] == "steps"
     metrics = json.loads((repo / "artifacts/metrics/synthnight/steps.json").read_text())
     assert metrics["night_test"]["dense"]["protocol"]["gt_kind"] == "dense"
     assert (repo / "artifacts/train_day/dvclive/plots/metrics").is_dir()
-    for stage in ("generate", "baselines", "train_day", "train_night_steps", "evaluate", "report"):
+    for stage in ("generate", "baselines", "train_day", "train_night_steps", "train_denoiser",
+                  "train_night_steps_denoise", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage
 
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], repo)

@@ -84,6 +84,27 @@ def test_trained_checkpoints_follow_night_methods(tmp_path):
         pipeline.trained_checkpoints(path)
 
 
+@pytest.mark.parametrize("plain, denoised, error", [
+    (["md2", "steps"], ["steps_denoise"], None),
+    (["md2", "steps_denoise"], [], r"night_methods lists 'steps_denoise', whose train_night.steps_denoise.denoise is "
+                                   r"true: list it under denoised_night_methods"),
+    (["md2"], ["steps"], r"denoised_night_methods lists 'steps'.*denoise is false: list it under night_methods"),
+    (["md2", "md2"], [], r"\['md2'\] listed more than once"),
+])
+def test_denoised_variants_have_their_own_list(tmp_path, plain, denoised, error):
+    params = profiles.render("default")
+    params["night_methods"], params["denoised_night_methods"] = plain, denoised
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    if error:
+        with pytest.raises(ConfigError, match=error):
+            pipeline.trained_checkpoints(path)
+    else:
+        ckpts = pipeline.trained_checkpoints(path, "artifacts")
+        assert list(ckpts) == ["day", *plain, *denoised]
+        assert ckpts["steps_denoise"] == "artifacts/train_night/steps_denoise/checkpoints/best.pt"
+
+
 def test_dvc_yaml_stage_notebooks_exist():
     dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
     for name, stage in dvc["stages"].items():
