@@ -10,9 +10,17 @@ threads, before and after the network timings). Ratios printed: optimised vs pla
 vs matmul, and fps vs the authors' release (~7 fps at 96x320, ~0.68 fps at 384x768, for
 enhancement + ResNet-50 depth; these networks are depth only).
 
-The two paths are timed interleaved (plain, optimised, plain, ...) so that load from other
-processes hits both alike; the machine is shared, so figures are noisy: rerun, compare the
-ratios, and look at the load average printed at the start and the end.
+The paths are timed in alternating blocks (5 calls of plain, 5 of train, 5 of optimised,
+5 of the STEPS pipeline, then again) so that load from other processes hits all alike, while
+each block measures the steady state of back-to-back calls, as in video inference (timing
+single calls interleaved measured the switch between networks too: ResNet-50 96x320, optimised
+74 ms interleaved against 51 ms back to back, idle machine). The machine is shared, so figures
+are noisy: rerun, compare the ratios, and look at the load average printed at the start and
+the end.
+
+"steps" is the whole STEPS inference path of :class:`stages.methods.predictor.Predictor`
+(grayscale, SIE stage-1 illumination, enhancement I / x, optimised depth net): the figure to
+compare with the release's frame rate, which includes its enhancer.
 
 OpenMP wait policy: unless the environment sets ``OMP_WAIT_POLICY``, this script sets it to
 PASSIVE before importing torch. With the default (spinning) policy and 2 threads on a 2-core
@@ -115,19 +123,38 @@ def transposed_border_flops(inference_net, x) -> int:
     return sum(extra)
 
 
-def interleaved_medians(fns, device, warmup: int, repeats: int) -> list[float]:
+def blocked_medians(fns, device, warmup: int, repeats: int, block: int = 5) -> list[float]:
+    """Median seconds per call of each of ``fns``, timed in alternating blocks of ``block``
+    back-to-back calls until each has ``repeats`` timings (see the module docstring)."""
     for fn in fns:
         for _ in range(warmup):
             fn()
     sync(device)
-    times = [[] for _ in fns]
-    for _ in range(repeats):
+    times: list[list[float]] = [[] for _ in fns]
+    while len(times[0]) < repeats:
         for i, fn in enumerate(fns):
-            t = time.perf_counter()
-            fn()
-            sync(device)
-            times[i].append(time.perf_counter() - t)
+            for _ in range(min(block, repeats - len(times[i]))):
+                t = time.perf_counter()
+                fn()
+                sync(device)
+                times[i].append(time.perf_counter() - t)
     return [statistics.median(t) for t in times]
+
+
+def steps_predictor(net: DepthNet, inference_net, layers: int, width: float, h: int, w: int, device):
+    """The STEPS inference path (:class:`Predictor`, no M_uc) at h x w around ``inference_net``
+    (the optimised copy of ``net``), with an untrained SIE (the weights do not change the cost)."""
+    from stages.config import build
+    from stages.methods.common import build_sie
+    from stages.methods.config import TrainStageConfig
+    from stages.methods.predictor import Predictor
+
+    cfg = build(TrainStageConfig, {"method": "steps", "init": "scratch", "sie_init": "scratch",
+                                   "model": {"encoder_layers": layers, "encoder_width": width},
+                                   "data": {"height": h, "width": w}}, "bench")
+    pred = Predictor(cfg, net, build_sie(cfg.sie), device=device, fast=False, with_mask=False)
+    pred.depth = inference_net  # the same optimised copy as the "fast" column
+    return pred
 
 
 def train_step_bench(names, sizes, device, args) -> int:
@@ -150,7 +177,7 @@ def train_step_bench(names, sizes, device, args) -> int:
                     sum(d.mean() for d in net(x)).backward()
                 return run
 
-            t_lit, t_fast = interleaved_medians([step(literal), step(fast)], device, args.warmup, args.repeats)
+            t_lit, t_fast = blocked_medians([step(literal), step(fast)], device, args.warmup, args.repeats)
             print(f"{name:8s} {h:>3d}x{w:<4d} | {t_lit * 1e3:10.1f} | {t_fast * 1e3:11.1f} | {t_lit / t_fast:6.2f}x",
                   flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
@@ -194,7 +221,7 @@ def main(argv=None) -> int:
     print(f"fp32 matmul 2048^3: {peak0:.0f} GFLOP/s (in-run baseline)")
     header = (f"{'net':8s} {'size':>8s} | {'plain ms':>9s} {'fps':>6s} {'GFLOP':>6s} {'GF/s':>5s} | "
               f"{'train ms':>8s} | {'fast ms':>8s} {'fps':>6s} {'GFLOP':>6s} {'GF/s':>5s} {'eqGF/s':>6s} | "
-              f"{'speedup':>7s} {'vs rel.':>7s}")
+              f"{'speedup':>7s} | {'steps ms':>8s} {'fps':>6s} {'vs rel.':>7s}")
     print(header)
     print("-" * len(header))
     rows = []
@@ -224,18 +251,26 @@ def main(argv=None) -> int:
             def optimised():
                 return fast(x)
 
+            predictor = steps_predictor(net, fast, layers, width, h, w, device)
+
+            def steps_path():
+                return predictor(x)
+
             with torch.inference_mode():
                 err = float((plain()[0] - optimised()[0]).abs().max())
             f_plain = count_flops(plain)
             f_fast = count_flops(lambda: twin(x)) - transposed_border_flops(twin, x)
-            t_plain, t_train, t_fast = interleaved_medians([plain, train, optimised], device, args.warmup,
-                                                           args.repeats)
+            t_plain, t_train, t_fast, t_steps = blocked_medians([plain, train, optimised, steps_path], device,
+                                                                args.warmup, args.repeats)
             gf_plain, gf_fast = f_plain / t_plain / 1e9, f_fast / t_fast / 1e9
+            with torch.inference_mode():
+                assert torch.equal(predictor(x)["disp"], fast(predictor(x)["enhanced"])[0])
             release = RELEASE_FPS.get((h, w)) if name == "r50" else None
-            vs_release = f"{(1 / t_fast) / release:6.2f}x" if release else "      -"
+            vs_release = f"{(1 / t_steps) / release:6.2f}x" if release else "      -"
             print(f"{name:8s} {h:>3d}x{w:<4d} | {t_plain * 1e3:9.1f} {1 / t_plain:6.2f} {f_plain / 1e9:6.2f} "
                   f"{gf_plain:5.0f} | {t_train * 1e3:8.1f} | {t_fast * 1e3:8.1f} {1 / t_fast:6.2f} {f_fast / 1e9:6.2f} "
-                  f"{gf_fast:5.0f} {f_plain / t_fast / 1e9:6.0f} | {t_plain / t_fast:6.2f}x {vs_release}"
+                  f"{gf_fast:5.0f} {f_plain / t_fast / 1e9:6.0f} | {t_plain / t_fast:6.2f}x | "
+                  f"{t_steps * 1e3:8.1f} {1 / t_steps:6.2f} {vs_release}"
                   f"   (max |diff| {err:.1e})", flush=True)
             rows.append((name, h, w, gf_fast))
     peak1 = matmul_gflops(device)
@@ -247,7 +282,8 @@ def main(argv=None) -> int:
     print("plain: release forward computed literally, all 5 scales; train: DepthNet default "
           "(exact sub-pixel up-convs), all scales; fast: fuse_for_inference(), scale 0. GF/s: FLOPs "
           "executed per second; eqGF/s: the plain network's FLOPs per second of the fast path; "
-          "vs rel.: fast fps over the release's (which includes the enhancer).")
+          "steps: the STEPS inference path (SIE stage 1 + enhancement + fast depth, the Predictor); "
+          "vs rel.: its fps over the release's (which includes the enhancer).")
     return 0
 
 

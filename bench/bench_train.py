@@ -1,7 +1,10 @@
-"""Training throughput of the night methods (md2, he, rnw, steps) through the real engine.
+"""Training throughput of every trained stage through the real engine: the night methods
+(md2, he, rnw, steps; ``train_day`` is md2 on day frames, the same cost), ``pretrain_sie``
+and ``train_denoiser``.
 
 For each variant the stage config is the default profile's (``train_common`` merged with
-``train_night.<variant>`` from profiles/default.yaml, or --profile), with
+``train_night.<variant>``, or with the ``pretrain_sie`` / ``train_denoiser`` section, from
+profiles/default.yaml, or --profile), with
 ``init: scratch`` and a random day prior / SIE so that no checkpoint is needed (the weights do
 not change the cost). Batches come from an in-memory synthetic dataset of the configured
 size (textured frames, shifted sources, a day frame), so the figure is the optimisation step
@@ -35,12 +38,14 @@ from stages.config import build, deep_merge, read_params  # noqa: E402
 from stages.datasets.schema import scale_intrinsics  # noqa: E402
 from stages.methods.common import build_depth_net, build_sie  # noqa: E402
 from stages.methods.config import TrainStageConfig  # noqa: E402
+from stages.methods.factory import build_task  # noqa: E402
 from stages.methods.monodepth2 import Monodepth2Task  # noqa: E402
 from stages.methods.rnw import RNWTask  # noqa: E402
 from stages.methods.steps import STEPSTask  # noqa: E402
 from stages.training import Trainer  # noqa: E402
 
-VARIANTS = ("md2", "he", "rnw", "steps")
+VARIANTS = ("md2", "he", "rnw", "steps", "pretrain_sie", "train_denoiser")
+STAGE_SECTIONS = ("pretrain_sie", "train_denoiser")  # variants that are whole stages
 
 
 class SyntheticTriplets(Dataset):
@@ -83,7 +88,8 @@ class StepClock:
 
 
 def variant_config(params: dict, variant: str, args: argparse.Namespace) -> TrainStageConfig:
-    merged = deep_merge(params.get("train_common", {}), params["train_night"][variant])
+    section = params[variant] if variant in STAGE_SECTIONS else params["train_night"][variant]
+    merged = deep_merge(params.get("train_common", {}), section)
     engine = {"max_steps": args.warmup + args.steps + 1, "log_every": 1, "ckpt_every": 10**6,
               "val_every": 0, "device": args.device, "num_workers": 0}
     if args.batch:
@@ -100,6 +106,8 @@ def variant_config(params: dict, variant: str, args: argparse.Namespace) -> Trai
 
 
 def build_task_for(cfg: TrainStageConfig):
+    if cfg.method in ("sie", "denoiser"):
+        return build_task(cfg)
     if cfg.method == "md2":
         return Monodepth2Task(cfg)
     prior = build_depth_net(cfg.model)
@@ -147,9 +155,11 @@ def main(argv: list[str] | None = None) -> int:
           f"ResNet-{c0.model.encoder_layers} x{c0.model.encoder_width} depth, ResNet-{c0.model.pose_layers} "
           f"x{c0.model.pose_width} pose, {c0.model.num_scales} scales; median of {args.steps} steps after "
           f"{args.warmup} warm-up")
-    print(f"{'variant':<10}{'ms/step':>10}{'samples/s':>12}{'time vs md2':>14}")
+    print(f"{'variant':<16}{'batch':>6}{'ms/step':>10}{'samples/s':>12}{'step time vs md2':>18}")
     for variant, cfg, t in rows:
-        print(f"{variant:<10}{t * 1e3:>10.0f}{cfg.engine.batch_size / t:>12.2f}{t / base:>14.2f}")
+        print(f"{variant:<16}{cfg.engine.batch_size:>6}{t * 1e3:>10.0f}{cfg.engine.batch_size / t:>12.2f}{t / base:>18.2f}")
+    print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
+          "and, with crop_size, crops)")
     return 0
 
 
