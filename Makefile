@@ -26,10 +26,13 @@ venv: $(STAMP)
 
 nuscenes: $(STAMP)
 
-# PASSIVE: OpenMP threads sleep instead of spinning while they wait, which is several times
-# faster on a 2-core machine that also runs anything else (see bench/bench_depth_latency.py).
+# PASSIVE: OpenMP threads sleep instead of spinning while they wait, about 2x faster on a
+# 2-core machine that also runs anything else, 1.15-1.5x slower on an idle one (README,
+# Benchmarks). `OMP_WAIT_POLICY=default make repro` leaves the library default.
 repro: $(STAMP)
-	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE} $(VENV)/bin/dvc repro report
+	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
+	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
+	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc repro report
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
