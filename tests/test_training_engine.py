@@ -448,3 +448,20 @@ def test_fresh_start_removes_checkpoints_of_an_earlier_run(tmp_path):
         Trainer(crashing, make_cfg(max_steps=2), tmp_path, ToyData(), logger="none", progress=False).fit()
     assert not (tmp_path / "checkpoints/best.pt").exists()
     assert not (tmp_path / "checkpoints/last.pt").exists()
+
+
+def test_deterministic_mode_is_switched_on_for_the_run_and_restored(tmp_path):
+    seen = {}
+
+    class Spy(ToyGAN):
+        def training_step(self, batch, step):
+            seen["deterministic"] = torch.are_deterministic_algorithms_enabled()
+            seen["fill"] = torch.utils.deterministic.fill_uninitialized_memory
+            return super().training_step(batch, step)
+
+    before = (torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory)
+    seed_everything(0)
+    Trainer(Spy(), make_cfg(max_steps=1, deterministic=True), tmp_path, ToyData(), logger="none", progress=False).fit()
+    # deterministic kernels, but no NaN-fill of every new tensor (a debugging aid that costs ~8%)
+    assert seen == {"deterministic": True, "fill": False}
+    assert (torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory) == before
