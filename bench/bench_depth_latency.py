@@ -264,7 +264,8 @@ def main(argv=None) -> int:
                                                                 args.warmup, args.repeats)
             gf_plain, gf_fast = f_plain / t_plain / 1e9, f_fast / t_fast / 1e9
             with torch.inference_mode():
-                assert torch.equal(predictor(x)["disp"], fast(predictor(x)["enhanced"])[0])
+                out = predictor(x)
+                assert torch.equal(out["disp"], fast(out["enhanced"])[0])
             release = RELEASE_FPS.get((h, w)) if name == "r50" else None
             vs_release = f"{(1 / t_steps) / release:6.2f}x" if release else "      -"
             print(f"{name:8s} {h:>3d}x{w:<4d} | {t_plain * 1e3:9.1f} {1 / t_plain:6.2f} {f_plain / 1e9:6.2f} "

@@ -70,21 +70,15 @@ class STEPSTask(RNWTask):
         raw = preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))
         b, f = raw.shape[:2]
         with torch.set_grad_enabled(self.cfg.joint and torch.is_grad_enabled()):
-            out, x1 = self.illumination(raw)
+            out, x1, mask_x = self.illumination(raw)
         flat = raw.reshape(b * f, *raw.shape[2:])
         enhanced = enhance(flat, x1.reshape(b * f, *x1.shape[2:])).reshape(raw.shape)
-        if self._target_only(f):
-            mask_x = out.mask_illumination
-        else:
-            mask_x = out.mask_illumination.reshape(b, f, *out.mask_illumination.shape[1:])[:, 0]
         return {"frames": enhanced, "raw": raw, "sie": out, "mask_illumination": mask_x}
 
-    def _target_only(self, num_frames: int) -> bool:
-        return self.cfg.sie.train_frames == "target" and num_frames > 1
-
     def illumination(self, raw: torch.Tensor):
-        """The SIE on the frames (B, F, 3, H, W): (SIEOutput for its loss and M_uc, stage-1
-        illumination (B, F, 1, H, W) for the enhancement).
+        """The SIE on the frames (B, F, 3, H, W): (SIEOutput for its loss, stage-1 illumination
+        (B, F, 1, H, W) for the enhancement, frame 0's last-stage illumination (B, 1, H, W)
+        for M_uc).
 
         ``sie.train_frames: target`` (default, as in pretrain_sie): all stages on frame 0 only
         (its loss and its stage-3 illumination for M_uc are all the method uses), stage 1 alone
@@ -95,13 +89,14 @@ class STEPSTask(RNWTask):
         b, f = raw.shape[:2]
         sie = self.nets["sie"]
         gray = to_gray(raw.reshape(b * f, *raw.shape[2:])).reshape(b, f, 1, *raw.shape[-2:])
-        if self._target_only(f):
+        if self.cfg.sie.train_frames == "target" and f > 1:
             sources = sie(gray[:, 1:].reshape(b * (f - 1), *gray.shape[2:]), stages=1).illumination[0]
             out = sie(gray[:, 0])
             x1 = torch.cat([out.illumination[0][:, None], sources.reshape(b, f - 1, *sources.shape[1:])], dim=1)
-            return out, x1
+            return out, x1, out.mask_illumination
         out = sie(gray.reshape(b * f, *gray.shape[2:]))
-        return out, out.illumination[0].reshape(b, f, *out.illumination[0].shape[1:])
+        per_frame = out.mask_illumination.reshape(b, f, *out.mask_illumination.shape[1:])
+        return out, out.illumination[0].reshape(b, f, *out.illumination[0].shape[1:]), per_frame[:, 0]
 
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
         if self.cfg.mask == "muc":
