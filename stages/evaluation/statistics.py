@@ -1,0 +1,180 @@
+"""Statistics over seeds and images: mean and spread of a metric over training seeds, and a
+paired bootstrap interval of the difference between two methods.
+
+Why a paired, two-level bootstrap: the same test images are scored by every method, so the
+per-image difference removes the (large) image-to-image spread of the metric; the training seed
+is a second source of variance that an interval over images alone would ignore (on SynthNight
+the seed moves a method by more than the spread between methods at a small budget). Each
+bootstrap replicate therefore draws
+
+* the test images with replacement, the same draw for both methods (pairing), and
+* the seeds of each method with replacement, independently for the two methods (seeds are not
+  paired: seed k of method A and seed k of method B are different trainings),
+
+and takes ``mean(A over its drawn seeds and images) - mean(B over its drawn seeds and
+images)``. The percentile interval of those replicates is reported; a difference whose interval
+contains 0 is "not significant". With one seed per method the interval is over images only (and
+says so).
+
+Arrays are (S, N): S seeds (rows) by N images (columns, in the same image order for both
+methods); values are per-image metrics such as AbsRel (dimensionless, lower is better).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+#: bootstrap replicates and the seed of their generator (fixed: the report is deterministic)
+N_BOOTSTRAP = 2000
+BOOTSTRAP_SEED = 0
+
+
+@dataclass(frozen=True)
+class SeedSummary:
+    """A metric over seeds: ``mean`` and sample ``std`` (ddof 1; 0.0 for one seed) of the
+    per-seed values, and the number of seeds ``n``."""
+
+    mean: float
+    std: float
+    n: int
+
+    def format(self, decimals: int = 3) -> str:
+        """``"0.123 ± 0.004"``, or ``"0.123"`` for one seed."""
+        if self.n < 2:
+            return f"{self.mean:.{decimals}f}"
+        return f"{self.mean:.{decimals}f} ± {self.std:.{decimals}f}"
+
+
+def seed_summary(values: Sequence[float]) -> SeedSummary:
+    """Mean and sample standard deviation of one metric over seeds.
+
+    Args:
+        values: the metric of each seed (at least one finite value).
+
+    Raises:
+        ValueError: no values, or a non-finite one.
+    """
+    v = np.asarray(list(values), dtype=np.float64)
+    if v.size == 0:
+        raise ValueError("seed_summary: no values")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"seed_summary: non-finite values {v.tolist()}")
+    std = float(v.std(ddof=1)) if v.size > 1 else 0.0
+    return SeedSummary(float(v.mean()), std, int(v.size))
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """``mean(A) - mean(B)`` over seeds and images with a bootstrap percentile interval.
+
+    ``significant`` is True when the interval excludes 0. ``seeds_a``, ``seeds_b`` and
+    ``images`` record what the interval is over."""
+
+    difference: float
+    low: float
+    high: float
+    level: float
+    seeds_a: int
+    seeds_b: int
+    images: int
+
+    @property
+    def significant(self) -> bool:
+        return self.low > 0.0 or self.high < 0.0
+
+    def format(self, decimals: int = 3) -> str:
+        """``"+0.012 [+0.004, +0.020]"`` followed by ``" not significant"`` when the interval
+        contains 0."""
+        text = f"{self.difference:+.{decimals}f} [{self.low:+.{decimals}f}, {self.high:+.{decimals}f}]"
+        return text if self.significant else text + " not significant"
+
+
+def _as_seed_image_matrix(values, name: str) -> np.ndarray:
+    a = np.asarray(values, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"paired_bootstrap: {name} must be (seeds, images), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"paired_bootstrap: {name} has non-finite values")
+    return a
+
+
+def paired_bootstrap(a, b, *, level: float = 0.95, n_boot: int = N_BOOTSTRAP,
+                     seed: int = BOOTSTRAP_SEED) -> PairedDifference:
+    """Paired two-level bootstrap of ``mean(a) - mean(b)`` (see the module docstring).
+
+    Args:
+        a, b: (S_a, N) and (S_b, N) per-image values of methods A and B, the N columns being
+            the same images in the same order; a 1-D (N,) array counts as one seed.
+        level: coverage of the percentile interval, in (0, 1).
+        n_boot: bootstrap replicates (>= 100).
+        seed: seed of the resampling generator.
+
+    Returns:
+        the observed difference (mean over all seeds and images of A minus that of B) and its
+        interval.
+
+    Raises:
+        ValueError: shapes that do not pair (different N), a non-finite value, a bad level.
+    """
+    a = _as_seed_image_matrix(a, "a")
+    b = _as_seed_image_matrix(b, "b")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"paired_bootstrap: a has {a.shape[1]} images and b {b.shape[1]}: they must be the same images")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"paired_bootstrap: level must be in (0, 1), got {level}")
+    if n_boot < 100:
+        raise ValueError(f"paired_bootstrap: n_boot must be >= 100, got {n_boot}")
+    rng = np.random.default_rng(seed)
+    n = a.shape[1]
+    diffs = np.empty(n_boot)
+    for r in range(n_boot):
+        images = rng.integers(0, n, n)
+        sa = rng.integers(0, a.shape[0], a.shape[0])
+        sb = rng.integers(0, b.shape[0], b.shape[0])
+        diffs[r] = a[np.ix_(sa, images)].mean() - b[np.ix_(sb, images)].mean()
+    tail = (1.0 - level) / 2.0
+    low, high = np.quantile(diffs, [tail, 1.0 - tail])
+    return PairedDifference(float(a.mean() - b.mean()), float(low), float(high), level,
+                            a.shape[0], b.shape[0], n)
+
+
+def align_images(per_image: Mapping[str, Mapping[str, float]], keys: Sequence[str] | None = None
+                 ) -> tuple[list[str], np.ndarray]:
+    """Per-image values of several seeds on their common images, in one order.
+
+    Args:
+        per_image: seed name -> {image key -> value}.
+        keys: the image order to use (default: the sorted keys every seed has).
+
+    Returns:
+        (image keys, (S, N) array in ``per_image``'s seed order).
+
+    Raises:
+        ValueError: no seed, or no image common to all seeds, or a requested key missing.
+    """
+    if not per_image:
+        raise ValueError("align_images: no seeds")
+    common = set.intersection(*(set(v) for v in per_image.values()))
+    if keys is None:
+        keys = sorted(common)
+    missing = [k for k in keys if k not in common]
+    if missing:
+        raise ValueError(f"align_images: images {missing[:3]} are not scored for every seed")
+    if not keys:
+        raise ValueError("align_images: the seeds share no scored image")
+    return list(keys), np.array([[float(v[k]) for k in keys] for v in per_image.values()])
+
+
+def gap_closed(method: float, floor: float, ceiling: float) -> float | None:
+    """Share of the gap from ``floor`` (e.g. Monodepth2 on raw night frames) to ``ceiling``
+    (the day model on the matched day views) that ``method`` closes, for a lower-is-better
+    metric: 0 at the floor, 1 at the ceiling, negative when worse than the floor. None when
+    the floor is not above the ceiling (no gap to close)."""
+    gap = floor - ceiling
+    if not gap > 0:
+        return None
+    return (floor - method) / gap

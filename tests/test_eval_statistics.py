@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from stages.evaluation.statistics import align_images, gap_closed, paired_bootstrap, seed_summary
+
+
+def test_seed_summary_mean_and_sample_std():
+    s = seed_summary([0.2, 0.3, 0.4])
+    assert s.mean == pytest.approx(0.3) and s.std == pytest.approx(0.1) and s.n == 3
+    assert s.format() == "0.300 ± 0.100"
+    one = seed_summary([0.25])
+    assert one.std == 0.0 and one.format() == "0.250"
+    with pytest.raises(ValueError, match="no values"):
+        seed_summary([])
+    with pytest.raises(ValueError, match="non-finite"):
+        seed_summary([0.1, float("nan")])
+
+
+def test_paired_bootstrap_detects_a_consistent_per_image_gain_hidden_by_image_spread():
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0.1, 0.6, size=200)  # image difficulty: spread 0.5, far above the gain
+    a = np.stack([base + 0.01 + rng.normal(0, 0.002, 200) for _ in range(3)])
+    b = np.stack([base + rng.normal(0, 0.002, 200) for _ in range(3)])
+    d = paired_bootstrap(a, b)
+    assert d.difference == pytest.approx(0.01, abs=1e-3)
+    assert 0 < d.low < d.difference < d.high
+    assert d.significant and "not significant" not in d.format()
+    assert (d.seeds_a, d.seeds_b, d.images) == (3, 3, 200)
+
+
+def test_paired_bootstrap_seed_noise_makes_the_difference_not_significant():
+    rng = np.random.default_rng(2)
+    base = rng.uniform(0.1, 0.6, size=200)
+    # each training seed shifts every image by +-0.03; the methods differ by 0.005 only
+    a = np.stack([base + 0.005 + s for s in (-0.03, 0.0, 0.03)])
+    b = np.stack([base + s for s in (0.03, -0.03, 0.0)])
+    images_only = paired_bootstrap(a[:1] - a[:1].mean() + a.mean(), b[:1] - b[:1].mean() + b.mean())
+    assert images_only.significant  # over images alone the shift looks certain ...
+    d = paired_bootstrap(a, b)
+    assert not d.significant and d.format().endswith("not significant")  # ... not over seeds
+
+
+def test_paired_bootstrap_is_deterministic_and_checks_its_input():
+    a, b = np.random.default_rng(3).random((2, 2, 50))
+    assert paired_bootstrap(a, b) == paired_bootstrap(a, b)
+    with pytest.raises(ValueError, match="same images"):
+        paired_bootstrap(a, b[:, :40])
+    with pytest.raises(ValueError, match="non-finite"):
+        paired_bootstrap(np.full(50, np.nan), b)
+    with pytest.raises(ValueError, match="level"):
+        paired_bootstrap(a, b, level=1.5)
+
+
+def test_align_images_keeps_common_images_in_one_order():
+    keys, m = align_images({"s1": {"x": 1.0, "y": 2.0, "z": 3.0}, "s2": {"y": 20.0, "x": 10.0}})
+    assert keys == ["x", "y"] and m.tolist() == [[1.0, 2.0], [10.0, 20.0]]
+    with pytest.raises(ValueError, match="not scored for every seed"):
+        align_images({"s1": {"x": 1.0}}, keys=["x", "q"])
+    with pytest.raises(ValueError, match="share no"):
+        align_images({"s1": {"x": 1.0}, "s2": {"y": 1.0}})
+
+
+def test_gap_closed():
+    assert gap_closed(0.30, floor=0.30, ceiling=0.20) == pytest.approx(0.0)
+    assert gap_closed(0.25, floor=0.30, ceiling=0.20) == pytest.approx(0.5)
+    assert gap_closed(0.35, floor=0.30, ceiling=0.20) == pytest.approx(-0.5)
+    assert gap_closed(0.25, floor=0.20, ceiling=0.20) is None
