@@ -358,3 +358,31 @@ def test_load_imagenet_weights_errors(tmp_path):
     (tmp_path / "garbage.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(WeightLoadError, match=r"garbage\.pth: cannot be read"):
         load_imagenet_weights(ResNetEncoder(18), tmp_path / "garbage.pth")
+
+
+def test_init_depth_sets_the_untrained_prediction_and_inverts_disp_to_depth():
+    from stages.depth.nets import depth_to_disp, disp_to_depth
+    from stages.methods.common import build_depth_net
+    from stages.methods.config import ModelConfig
+
+    for d in (0.5, 1.5, 30.0):
+        assert float(disp_to_depth(torch.tensor(depth_to_disp(d)))) == pytest.approx(d, rel=1e-5)
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, 64, 96)
+    released = build_depth_net(ModelConfig(encoder_width=0.25)).eval()
+    with torch.no_grad():
+        assert float(disp_to_depth(released(x)[0]).median()) == pytest.approx(0.2, rel=0.2)  # sigmoid(0)
+    net = build_depth_net(ModelConfig(encoder_width=0.25, init_depth=1.5)).eval()
+    with torch.no_grad():
+        for disp in net(x):
+            assert float(disp_to_depth(disp).median()) == pytest.approx(1.5, rel=0.15)
+    with pytest.raises(ValueError):
+        depth_to_disp(200.0)
+
+
+def test_init_depth_outside_the_depth_range_is_refused():
+    from stages.config import ConfigError, build
+    from stages.methods.config import ModelConfig
+
+    with pytest.raises(ConfigError, match="init_depth"):
+        build(ModelConfig, {"init_depth": 500.0}, "train_common.model")

@@ -28,6 +28,7 @@ Example:
 from __future__ import annotations
 
 import copy
+import math
 from typing import Sequence
 
 import torch
@@ -69,6 +70,35 @@ def disp_to_depth(disp: torch.Tensor, min_depth: float = MIN_DEPTH_M, max_depth:
         raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth!r}, {max_depth!r}")
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     return 1.0 / (min_disp + (max_disp - min_disp) * disp)
+
+
+def depth_to_disp(depth: float, min_depth: float = MIN_DEPTH_M, max_depth: float = MAX_DEPTH_M) -> float:
+    """The sigmoid disparity in (0, 1) that :func:`disp_to_depth` maps to ``depth`` metres
+    (its inverse), for min_depth < depth < max_depth."""
+    if not 0 < min_depth < depth < max_depth:
+        raise ValueError(f"need 0 < min_depth < depth < max_depth, got {min_depth!r}, {depth!r}, {max_depth!r}")
+    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+    return (1.0 / depth - min_disp) / (max_disp - min_disp)
+
+
+def init_disparity_heads(decoder: "DepthDecoder", depth: float, min_depth: float = MIN_DEPTH_M,
+                         max_depth: float = MAX_DEPTH_M) -> None:
+    """Set the bias of every disparity head so that the untrained net predicts about
+    ``depth`` metres everywhere (its conv weights are small at initialisation).
+
+    Why: with the release's zero bias the untrained net predicts sigmoid(0) = 0.5, i.e. about
+    0.2 m for the 0.1-100 m range. If the pose the photometric loss is warped with is much
+    larger than that depth can explain (a pose net started at "the camera moves forward" by
+    ``pose_init_translation``, or a true pose), every pixel's gradient says "farther"; the
+    disparities overshoot into the saturated end of the sigmoid (depth = max_depth, where the
+    gradient vanishes) and stay there. Starting at a depth consistent with the initial motion
+    avoids that collapse (measured on SynthNight: docs/diagnostics.md).
+    """
+    sigma = depth_to_disp(depth, min_depth, max_depth)
+    bias = math.log(sigma / (1.0 - sigma))
+    with torch.no_grad():
+        for head in decoder.dispconv:
+            head.bias.fill_(bias)
 
 
 def check_input_size(height: int, width: int, what: str = "DepthNet") -> None:

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.depth.nets import POSE_SCALE, DepthNet, PoseNet, disp_to_depth
+from stages.depth.nets import POSE_SCALE, DepthNet, PoseNet, disp_to_depth, init_disparity_heads
 from stages.depth.resnet import load_imagenet_weights
 from stages.enhance import classical
 from stages.enhance import denoiser as denoiser_mod
@@ -39,6 +39,8 @@ from stages.training import CheckpointError
 def build_depth_net(model: ModelConfig) -> DepthNet:
     """The depth net of ``model`` (ImageNet weights loaded when a file is named)."""
     net = DepthNet(model.encoder_layers, model.encoder_width, model.num_scales)
+    if model.init_depth is not None:
+        init_disparity_heads(net.decoder, model.init_depth, model.min_depth, model.max_depth)
     if model.imagenet_weights:
         load_imagenet_weights(net.encoder, model.imagenet_weights)
     return net

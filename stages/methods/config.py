@@ -64,6 +64,11 @@ class ModelConfig:
         default=(0.0, 0.0, 0.0),
         metadata={"help": "initial pose-net translation (x, y, z) in time order, depth-net units; "
                           "(0, 0, -0.01) = 'the camera moves forward' (0 = as released)"})
+    init_depth: float | None = field(
+        default=None,
+        metadata={"gt": 0, "help": "depth (depth-net units) the untrained depth net predicts everywhere, set by the "
+                                   "disparity heads' bias; null = the release's sigmoid(0), about 0.2 m for 0.1-100 m. "
+                                   "Keep it consistent with pose_init_translation (see docs/diagnostics.md)"})
     disc_width: float = field(default=1.0, metadata={"gt": 0, "max": 4,
                                                      "help": "discriminator width on 64-128-256-512 (release: 1)"})
     pool_size: int = field(default=50, metadata={"min": 0, "help": "pool of past fakes for D (release: 50)"})
@@ -71,6 +76,9 @@ class ModelConfig:
     def validate(self, section: str) -> None:
         if not self.min_depth < self.max_depth:
             raise ConfigError(f"{section}.min_depth ({self.min_depth}) must be below max_depth ({self.max_depth})")
+        if self.init_depth is not None and not self.min_depth < self.init_depth < self.max_depth:
+            raise ConfigError(f"{section}.init_depth ({self.init_depth}) must lie between min_depth ({self.min_depth}) "
+                              f"and max_depth ({self.max_depth})")
 
 
 @dataclass(frozen=True)
