@@ -211,3 +211,18 @@ def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
                       sie_checkpoint=tmp_path / "sie" / "checkpoints" / "best.pt", progress=False)
     assert day["steps"] == 3 and sie["steps"] == 2 and steps["steps"] == 2
     assert steps["best"]["metric"] == "abs_rel"
+
+
+def test_matched_day_views_feed_the_day_rendering_and_name_a_split_without_it():
+    import torch
+
+    from stages.datasets.schema import SchemaError
+    from stages.train import MatchedDayViews
+
+    night, day = torch.zeros(1, 3, 4, 6), torch.ones(3, 4, 6)
+    views = MatchedDayViews([{"color": night, "day_matched": day, "depth_gt": torch.ones(1, 4, 6)}], "night_val")
+    item = views[0]
+    assert len(views) == 1 and item["color"].shape == (1, 3, 4, 6) and bool((item["color"] == 1).all())
+    assert "depth_gt" in item
+    with pytest.raises(SchemaError, match="day_test has no matched day renderings"):
+        MatchedDayViews([{"color": night}], "day_test")[0]

@@ -120,6 +120,10 @@ class DataConfig:
     max_val_images: int = field(default=16, metadata={"min": 0, "help": "N frames spread evenly over val_split (0 = all)"})
     val_gt: str = field(default="auto", metadata={"choices": ("auto", "dense", "sparse"),
                                                   "help": "GT for validation abs_rel (auto: dense when present)"})
+    val_views: str = field(default="frames", metadata={
+        "choices": ("frames", "day_matched"),
+        "help": "what validation feeds the net: the split's frames, or (day prior) the matched day renderings of "
+                "a night split's frames (same view and GT, daylight): a day validation set without a test split"})
 
     def validate(self, section: str) -> None:
         if not self.frame_ids or self.frame_ids[0] != 0 or len(set(self.frame_ids)) != len(self.frame_ids):
@@ -142,7 +146,7 @@ class EnhancementConfig:
 
 
 # Keys that do not change what is trained (compared on resume only through the rest).
-_FREE_KEYS = ("data.max_val_images", "data.val_split", "data.val_gt")
+_FREE_KEYS = ("data.max_val_images", "data.val_split", "data.val_gt", "data.val_views")
 
 
 @dataclass(frozen=True)
