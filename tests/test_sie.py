@@ -358,3 +358,12 @@ def test_task_trains_under_the_engine(tmp_path):
     restored = SIE()
     load_weights(summary["best_checkpoint"], {"sie": restored})
     assert torch.equal(restored.illumination_net.out_conv.weight, task.model.illumination_net.out_conv.weight)
+
+
+def test_init_offset_starts_the_illumination_at_input_plus_offset():
+    gray = torch.rand(2, 1, 16, 24) * 0.3
+    released = SIE(SIEConfig()).eval()
+    near = SIE(SIEConfig(init_offset=0.1)).eval()
+    with torch.no_grad():
+        assert float((released.estimate_illumination(gray) - gray).mean()) == pytest.approx(0.5, abs=0.05)
+        assert float((near.estimate_illumination(gray) - gray).mean()) == pytest.approx(0.1, abs=0.03)

@@ -36,6 +36,7 @@ Decisions (documented because the release is silent or quirky here):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
@@ -93,6 +94,11 @@ class SIEConfig:
     )
     crop_size: int = field(
         default=0, metadata={"min": 0, "help": "random square crop per SIE training step (0 = whole frame; 3-stage SIE is costly)"}
+    )
+    init_offset: float = field(
+        default=0.5,
+        metadata={"gt": 0, "max": 0.99, "help": "untrained Phi_E(I) = I + init_offset (the sigmoid's start; released: "
+                                               "sigmoid(0) = 0.5, a gentle 2x gain of dark pixels)"},
     )
 
     def validate(self, section: str) -> None:
@@ -317,6 +323,13 @@ class SIE(nn.Module):
         self.illumination_net = IlluminationEstimator(cfg.illumination_channels)
         self.calibration_net = SelfCalibration(cfg.calibration_channels, cfg.calibration_blocks)
         self.apply(_init_weights)
+        if cfg.init_offset != 0.5:
+            # Why: with the released 0.5 every pixel brighter than 0.5 starts above the clamp at 1,
+            # where no loss has a gradient, and the smoothness term spreads that flat x = 1 to the
+            # dark pixels: within a few hundred steps the SIE stops enhancing (docs/diagnostics.md).
+            # A small offset starts x near the input, the fidelity optimum.
+            with torch.no_grad():
+                self.illumination_net.out_conv.bias.fill_(math.log(cfg.init_offset / (1.0 - cfg.init_offset)))
 
     @staticmethod
     def _check(gray: Tensor) -> None:
