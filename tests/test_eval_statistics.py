@@ -65,3 +65,16 @@ def test_gap_closed():
     assert gap_closed(0.25, floor=0.30, ceiling=0.20) == pytest.approx(0.5)
     assert gap_closed(0.35, floor=0.30, ceiling=0.20) == pytest.approx(-0.5)
     assert gap_closed(0.25, floor=0.20, ceiling=0.20) is None
+
+
+def test_compare_methods_pairs_on_common_images_and_skips_absent_methods():
+    from stages.evaluation.statistics import compare_methods, per_image_values
+
+    rows = lambda shift: [{"seq": "s", "frame": f"{i:03d}", "abs_rel": 0.2 + 0.1 * (i % 5) + shift} for i in range(60)]
+    runs = {"md2": {"1": per_image_values(rows(0.02)), "2": per_image_values(rows(0.021))},
+            "steps": {"1": per_image_values(rows(0.0)), "2": per_image_values(rows(0.001)[:50])}}
+    (a, b, d), = compare_methods(runs, [("md2", "steps"), ("md2", "rnw")])
+    assert (a, b) == ("md2", "steps") and d.images == 50 and d.significant
+    assert d.difference == pytest.approx(0.02, abs=1e-6)
+    with pytest.raises(KeyError, match="abs_rel"):
+        per_image_values([{"seq": "s", "frame": "1"}])

@@ -178,3 +178,38 @@ def gap_closed(method: float, floor: float, ceiling: float) -> float | None:
     if not gap > 0:
         return None
     return (floor - method) / gap
+
+
+def per_image_values(rows: Sequence[Mapping], metric: str = "abs_rel") -> dict[str, float]:
+    """``{"<seq>/<frame>": value}`` from the per-image rows of one run (the ``per_image.json``
+    lists written by the score stage: dicts with "seq", "frame" and the metrics)."""
+    out = {}
+    for row in rows:
+        if metric not in row:
+            raise KeyError(f"per-image row of {row.get('seq')}/{row.get('frame')} has no {metric!r}")
+        out[f"{row['seq']}/{row['frame']}"] = float(row[metric])
+    return out
+
+
+def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs: Sequence[tuple[str, str]],
+                    **bootstrap) -> list[tuple[str, str, PairedDifference]]:
+    """Paired bootstrap for each (A, B) in ``pairs`` whose two methods are both in ``runs``.
+
+    Args:
+        runs: method -> seed name -> {image key -> per-image value} (:func:`per_image_values`).
+        pairs: (A, B) method pairs; the difference is A - B.
+        bootstrap: passed to :func:`paired_bootstrap`.
+
+    Returns:
+        (A, B, difference) for every pair present, on the images all seeds of both share.
+    """
+    out = []
+    for a, b in pairs:
+        if a not in runs or b not in runs:
+            continue
+        keys, _ = align_images({**{f"a{k}": v for k, v in runs[a].items()},
+                                **{f"b{k}": v for k, v in runs[b].items()}})
+        _, ma = align_images(runs[a], keys)
+        _, mb = align_images(runs[b], keys)
+        out.append((a, b, paired_bootstrap(ma, mb, **bootstrap)))
+    return out
