@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # Pytest options, e.g. `make test PYTEST_ARGS="-k metrics"`.
 PYTEST_ARGS ?=
 
-.PHONY: repro test bench venv nuscenes notebooks profile clean-venv
+.PHONY: repro test bench venv nuscenes notebooks profile sweep clean-venv
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 is required, found {sys.version}"'
@@ -32,7 +32,7 @@ nuscenes: $(STAMP)
 repro: $(STAMP)
 	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
 	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
-	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc repro report
+	$(VENV)/bin/dvc repro report
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
@@ -47,6 +47,19 @@ profile: $(STAMP)
 # Regenerate the stage notebooks from stages/notebooks.py (they are committed without outputs).
 notebooks: $(STAMP)
 	$(PY) -m stages.notebooks
+
+# A queued sweep of DVC experiments, e.g.
+#   make sweep SET='train_night.steps.loss.sie_weight=0.1,0.2'
+# queues one experiment per value (comma-separated values make a grid; SET may hold several
+# -S arguments: SET="a=1,2 -S b=3"), runs the queue with one worker, waits for it, and prints
+# the comparison table (also: .venv/bin/dvc exp show --md --only-changed).
+sweep: $(STAMP)
+	@test -n "$(SET)" || { echo "usage: make sweep SET='section.key=value1,value2'" >&2; exit 2; }
+	$(VENV)/bin/dvc exp run --queue -S $(SET)
+	$(VENV)/bin/dvc queue start --jobs 1
+	@while $(VENV)/bin/dvc queue status | grep -Eq '(Queued|Running)'; do sleep 10; done
+	$(VENV)/bin/dvc queue status
+	$(VENV)/bin/dvc exp show --md --only-changed
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,28 +1,33 @@
-# The nightsteps pipeline. Every stage executes notebooks/<stage>.ipynb with papermill into
-# artifacts/notebooks/ and calls a tested run(cfg) in stages/. Values in ${...} come from
-# params.yaml (DVC templating): `data` picks the dataset every stage after it reads, `raw`
-# says where the real datasets live on this machine.
+# The nightsteps pipeline. Every stage runs notebooks/<stage>.ipynb through bin/run-notebook
+# (papermill with the checkout's .venv interpreter, whatever PATH holds) into
+# artifacts/notebooks/ and calls a tested function in stages/. Values in ${...} come from
+# params.yaml (DVC templating): `data` picks the dataset every stage reads, `night_methods` /
+# `denoised_night_methods` x `seeds` the night runs (a matrix: one stage per variant and seed).
 #
-#   make repro                      = dvc repro report   (main job on the current profile)
-#   dvc repro prepare_nuscenes      (real data: see docs/datasets.md)
-#   dvc exp run -S train_night.steps.loss.sie_weight=0.1
-#   dvc exp run -S 'denoised_night_methods=[steps_dn]'   (adds train_denoiser + the denoised STEPS)
+#   make repro                      = dvc repro report   (the whole DAG on the current profile)
+#   dvc exp run -S 'train_night.steps.mask=mh'           (one experiment, compared by dvc exp show)
+#   dvc exp run --queue -S 'train_night.steps.loss.sie_weight=0.1,0.2' && dvc queue start
 #
-# The prepare_* stages read folders outside the repo (not hashed by DVC: they are the
-# user's read-only copies of nuScenes, RobotCar, CARLA-EPE); they run only when `data.dir`
-# points at their output or when named.
+# Real-dataset preparation lives in prepare/dvc.yaml, which a plain `dvc repro` / `dvc exp run`
+# never reaches (they read this file): `dvc repro prepare/dvc.yaml:prepare_nuscenes`, see
+# docs/datasets.md. The deps of each stage cover every stages/ module it imports, transitively
+# (tests/test_dvc_pipeline.py checks it).
 stages:
   generate:
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/generate.ipynb artifacts/notebooks/generate.ipynb
+      bin/run-notebook notebooks/generate.ipynb artifacts/notebooks/generate.ipynb
       -p params_path params.yaml -p out_dir data/synthnight -p figures_dir artifacts/generate
     deps:
+      - bin/run-notebook
       - notebooks/generate.ipynb
-      - stages/generate.py
-      - stages/datasets/synthnight
-      - stages/datasets/schema.py
+      - stages/config.py
       - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/datasets/synthnight
       - stages/evaluation/regions.py
+      - stages/generate.py
+      - stages/io.py
+      - stages/pipeline.py
     params:
       - generate
     outs:
@@ -31,65 +36,24 @@ stages:
       - artifacts/notebooks/generate.ipynb:
           cache: false
 
-  prepare_nuscenes:
-    cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/prepare_nuscenes.ipynb artifacts/notebooks/prepare_nuscenes.ipynb
-      -p params_path params.yaml -p src_dir ${raw.nuscenes} -p out_dir data/nuscenes
-    deps:
-      - notebooks/prepare_nuscenes.ipynb
-      - stages/prepare_nuscenes.py
-      - stages/datasets/nuscenes.py
-      - stages/datasets/splits
-    params:
-      - prepare_nuscenes
-      - raw.nuscenes
-    outs:
-      - data/nuscenes
-      - artifacts/notebooks/prepare_nuscenes.ipynb:
-          cache: false
-
-  prepare_robotcar:
-    cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/prepare_robotcar.ipynb artifacts/notebooks/prepare_robotcar.ipynb
-      -p params_path params.yaml -p src_dir ${raw.robotcar} -p out_dir data/robotcar
-    deps:
-      - notebooks/prepare_robotcar.ipynb
-      - stages/prepare_robotcar.py
-      - stages/datasets/robotcar.py
-      - stages/datasets/splits
-    params:
-      - prepare_robotcar
-      - raw.robotcar
-    outs:
-      - data/robotcar
-      - artifacts/notebooks/prepare_robotcar.ipynb:
-          cache: false
-
-  prepare_carla_epe:
-    cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/prepare_carla_epe.ipynb artifacts/notebooks/prepare_carla_epe.ipynb
-      -p params_path params.yaml -p src_dir ${raw.carla_epe} -p out_dir data/carla_epe
-    deps:
-      - notebooks/prepare_carla_epe.ipynb
-      - stages/prepare_carla_epe.py
-      - stages/datasets/carla_epe.py
-    params:
-      - prepare_carla_epe
-      - raw.carla_epe
-    outs:
-      - data/carla_epe
-      - artifacts/notebooks/prepare_carla_epe.ipynb:
-          cache: false
-
   baselines:
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
+      bin/run-notebook notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/baselines/${data.name}
     deps:
+      - bin/run-notebook
       - notebooks/baselines.ipynb
       - stages/baselines.py
+      - stages/config.py
+      - stages/datasets/schema.py
       - stages/enhance/classical.py
       - stages/enhance/masks.py
+      - stages/evaluation/metrics.py
+      - stages/evaluation/protocol.py
+      - stages/evaluation/regions.py
+      - stages/evaluation/report.py
+      - stages/io.py
+      - stages/pipeline.py
       - ${data.dir}
     params:
       - baselines
@@ -105,13 +69,23 @@ stages:
 
   train_day:
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_day.ipynb artifacts/notebooks/train_day.ipynb
+      bin/run-notebook notebooks/train_day.ipynb artifacts/notebooks/train_day.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/train_day
     deps:
+      - bin/run-notebook
       - notebooks/train_day.ipynb
-      - stages/train.py
-      - stages/methods
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/datasets/triplets.py
       - stages/depth
+      - stages/enhance
+      - stages/evaluation/metrics.py
+      - stages/evaluation/regions.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
+      - stages/train.py
       - stages/training
       - ${data.dir}
     params:
@@ -130,12 +104,23 @@ stages:
 
   pretrain_sie:
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/pretrain_sie.ipynb artifacts/notebooks/pretrain_sie.ipynb
+      bin/run-notebook notebooks/pretrain_sie.ipynb artifacts/notebooks/pretrain_sie.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/pretrain_sie
     deps:
+      - bin/run-notebook
       - notebooks/pretrain_sie.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/datasets/triplets.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluation/metrics.py
+      - stages/evaluation/regions.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
       - stages/train.py
-      - stages/enhance/sie.py
       - stages/training
       - ${data.dir}
     params:
@@ -152,47 +137,70 @@ stages:
           x: step
           cache: false
 
+  # One stage per (variant, seed): train_night@<variant>-<seed>. The seed replaces engine.seed.
   train_night:
-    foreach: ${night_methods}
-    do:
-      cmd: >-
-        mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_night.ipynb artifacts/notebooks/train_night_${item}.ipynb
-        -p params_path params.yaml -p variant ${item} -p data_dir ${data.dir}
-        -p out_dir artifacts/train_night/${item}
-        -p day_checkpoint artifacts/train_day/checkpoints/best.pt
-        -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
-      deps:
-        - notebooks/train_night.ipynb
-        - stages/train.py
-        - stages/methods
-        - stages/depth
-        - stages/enhance
-        - stages/training
-        - ${data.dir}
-        - artifacts/train_day/checkpoints
-        - artifacts/pretrain_sie/checkpoints
-      params:
-        - train_common
-        - train_night.${item}
-      outs:
-        - artifacts/train_night/${item}/checkpoints
-        - artifacts/train_night/${item}/summary.json:
-            cache: false
-        - artifacts/notebooks/train_night_${item}.ipynb:
-            cache: false
-      plots:
-        - artifacts/train_night/${item}/dvclive/plots/metrics:
-            x: step
-            cache: false
+    matrix:
+      variant: ${night_methods}
+      seed: ${seeds}
+    cmd: >-
+      bin/run-notebook notebooks/train_night.ipynb artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb
+      -p params_path params.yaml -p variant ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
+      -p out_dir artifacts/train_night/${item.variant}/seed${item.seed}
+      -p day_checkpoint artifacts/train_day/checkpoints/best.pt
+      -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+      -p denoiser_checkpoint ''
+    deps:
+      - bin/run-notebook
+      - notebooks/train_night.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/datasets/triplets.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluation/metrics.py
+      - stages/evaluation/regions.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
+      - stages/train.py
+      - stages/training
+      - ${data.dir}
+      - artifacts/train_day/checkpoints/best.pt
+      - artifacts/pretrain_sie/checkpoints/best.pt
+    params:
+      - train_common
+      - train_night.${item.variant}
+    outs:
+      - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints
+      - artifacts/train_night/${item.variant}/seed${item.seed}/summary.json:
+          cache: false
+      - artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb:
+          cache: false
+    plots:
+      - artifacts/train_night/${item.variant}/seed${item.seed}/dvclive/plots/metrics:
+          x: step
+          cache: false
 
   train_denoiser:
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_denoiser.ipynb artifacts/notebooks/train_denoiser.ipynb
+      bin/run-notebook notebooks/train_denoiser.ipynb artifacts/notebooks/train_denoiser.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/train_denoiser
     deps:
+      - bin/run-notebook
       - notebooks/train_denoiser.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/datasets/triplets.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluation/metrics.py
+      - stages/evaluation/regions.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
       - stages/train.py
-      - stages/enhance/denoiser.py
       - stages/training
       - ${data.dir}
     params:
@@ -212,77 +220,183 @@ stages:
   # The variants with `denoise: true` (none in the default profile): the same training as
   # train_night, on frames passed through the frozen train_denoiser model first.
   train_night_denoised:
-    foreach: ${denoised_night_methods}
-    do:
-      cmd: >-
-        mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/train_night.ipynb artifacts/notebooks/train_night_${item}.ipynb
-        -p params_path params.yaml -p variant ${item} -p data_dir ${data.dir}
-        -p out_dir artifacts/train_night/${item}
-        -p day_checkpoint artifacts/train_day/checkpoints/best.pt
-        -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
-        -p denoiser_checkpoint artifacts/train_denoiser/checkpoints/best.pt
-      deps:
-        - notebooks/train_night.ipynb
-        - stages/train.py
-        - stages/methods
-        - stages/depth
-        - stages/enhance
-        - stages/training
-        - ${data.dir}
-        - artifacts/train_day/checkpoints
-        - artifacts/pretrain_sie/checkpoints
-        - artifacts/train_denoiser/checkpoints
-      params:
-        - train_common
-        - train_night.${item}
-      outs:
-        - artifacts/train_night/${item}/checkpoints
-        - artifacts/train_night/${item}/summary.json:
-            cache: false
-        - artifacts/notebooks/train_night_${item}.ipynb:
-            cache: false
-      plots:
-        - artifacts/train_night/${item}/dvclive/plots/metrics:
-            x: step
-            cache: false
-
-  evaluate:
+    matrix:
+      variant: ${denoised_night_methods}
+      seed: ${seeds}
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/evaluate.ipynb artifacts/notebooks/evaluate.ipynb
-      -p params_path params.yaml -p data_dir ${data.dir}
-      -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
-      -p checkpoints_root artifacts
+      bin/run-notebook notebooks/train_night.ipynb artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb
+      -p params_path params.yaml -p variant ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
+      -p out_dir artifacts/train_night/${item.variant}/seed${item.seed}
+      -p day_checkpoint artifacts/train_day/checkpoints/best.pt
+      -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+      -p denoiser_checkpoint artifacts/train_denoiser/checkpoints/best.pt
     deps:
-      - notebooks/evaluate.ipynb
-      - stages/evaluate.py
-      - stages/evaluation
+      - bin/run-notebook
+      - notebooks/train_night.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/datasets/triplets.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluation/metrics.py
+      - stages/evaluation/regions.py
+      - stages/io.py
       - stages/methods
       - stages/pipeline.py
+      - stages/train.py
+      - stages/training
       - ${data.dir}
-      - artifacts/train_day/checkpoints
-      - artifacts/train_night
+      - artifacts/train_day/checkpoints/best.pt
+      - artifacts/pretrain_sie/checkpoints/best.pt
+      - artifacts/train_denoiser/checkpoints/best.pt
+    params:
+      - train_common
+      - train_night.${item.variant}
+    outs:
+      - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints
+      - artifacts/train_night/${item.variant}/seed${item.seed}/summary.json:
+          cache: false
+      - artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb:
+          cache: false
+    plots:
+      - artifacts/train_night/${item.variant}/seed${item.seed}/dvclive/plots/metrics:
+          x: step
+          cache: false
+
+  # One night run scored: its best.pt and the data, nothing else (no wall times, no logs).
+  score:
+    matrix:
+      variant: ${night_methods}
+      seed: ${seeds}
+    cmd: >-
+      bin/run-notebook notebooks/score.ipynb artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb
+      -p params_path params.yaml -p method ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
+      -p checkpoint artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
+      -p out_dir artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
+    deps:
+      - bin/run-notebook
+      - notebooks/score.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluate.py
+      - stages/evaluation/metrics.py
+      - stages/evaluation/protocol.py
+      - stages/evaluation/regions.py
+      - stages/evaluation/sanity.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
+      - stages/training
+      - ${data.dir}
+      - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
+    params:
+      - evaluate
+    outs:
+      - artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
+      - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb:
+          cache: false
+
+  score_denoised:
+    matrix:
+      variant: ${denoised_night_methods}
+      seed: ${seeds}
+    cmd: >-
+      bin/run-notebook notebooks/score.ipynb artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb
+      -p params_path params.yaml -p method ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
+      -p checkpoint artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
+      -p out_dir artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
+    deps:
+      - bin/run-notebook
+      - notebooks/score.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluate.py
+      - stages/evaluation/metrics.py
+      - stages/evaluation/protocol.py
+      - stages/evaluation/regions.py
+      - stages/evaluation/sanity.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
+      - stages/training
+      - ${data.dir}
+      - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
+    params:
+      - evaluate
+    outs:
+      - artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
+      - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb:
+          cache: false
+
+  # The day prior and the sanity rows, then every variant's runs gathered (mean over seeds);
+  # metrics/<dataset>.json is the small headline file git tracks (dvc exp show compares it).
+  evaluate:
+    cmd: >-
+      bin/run-notebook notebooks/evaluate.ipynb artifacts/notebooks/evaluate.ipynb
+      -p params_path params.yaml -p data_dir ${data.dir}
+      -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
+      -p scores_dir artifacts/scores/${data.name}
+      -p day_checkpoint artifacts/train_day/checkpoints/best.pt
+      -p headline_path metrics/${data.name}.json
+    deps:
+      - bin/run-notebook
+      - notebooks/evaluate.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/depth
+      - stages/enhance
+      - stages/evaluate.py
+      - stages/evaluation/metrics.py
+      - stages/evaluation/protocol.py
+      - stages/evaluation/regions.py
+      - stages/evaluation/sanity.py
+      - stages/io.py
+      - stages/methods
+      - stages/pipeline.py
+      - stages/training
+      - ${data.dir}
+      - artifacts/train_day/checkpoints/best.pt
+      - artifacts/scores/${data.name}
     params:
       - evaluate
       - night_methods
       - denoised_night_methods
+      - seeds
     outs:
+      - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
       - artifacts/notebooks/evaluate.ipynb:
           cache: false
     metrics:
-      - artifacts/metrics/${data.name}:
+      - metrics/${data.name}.json:
           cache: false
 
   report:
     cmd: >-
-      mkdir -p artifacts/notebooks && papermill --no-progress-bar notebooks/report.ipynb artifacts/notebooks/report.ipynb
+      bin/run-notebook notebooks/report.ipynb artifacts/notebooks/report.ipynb
       -p params_path params.yaml -p data_dir ${data.dir}
       -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
       -p baselines_dir artifacts/baselines/${data.name} -p out_dir artifacts/report
     deps:
+      - bin/run-notebook
       - notebooks/report.ipynb
-      - stages/report.py
+      - stages/config.py
+      - stages/datasets/schema.py
+      - stages/evaluation/metrics.py
+      - stages/evaluation/protocol.py
+      - stages/evaluation/regions.py
       - stages/evaluation/report.py
+      - stages/io.py
+      - stages/pipeline.py
+      - stages/report.py
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
       - artifacts/baselines/${data.name}/enhancement.json

@@ -5,6 +5,9 @@ raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /da
 night_methods: [md2, he, rnw, steps]
 # variants with denoise: true (stage train_night_denoised, after train_denoiser); none by default
 denoised_night_methods: []
+# every night variant is trained once per seed (dvc.yaml's matrix: train_night@<variant>-<seed>);
+# the report averages over them
+seeds: [1024, 1, 2]
 generate:
   seed: 0
   height: 96

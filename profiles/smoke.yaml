@@ -32,6 +32,8 @@ train_night:
     engine: {max_steps: 2}
   steps_denoise:
     engine: {max_steps: 2}
+# one seed keeps the smoke DAG short (the experiment tests add a second)
+seeds: [1024]
 # the smoke DAG runs the denoised branch too (train_denoiser, train_night_denoised)
 denoised_night_methods: [steps_denoise]
 baselines: {figure_frames: 1}

@@ -13,6 +13,9 @@ Metadata keys understood by :func:`build`:
 * ``choices``: a tuple of allowed values.
 * ``help``: one line shown in error messages and in :func:`describe`.
 
+A float field accepts ``1e-3`` although PyYAML (YAML 1.1) reads it as the string "1e-3":
+YAML 1.2 readers such as DVC's ``-S`` read it as a number, and so does :func:`build`.
+
 Example::
 
     @dataclass(frozen=True)
@@ -26,6 +29,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
+import re
 import types
 import typing
 from pathlib import Path
@@ -35,8 +39,17 @@ import yaml
 
 T = TypeVar("T")
 
+# A YAML 1.2 core-schema float that YAML 1.1 (PyYAML) reads as a string: an exponent without
+# a dot (`1e-3`, `5E4`). Accepted wherever a float is expected.
+YAML12_FLOAT = re.compile(r"[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)[eE][-+]?[0-9]+")
 
-class ConfigError(ValueError):
+
+class InputError(Exception):
+    """Bad input whose one-line message names the culprit (file, parameter, value): command
+    lines print it without a traceback. Base of ConfigError and of the checkpoint errors."""
+
+
+class ConfigError(InputError, ValueError):
     """A parameter is unknown, of the wrong type, or out of range. The message names it."""
 
 
@@ -97,6 +110,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and YAML12_FLOAT.fullmatch(value.strip()):
+            # PyYAML reads YAML 1.1, where `1e-3` (no dot) is a string; YAML 1.2 readers
+            # (DVC's `-S`, most editors) read it as a number, so it is one here too.
+            return float(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)

@@ -1,37 +1,73 @@
-"""Stage ``evaluate``: score every method and the sanity references on the test splits,
-against dense GT and against sparse LiDAR GT wherever the dataset has them.
+"""Stages ``score`` and ``evaluate``: score every trained checkpoint and the sanity references
+on the test splits, against dense GT and against sparse LiDAR GT wherever the dataset has them.
 
-Layout of the outputs (chosen for ``dvc metrics show``: one small file per method):
+``score`` (one DVC stage per (variant, seed), a ``matrix:`` in dvc.yaml) scores one night
+checkpoint; ``evaluate`` scores the day prior and the sanity rows, then gathers the ``score``
+outputs into one file per variant (the mean over seeds) and a small headline file. Both read
+only checkpoints, the dataset and the params: never wall times or logs, so a checkout of
+identical weights re-runs nothing.
 
-``<metrics_dir>/<method>.json``::
+Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
+
+    artifacts/scores/<ds>/<variant>/seed<seed>/        stage score@<variant>-<seed>
+        metrics.json      one run: the <method>.json schema below, plus "seed" and "checkpoint"
+        per_image.json    one run, image by image (below)
+        predictions/      <seq>__<frame>.npy (+ .enhanced.png): the first save_predictions frames
+    artifacts/metrics/<ds>/                            stage evaluate
+        <method>.json     day, every variant (mean over its seeds), the sanity rows
+        per_image/<method>.json   day and the sanity rows, image by image
+    artifacts/predictions/<ds>/                        stage evaluate: the report's figures
+        index.json, <method>/<seq>__<frame>.npy (a variant's are those of its first seed)
+    metrics/<ds>.json                                  stage evaluate, tracked by git (headline)
+
+``<method>.json``::
 
     {"method": "steps", "dataset": "synthnight", "kind": "method" | "sanity",
      "night_test": {"dense": <result>, "sparse": <result>},
      "day_test":   {"dense": <result>, "sparse": <result>},
-     "skipped": {"day_test/sparse": "why"}}
+     "skipped": {"day_test/sparse": "why"},
+     "seeds": [1024, 1, 2]}              # variants only: the runs averaged
 
 where ``<result>`` is :func:`stages.evaluation.protocol.evaluate_predictions`'s dict (the 7
-metrics, median-ratio statistics, per-region figures and the protocol record). With
-``metrics_dir = artifacts/metrics/<dataset>`` this is the project's
-``artifacts/metrics/<dataset>/<method>.json`` contract, split and GT kind one level down.
+metrics, median-ratio statistics, per-region figures and the protocol record). For a variant
+every number of ``<result>`` is the mean over its seeds and ``<result>["seed_std"]`` holds the
+standard deviation over seeds (population, ddof = 0) of the 7 metrics. The current report reads
+these files unchanged.
 
-``<predictions_dir>/<method>/<seq>__<frame>.npy`` (when ``predictions_dir`` is given): the
-raw predicted depth (h, w) float32 metres of the first ``save_predictions`` frames of the
-first split, plus ``<seq>__<frame>.enhanced.png`` when the predictor returns an enhanced
-image; ``<predictions_dir>/index.json`` lists those frames. The report draws from them.
+``per_image.json`` (one run, or one row of ``per_image/``)::
 
-Methods: ``run(..., methods={"steps": predict_fn, ...})`` with ``predict_fn(batch) ->
-depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
+    {"method": "steps", "seed": 1024 | null, "dataset": "synthnight",
+     "night_test": {"dense": [{"seq": "night_000", "frame": "000012", "abs_rel": ..., "sq_rel",
+                               "rmse", "rmse_log", "a1", "a2", "a3", "ratio", "n_pixels",
+                               "regions": {"normal"|"under"|"over": {"rmse", "abs_rel",
+                                                                     "n_pixels"}}}, ...],
+                    "sparse": [...]},
+     "day_test": {...}}
+
+Images are in the split file's order and scored on the same frames for every method, so two
+methods (or two seeds) pair image by image on (seq, frame).
+
+``metrics/<ds>.json`` (small, tracked by git: ``dvc exp show`` / ``dvc metrics diff`` compare
+experiments with it)::
+
+    {"<first split>": {"<first GT kind>": {"day": {"abs_rel", "a1"},
+                                          "<variant>": {"abs_rel", "abs_rel_std", "a1"}}}}
+
+``abs_rel_std`` is the standard deviation over seeds (present with two seeds or more).
+
+Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
+``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
 :mod:`stages.evaluation.protocol`). The sanity rows (``sanity_noisy_gt``,
-``sanity_ground_plane``, ``sanity_constant``) are always scored.
+``sanity_ground_plane``, ``sanity_constant``) are always scored by ``evaluate``.
 """
 from __future__ import annotations
 
 import os
 import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Mapping
+from typing import Any, Callable, Literal, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -39,7 +75,7 @@ import torch
 from stages import io
 from stages.config import ConfigError
 from stages.datasets.schema import DatasetReader
-from stages.evaluation.metrics import DepthProtocol
+from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
@@ -121,59 +157,30 @@ class _Saver:
             io.write_png(self.dir / f"{stem}.enhanced.png", img)
 
 
-def run(
-    cfg: EvaluateConfig,
-    data_dir: str | os.PathLike,
-    metrics_dir: str | os.PathLike,
-    methods: Mapping[str, Callable] | None = None,
-    predictions_dir: str | os.PathLike | None = None,
-    progress: bool = False,
-    checkpoints: Mapping[str, str | os.PathLike] | None = None,
-) -> dict:
-    """Score the sanity rows and ``methods`` on ``cfg.splits`` x ``cfg.gt_kinds``.
+HEADLINE_METRICS = ("abs_rel", "a1")
 
-    Args:
-        cfg: the validated section.
-        data_dir: dataset root in the schema.
-        metrics_dir: folder for ``<method>.json`` (e.g. artifacts/metrics/<dataset>).
-        methods: trained methods, name -> predict_fn; names become file names
-            (letters, digits, ``_ . + -``) and must not start with "sanity_".
-        predictions_dir: where to save a few raw predictions for the report; None = don't.
-        progress: tqdm bars.
-        checkpoints: trained methods as name -> checkpoint file (stages.train output),
-            rebuilt with :func:`stages.methods.predictor.load_predictor`; joined to ``methods``.
 
-    Returns:
-        {"dataset", "protocol" (the record without split/GT), "methods": [names],
-        "scored": ["method split gt_kind", ...], "skipped": {"split/gt_kind": why},
-        "headline": {method: abs_rel on the first split's first GT kind}}.
-    """
-    reader = DatasetReader(data_dir)
-    metrics_dir = Path(metrics_dir)
-    methods = dict(methods or {})
-    if checkpoints:
-        from stages.methods.predictor import load_predictor
-
-        for name, path in checkpoints.items():
-            if name in methods:
-                raise ValueError(f"evaluate: method {name!r} given both as a function and as checkpoint {path}")
-            methods[name] = load_predictor(path)
+def _check_names(methods: Mapping[str, Any]) -> None:
     for name in methods:
         if not METHOD_NAME.match(name) or name.startswith("sanity_"):
             raise ValueError(f"evaluate: method name {name!r} must match {METHOD_NAME.pattern} and not start with 'sanity_'")
-    protocol = cfg.protocol(reader.info.depth_cap_m)
-    thresholds = cfg.thresholds()
 
-    jobs: list[tuple[str, list[str]]] = []  # (split, GT kinds present)
+
+def _jobs(cfg: EvaluateConfig, reader: DatasetReader) -> tuple[list[tuple[str, list[str]]], dict[str, str]]:
+    """The (split, GT kinds present) pairs to score and what is skipped (a split without a
+    split file, a GT kind the dataset lacks). A listed split whose file is empty is an error:
+    scoring nothing would let the report go out without its main table."""
+    jobs: list[tuple[str, list[str]]] = []
     skipped: dict[str, str] = {}
     for split in cfg.splits:
-        if not (reader.root / "splits" / f"{split}.txt").is_file():
-            skipped[split] = f"no split file {reader.root}/splits/{split}.txt"
+        split_file = reader.root / "splits" / f"{split}.txt"
+        if not split_file.is_file():
+            skipped[split] = f"no split file {split_file}"
             continue
         entries = split_entries(reader, split, cfg.max_images)
         if not entries:
-            skipped[split] = "the split is empty"
-            continue
+            raise ValueError(f"evaluate: {split_file} lists no frames (evaluate.splits names {split!r}); "
+                             "re-run the dataset's generate/prepare stage or drop the split")
         kinds = []
         for kind in cfg.gt_kinds:
             if has_gt(reader, entries, kind):
@@ -184,33 +191,58 @@ def run(
             jobs.append((split, kinds))
     if not jobs:
         raise ValueError(f"evaluate: nothing to score in {reader.root} ({skipped})")
+    return jobs, skipped
 
+
+def _image_record(image: Mapping[str, Any]) -> dict:
+    """One per-image row: the frame, the 7 metrics, the median ratio and the region figures."""
+    regions = {r: {k: v[k] for k in ("rmse", "abs_rel", "n_pixels")} for r, v in image.get("regions", {}).items()}
+    return {"seq": image["seq"], "frame": image["frame"], **{k: image[k] for k in METRIC_NAMES},
+            "ratio": image["ratio"], "n_pixels": image["n_pixels"], "regions": regions}
+
+
+def _score_methods(cfg: EvaluateConfig, reader: DatasetReader, methods: Mapping[str, Callable],
+                   pred_root: Path | None, progress: bool, sanity: bool
+                   ) -> tuple[dict[str, dict], dict[str, dict], list[tuple[str, list[str]]], dict[str, str], list[str]]:
+    """Score ``methods`` (and the sanity rows when ``sanity``) on every (split, GT kind).
+
+    Returns:
+        (files {name: <method>.json data}, per_image {name: {split: {kind: [rows]}}}, jobs,
+        skipped, scored ["name split kind", ...]). Predictions of the first split's first
+        ``save_predictions`` frames go to ``pred_root/<name>/`` when ``pred_root`` is given.
+    """
+    protocol = cfg.protocol(reader.info.depth_cap_m)
+    thresholds = cfg.thresholds()
+    jobs, skipped = _jobs(cfg, reader)
     save_split = jobs[0][0]
     save_frames = set(split_entries(reader, save_split, cfg.save_predictions)) if cfg.save_predictions else set()
-    pred_root = Path(predictions_dir) if predictions_dir is not None else None
-    saved_methods: set[str] = set()
-
+    saved: set[str] = set()
+    names = (list(SANITY_NAMES) if sanity else []) + list(methods)
     files: dict[str, dict] = {}
+    per_image: dict[str, dict] = {}
     scored = []
-    names = list(SANITY_NAMES) + list(methods)
     for split, kinds in jobs:
         # The noisy-GT reference perturbs the GT it is scored against, so it runs once per
         # GT kind; every other predictor runs once per frame and is scored against all kinds.
-        runs = [("sanity_noisy_gt", sanity_methods(cfg, protocol, k)["sanity_noisy_gt"], [k]) for k in kinds]
-        fixed = {**sanity_methods(cfg, protocol, kinds[0]), **methods}
+        runs = []
+        if sanity:
+            runs += [("sanity_noisy_gt", sanity_methods(cfg, protocol, k)["sanity_noisy_gt"], [k]) for k in kinds]
+        fixed = {**(sanity_methods(cfg, protocol, kinds[0]) if sanity else {}), **methods}
         runs += [(name, fixed[name], kinds) for name in names if name != "sanity_noisy_gt"]
         for name, fn, run_kinds in runs:
             saver = None
-            if pred_root is not None and save_frames and split == save_split and name not in saved_methods:
+            if pred_root is not None and save_frames and split == save_split and name not in saved:
                 saver = _Saver(pred_root, name, save_frames)
-                saved_methods.add(name)
+                saved.add(name)
             results = evaluate_split(
                 reader, split, fn, protocol, run_kinds, name, max_images=cfg.max_images,
-                region_thresholds=thresholds, on_prediction=saver, progress=progress,
+                region_thresholds=thresholds, on_prediction=saver, progress=progress, keep_images=True,
             )
             entry = files.setdefault(name, {"method": name, "dataset": reader.info.name,
                                             "kind": "sanity" if name in SANITY_NAMES else "method"})
             for kind, result in results.items():
+                images = result.pop("images")
+                per_image.setdefault(name, {}).setdefault(split, {})[kind] = [_image_record(i) for i in images]
                 entry.setdefault(split, {})[kind] = result
                 scored.append(f"{name} {split} {kind}")
     for name in names:
@@ -220,16 +252,224 @@ def run(
         if skipped:
             data["skipped"] = dict(skipped)
         files[name] = data
-        io.write_json(metrics_dir / f"{name}.json", data)
-    if pred_root is not None and save_frames:
+        per_image[name] = {split: {k: per_image[name][split][k] for k in kinds} for split, kinds in jobs}
+    return files, per_image, jobs, skipped, sorted(scored)
+
+
+def _per_image_file(name: str, seed: int | None, dataset: str, rows: Mapping[str, Any]) -> dict:
+    return {"method": name, "seed": seed, "dataset": dataset, **rows}
+
+
+def score(
+    cfg: EvaluateConfig,
+    data_dir: str | os.PathLike,
+    checkpoint: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    method: str,
+    seed: int,
+    progress: bool = False,
+) -> dict:
+    """Stage ``score``: one trained night checkpoint (one (variant, seed)) on every split and
+    GT kind; writes ``out_dir/{metrics.json, per_image.json, predictions/}`` (module docstring).
+
+    Args:
+        cfg: the validated ``evaluate`` section (the same protocol as ``evaluate``).
+        data_dir: dataset root in the schema.
+        checkpoint: the run's ``best.pt`` (stages.train output).
+        out_dir: this run's folder, e.g. artifacts/scores/<ds>/<variant>/seed<seed>.
+        method: the variant's name; seed: the run's engine seed (from the DAG's seeds matrix).
+
+    Returns:
+        {"method", "seed", "checkpoint", "headline": abs_rel on the first split's first GT kind}.
+    """
+    from stages.methods.predictor import load_predictor
+
+    _check_names({method: None})
+    reader = DatasetReader(data_dir)
+    out_dir = Path(out_dir)
+    files, per_image, jobs, _, _ = _score_methods(
+        cfg, reader, {method: load_predictor(checkpoint)}, out_dir / "predictions", progress, sanity=False)
+    data = {**files[method], "seed": int(seed), "checkpoint": str(checkpoint)}
+    io.write_json(out_dir / "metrics.json", data)
+    io.write_json(out_dir / "per_image.json", _per_image_file(method, int(seed), reader.info.name, per_image[method]))
+    split, kinds = jobs[0]
+    return {"method": method, "seed": int(seed), "checkpoint": str(checkpoint),
+            "headline": data[split][kinds[0]]["abs_rel"]}
+
+
+def mean_over_seeds(runs: Sequence[Mapping[str, Any]]) -> dict:
+    """One variant's ``<method>.json`` from its runs' ``metrics.json`` (same splits and GT
+    kinds): every number of each ``<result>`` averaged over the runs, ``seed_std`` (ddof 0) of
+    the 7 metrics, other values from the first run; a region scored in only some runs keeps the
+    runs that have it (its ``None`` figures stay ``None`` when no run has them).
+
+    Raises:
+        ValueError: no runs, or runs that disagree on the splits / GT kinds they scored.
+    """
+    if not runs:
+        raise ValueError("mean_over_seeds: no runs")
+    first = runs[0]
+    layout = {k: sorted(v) for k, v in first.items() if isinstance(v, Mapping) and k not in ("skipped",)}
+    for r in runs[1:]:
+        other = {k: sorted(v) for k, v in r.items() if isinstance(v, Mapping) and k not in ("skipped",)}
+        if other != layout:
+            raise ValueError(f"mean_over_seeds: {first.get('method')} seed {r.get('seed')} scored {other}, "
+                             f"seed {first.get('seed')} scored {layout}")
+
+    def mean(values: list) -> Any:
+        present = [v for v in values if v is not None]
+        if all(isinstance(v, Mapping) for v in present) and present:
+            keys = [k for k in present[0] if all(k in v for v in present)]
+            return {k: mean([v[k] for v in present]) for k in keys}
+        if present and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present):
+            m = float(np.mean(present))
+            return int(round(m)) if all(isinstance(v, int) for v in present) and m == int(m) else m
+        return values[0]
+
+    out = {"method": first["method"], "dataset": first["dataset"], "kind": first["kind"]}
+    for split, kinds in layout.items():
+        out[split] = {}
+        for kind in kinds:
+            results = [r[split][kind] for r in runs]
+            merged = mean(results)
+            merged["protocol"] = dict(results[0]["protocol"])
+            merged["seed_std"] = {m: float(np.std([r[m] for r in results])) for m in METRIC_NAMES}
+            out[split][kind] = merged
+    if "skipped" in first:
+        out["skipped"] = dict(first["skipped"])
+    out["seeds"] = [r["seed"] for r in runs]
+    return out
+
+
+def headline(files: Mapping[str, Mapping[str, Any]], split: str, kind: str) -> dict:
+    """The small git-tracked metrics file: ``{split: {kind: {method: {abs_rel[, abs_rel_std], a1}}}}``
+    for every non-sanity row (``abs_rel_std`` for variants with two seeds or more)."""
+    rows = {}
+    for name, data in files.items():
+        if data["kind"] == "sanity":
+            continue
+        result = data[split][kind]
+        row = {"abs_rel": result["abs_rel"]}
+        if len(data.get("seeds", [])) > 1:
+            row["abs_rel_std"] = result["seed_std"]["abs_rel"]
+        row.update({m: result[m] for m in HEADLINE_METRICS if m != "abs_rel"})
+        rows[name] = {k: round(float(v), 5) for k, v in row.items()}
+    return {split: {kind: rows}}
+
+
+def run(
+    cfg: EvaluateConfig,
+    data_dir: str | os.PathLike,
+    metrics_dir: str | os.PathLike,
+    methods: Mapping[str, Callable] | None = None,
+    predictions_dir: str | os.PathLike | None = None,
+    progress: bool = False,
+    checkpoints: Mapping[str, str | os.PathLike] | None = None,
+    day_checkpoint: str | os.PathLike | None = None,
+    scores_dir: str | os.PathLike | None = None,
+    params_path: str | os.PathLike | None = None,
+    headline_path: str | os.PathLike | None = None,
+) -> dict:
+    """Stage ``evaluate``: score the sanity rows, ``methods``, ``checkpoints`` and the day prior
+    on ``cfg.splits`` x ``cfg.gt_kinds``, and gather the ``score`` runs of every (variant, seed)
+    that ``params_path`` lists into one file per variant (module docstring for the layout).
+
+    Args:
+        cfg: the validated section.
+        data_dir: dataset root in the schema.
+        metrics_dir: folder for ``<method>.json`` and ``per_image/`` (artifacts/metrics/<ds>).
+        methods: trained methods, name -> predict_fn; names become file names
+            (letters, digits, ``_ . + -``) and must not start with "sanity_".
+        predictions_dir: where to save a few raw predictions for the report; None = don't.
+        progress: tqdm bars.
+        checkpoints: more methods as name -> checkpoint file (stages.train output), rebuilt
+            with :func:`stages.methods.predictor.load_predictor`.
+        day_checkpoint: the day prior's checkpoint, scored as method ``day``.
+        scores_dir: the ``score`` stages' root (artifacts/scores/<ds>); with ``params_path``,
+            whose night_methods / denoised_night_methods / seeds say which runs to gather.
+        headline_path: the small git-tracked metrics file (metrics/<ds>.json); None = don't.
+
+    Returns:
+        {"dataset", "protocol" (the record without split/GT), "methods": [names],
+        "scored": ["method split gt_kind", ...], "skipped": {"split/gt_kind": why},
+        "headline": {method: abs_rel on the first split's first GT kind},
+        "runs": {variant: [seeds]}}.
+    """
+    reader = DatasetReader(data_dir)
+    metrics_dir = Path(metrics_dir)
+    methods = dict(methods or {})
+    checkpoints = dict(checkpoints or {})
+    if day_checkpoint is not None:
+        checkpoints = {"day": day_checkpoint, **checkpoints}
+    runs: dict[str, list[tuple[int, Path]]] = {}
+    if scores_dir is not None or params_path is not None:
+        if scores_dir is None or params_path is None:
+            raise ValueError("evaluate: scores_dir and params_path go together (the runs to gather)")
+        from stages.pipeline import trained_checkpoints
+
+        for variant, seed in trained_checkpoints(params_path):
+            runs.setdefault(variant, []).append((seed, Path(scores_dir) / variant / f"seed{seed}"))
+    if checkpoints:
+        from stages.methods.predictor import load_predictor
+
+        for name, path in checkpoints.items():
+            if name in methods:
+                raise ValueError(f"evaluate: method {name!r} given both as a function and as checkpoint {path}")
+            methods[name] = load_predictor(path)
+    clash = sorted(set(runs) & set(methods))
+    if clash:
+        raise ValueError(f"evaluate: {clash} are both scored here and gathered from {scores_dir}")
+    _check_names({**methods, **runs})
+    pred_root = Path(predictions_dir) if predictions_dir is not None else None
+    files, per_image, jobs, skipped, scored = _score_methods(cfg, reader, methods, pred_root, progress, sanity=True)
+    names = list(files)
+
+    for variant, seeded in runs.items():
+        results = []
+        for seed, run_dir in seeded:
+            path = run_dir / "metrics.json"
+            if not path.is_file():
+                raise FileNotFoundError(f"evaluate: {path} is missing: run stage score for {variant} seed {seed} "
+                                        "(dvc repro evaluate runs it)")
+            data = io.read_json(path)
+            if data.get("method") != variant or data.get("seed") != seed:
+                raise ValueError(f"evaluate: {path} holds method {data.get('method')!r} seed {data.get('seed')!r}, "
+                                 f"expected {variant!r} seed {seed}")
+            want = {split: sorted(kinds) for split, kinds in jobs}
+            got = {k: sorted(v) for k, v in data.items() if isinstance(v, Mapping) and k != "skipped"}
+            if got != want:
+                raise ValueError(f"evaluate: {path} scored {got}, this evaluate scores {want}: "
+                                 "its score stage ran with other evaluate params")
+            results.append(data)
+        files[variant] = mean_over_seeds(results)
+        names.append(variant)
+        scored += [f"{variant} {split} {kind}" for split, kinds in jobs for kind in kinds]
+        first_predictions = seeded[0][1] / "predictions"
+        if pred_root is not None and first_predictions.is_dir():
+            target = pred_root / variant
+            if target.exists():
+                shutil.rmtree(target)
+            shutil.copytree(first_predictions, target)
+
+    for name in names:
+        io.write_json(metrics_dir / f"{name}.json", files[name])
+    for name, rows in per_image.items():
+        io.write_json(metrics_dir / "per_image" / f"{name}.json", _per_image_file(name, None, reader.info.name, rows))
+    if pred_root is not None and cfg.save_predictions:
+        save_split = jobs[0][0]
         ordered = [list(e) for e in split_entries(reader, save_split, cfg.save_predictions)]
-        io.write_json(pred_root / "index.json", {"split": save_split, "frames": ordered, "methods": sorted(saved_methods)})
+        drawn = sorted(p.name for p in pred_root.iterdir() if p.is_dir()) if pred_root.is_dir() else []
+        io.write_json(pred_root / "index.json", {"split": save_split, "frames": ordered,
+                                                  "methods": sorted(set(drawn) & set(names))})
     first_split, first_kinds = jobs[0]
+    if headline_path is not None:
+        io.write_json(headline_path, headline(files, first_split, first_kinds[0]))
     return {
         "dataset": reader.info.name,
-        "protocol": protocol.record(),
+        "protocol": cfg.protocol(reader.info.depth_cap_m).record(),
         "methods": names,
         "scored": sorted(scored),
         "skipped": skipped,
         "headline": {n: files[n][first_split][first_kinds[0]]["abs_rel"] for n in names},
+        "runs": {v: [s for s, _ in seeded] for v, seeded in runs.items()},
     }

@@ -42,6 +42,7 @@ class NotebookSpec:
     extra_params: tuple[str, ...] = ()  # further lines of the parameters cell
     prepare: str = ""  # code before the run cell (e.g. building the run's inputs)
     run_kwargs: tuple[str, ...] = ()  # extra keyword arguments of run_stage, as source text
+    seeded: bool = False  # a `seed` parameter that replaces engine.seed (dvc.yaml's seeds matrix)
 
 
 def _image_cell(path_expr: str) -> str:
@@ -72,7 +73,7 @@ def _prepare_spec(stage: str, dataset: str, module: str) -> NotebookSpec:
 
 
 def _train_spec(stage: str, title: str, purpose: str, section: str, paths: dict[str, str],
-                variant: str | None = None) -> NotebookSpec:
+                variant: str | None = None, seeded: bool = False) -> NotebookSpec:
     return NotebookSpec(
         stage=stage,
         title=title,
@@ -84,6 +85,7 @@ def _train_spec(stage: str, title: str, purpose: str, section: str, paths: dict[
         section="train_common + " + section,
         paths=paths,
         variant=variant,
+        seeded=seeded,
         display=(
             "import json\nfrom pathlib import Path\nprint(json.dumps(json.loads((Path(out_dir) / 'summary.json').read_text()), indent=1))",
             "from pathlib import Path\nfrom IPython.display import display\nfrom stages.training.tracking import plot_history\n"
@@ -147,11 +149,11 @@ SPECS: tuple[NotebookSpec, ...] = (
         "equalised inputs), `rnw` (day prior + PatchGAN + static mask + MCIE), `steps` (joint SIE "
         "enhancement + depth with the bridge mask M_uc), and the ablations `steps_*`.",
         "train_night.<variant>",
-        {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps",
+        {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps/seed1024",
          "day_checkpoint": "artifacts/train_day/checkpoints/best.pt",
          "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
          "denoiser_checkpoint": ""},
-        variant="steps",
+        variant="steps", seeded=True,
     ),
     _train_spec(
         "train_denoiser", "Train the blind-spot denoiser",
@@ -162,20 +164,37 @@ SPECS: tuple[NotebookSpec, ...] = (
         "train_denoiser", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_denoiser"},
     ),
     NotebookSpec(
+        stage="score",
+        title="Score one night run",
+        purpose="One trained night checkpoint (one variant, one seed of the DAG's `seeds` matrix) "
+        "under the protocol of section `evaluate`: the 7 standard metrics against dense and sparse "
+        "GT, per exposure region, and image by image so that methods pair frame by frame.",
+        inputs="the dataset, one `best.pt`, section `evaluate`",
+        outputs="`artifacts/scores/<dataset>/<variant>/seed<seed>/{metrics.json,per_image.json,predictions/}`",
+        section="evaluate",
+        paths={"data_dir": "data/synthnight",
+               "checkpoint": "artifacts/train_night/steps/seed1024/checkpoints/best.pt",
+               "out_dir": "artifacts/scores/synthnight/steps/seed1024"},
+        extra_params=('method = "steps"', "seed = 1024"),
+        run_kwargs=("method=method", "seed=seed", "progress=True"),
+    ),
+    NotebookSpec(
         stage="evaluate",
         title="Evaluate depth",
         purpose="The 7 standard metrics under the protocol named in params (cap, min depth, per-image "
         "median scaling, resize, crop), against dense and sparse LiDAR-like GT, per exposure region, "
-        "for the sanity references and every trained method.",
-        inputs="the dataset, the trained checkpoints, section `evaluate`",
-        outputs="`artifacts/metrics/<dataset>/<method>.json`, a few saved predictions for the report",
+        "for the sanity references and the day prior; then every night variant's `score` runs "
+        "gathered into its mean over seeds, and the small headline file `dvc exp show` compares.",
+        inputs="the dataset, the day checkpoint, the `score` outputs, section `evaluate`",
+        outputs="`artifacts/metrics/<dataset>/<method>.json` (+ `per_image/`), a few saved predictions "
+        "for the report, `metrics/<dataset>.json`",
         section="evaluate",
         paths={"data_dir": "data/synthnight", "metrics_dir": "artifacts/metrics/synthnight",
-               "predictions_dir": "artifacts/predictions/synthnight"},
-        extra_params=('checkpoints_root = "artifacts"',),
-        prepare="from stages.pipeline import trained_checkpoints\n"
-        "checkpoints = trained_checkpoints(params_path, checkpoints_root)\ncheckpoints",
-        run_kwargs=("checkpoints=checkpoints", "progress=True"),
+               "predictions_dir": "artifacts/predictions/synthnight",
+               "scores_dir": "artifacts/scores/synthnight",
+               "day_checkpoint": "artifacts/train_day/checkpoints/best.pt",
+               "headline_path": "metrics/synthnight.json"},
+        run_kwargs=("params_path=params_path", "progress=True"),
     ),
     NotebookSpec(
         stage="report",
@@ -219,11 +238,13 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
     params_lines = ['params_path = "params.yaml"', "overrides = {}  # mapping merged over the params section"]
     if spec.variant is not None:
         params_lines.append(f'variant = "{spec.variant}"')
+    if spec.seeded:
+        params_lines.append("seed = None  # replaces engine.seed (dvc.yaml passes the seeds matrix's value)")
     params_lines += [f'{name} = "{default}"' for name, default in spec.paths.items()]
     params_lines += list(spec.extra_params)
     params_cell = nbformat.v4.new_code_cell("\n".join(params_lines))
     params_cell.metadata["tags"] = ["parameters"]
-    variant_arg = ", variant=variant" if spec.variant is not None else ""
+    variant_arg = (", variant=variant" if spec.variant is not None else "") + (", seed=seed" if spec.seeded else "")
     load_cell = (
         "from stages.config import to_dict\n"
         "from stages.pipeline import load_stage_config, run_stage\n\n"

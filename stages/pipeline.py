@@ -13,9 +13,10 @@ from __future__ import annotations
 import importlib
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Mapping
 
-from stages.config import ConfigError, build, deep_merge, read_params
+from stages.config import ConfigError, InputError, build, deep_merge, read_params
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,7 @@ class StageSpec:
     module: str
     config_class: str
     sections: tuple[str, ...]
+    function: str = "run"  # the module's entry point: function(cfg, **paths)
 
 
 STAGES: dict[str, StageSpec] = {
@@ -39,9 +41,35 @@ STAGES: dict[str, StageSpec] = {
     "pretrain_sie": StageSpec("stages.train", "TrainStageConfig", ("train_common", "pretrain_sie")),
     "train_denoiser": StageSpec("stages.train", "TrainStageConfig", ("train_common", "train_denoiser")),
     "train_night": StageSpec("stages.train", "TrainStageConfig", ("train_common", "train_night.{variant}")),
+    "score": StageSpec("stages.evaluate", "EvaluateConfig", ("evaluate",), function="score"),
     "evaluate": StageSpec("stages.evaluate", "EvaluateConfig", ("evaluate",)),
     "report": StageSpec("stages.report", "ReportConfig", ("report",)),
 }
+
+
+# Top-level keys of params.yaml that are not a stage's section: they shape the DAG itself
+# (dvc.yaml's ${...}: which dataset, where the raw data lie, which variants, which seeds).
+DAG_KEYS = ("data", "raw", "night_methods", "denoised_night_methods", "seeds")
+
+
+def known_sections() -> list[str]:
+    """Every top-level key params.yaml may hold: the DAG keys and each stage's sections."""
+    return sorted(set(DAG_KEYS) | {sec.split(".")[0] for s in STAGES.values() for sec in s.sections})
+
+
+def check_top_level(params: Mapping[str, Any], params_path: str | os.PathLike) -> None:
+    """Refuse a top-level key no stage reads (a typo such as ``evalute:`` would otherwise be
+    ignored while the stage runs on its defaults)."""
+    import difflib
+
+    known = known_sections()
+    unknown = sorted(set(params) - set(known))
+    if unknown:
+        hints = []
+        for key in unknown:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hints.append(f"'{key}'" + (f" (did you mean '{close[0]}'?)" if close else ""))
+        raise ConfigError(f"{params_path}: unknown top-level section(s) {', '.join(hints)}; known: {known}")
 
 
 def _section(params: Mapping[str, Any], dotted: str, params_path: str | os.PathLike) -> Mapping[str, Any]:
@@ -68,16 +96,24 @@ def load_stage_config(
     params_path: str | os.PathLike | Mapping[str, Any] = "params.yaml",
     overrides: Mapping[str, Any] | None = None,
     variant: str | None = None,
+    seed: int | None = None,
 ) -> Any:
     """Read the stage's params sections, apply ``overrides`` (papermill-injected mapping for
     this stage's merged section) and validate into the stage's config dataclass.
 
-    ``params_path`` may also be an already-loaded params mapping (profiles, tests)."""
+    ``params_path`` may also be an already-loaded params mapping (profiles, tests).
+    ``seed`` (the DAG's seeds matrix) replaces ``engine.seed`` of a training stage, after
+    ``overrides``.
+
+    Raises:
+        ConfigError: an unknown top-level section, a missing section, or a bad value (named).
+    """
     s = spec(stage)
     if isinstance(params_path, Mapping):
         params, params_path = params_path, "<params>"
     else:
         params = read_params(params_path)
+    check_top_level(params, params_path)
     merged: dict = {}
     names = []
     for section in s.sections:
@@ -89,31 +125,73 @@ def load_stage_config(
         merged = deep_merge(merged, _section(params, section, params_path))
     merged = deep_merge(merged, overrides)
     cls = getattr(importlib.import_module(s.module), s.config_class)
+    if seed is not None:
+        import dataclasses
+
+        if "engine" not in {f.name for f in dataclasses.fields(cls)}:
+            raise ConfigError(f"stage {stage!r} trains nothing: it takes no seed (got seed={seed!r})")
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ConfigError(f"stage {stage!r}: seed must be an integer, got {seed!r}")
+        merged = deep_merge(merged, {"engine": {"seed": seed}})
     return build(cls, merged, "+".join(names))
 
 
 def run_stage(stage: str, cfg: Any, **paths: Any) -> Any:
     """Run the stage's ``run(cfg, **paths)``."""
-    module = importlib.import_module(spec(stage).module)
-    return module.run(cfg, **paths)
+    s = spec(stage)
+    return getattr(importlib.import_module(s.module), s.function)(cfg, **paths)
 
 
-def trained_checkpoints(params_path: str | os.PathLike = "params.yaml", root: str | os.PathLike = "artifacts") -> dict[str, str]:
-    """The depth checkpoints the evaluate stage scores: ``day`` (the train_day prior) and each
-    variant listed in ``night_methods`` (stage train_night) or ``denoised_night_methods``
-    (stage train_night_denoised) of params.yaml, by the paths dvc.yaml gives them.
+def stage_arguments(stage: str) -> list[str]:
+    """The keyword arguments the stage's entry point takes besides ``cfg``."""
+    import inspect
+
+    s = spec(stage)
+    fn = getattr(importlib.import_module(s.module), s.function)
+    return [name for name in inspect.signature(fn).parameters if name != "cfg"]
+
+
+DAY_CHECKPOINT = "train_day/checkpoints/best.pt"  # under the artifacts root
+
+
+def seeds_of(params: Mapping[str, Any], params_path: str | os.PathLike = "<params>") -> list[int]:
+    """The ``seeds`` list every night variant is trained with (dvc.yaml's matrix).
+
+    Raises:
+        ConfigError: not a non-empty list of distinct integers.
+    """
+    seeds = params.get("seeds")
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)):
+        raise ConfigError(f"{params_path}: seeds must be a non-empty list of integers, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{params_path}: seeds {seeds} lists a seed more than once")
+    return list(seeds)
+
+
+def night_run_dir(variant: str, seed: int, root: str | os.PathLike = "artifacts") -> str:
+    """The train_night stage's folder of one (variant, seed), as dvc.yaml names it."""
+    return str(Path(root) / "train_night" / variant / f"seed{seed}")
+
+
+def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "params.yaml",
+                        root: str | os.PathLike = "artifacts") -> dict[tuple[str, int], str]:
+    """Every night run the DAG trains: (variant, seed) -> its ``best.pt``, for each variant of
+    ``night_methods`` (stage train_night) then ``denoised_night_methods`` (stage
+    train_night_denoised), each with every seed of ``seeds``, by the paths dvc.yaml gives them
+    (``<root>/train_night/<variant>/seed<seed>/checkpoints/best.pt``). The day prior is
+    ``<root>/`` + :data:`DAY_CHECKPOINT`.
 
     Raises:
         ConfigError: a list is malformed, names a variant without a ``train_night`` section,
-            names a variant twice, or puts a ``denoise: true`` variant in ``night_methods``
+            names a variant twice, puts a ``denoise: true`` variant in ``night_methods``
             (whose stage passes no denoiser) or a ``denoise: false`` one in
-            ``denoised_night_methods``.
+            ``denoised_night_methods``; or ``seeds`` is malformed.
     """
-    from pathlib import Path
-
-    from stages.config import deep_merge
-
-    params = read_params(params_path)
+    if isinstance(params_path, Mapping):
+        params, params_path = params_path, "<params>"
+    else:
+        params = read_params(params_path)
     variants = params.get("train_night") or {}
     lists = {}
     for key in ("night_methods", "denoised_night_methods"):
@@ -134,21 +212,22 @@ def trained_checkpoints(params_path: str | os.PathLike = "params.yaml", root: st
     repeated = sorted({m for m in every if every.count(m) > 1})
     if repeated:
         raise ConfigError(f"{params_path}: {repeated} listed more than once in night_methods / denoised_night_methods")
-    root = Path(root)
-    out = {"day": str(root / "train_day" / "checkpoints" / "best.pt")}
-    out.update({m: str(root / "train_night" / m / "checkpoints" / "best.pt") for m in every})
-    return out
+    seeds = seeds_of(params, params_path)
+    return {(m, seed): str(Path(night_run_dir(m, seed, root)) / "checkpoints" / "best.pt")
+            for m in every for seed in seeds}
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one stage without a notebook, e.g. under torchrun on several GPUs::
 
         torchrun --standalone --nproc_per_node 8 -m stages.pipeline train_night --variant steps \\
-            --path data_dir=data/nuscenes --path out_dir=artifacts/train_night/steps \\
+            --seed 1024 --path data_dir=data/nuscenes --path out_dir=artifacts/train_night/steps/seed1024 \\
             --path day_checkpoint=artifacts/train_day/checkpoints/best.pt \\
             --path sie_checkpoint=artifacts/pretrain_sie/checkpoints/best.pt
 
-    The config is validated exactly as in the notebook (params file + ``--set`` overrides).
+    The config is validated exactly as in the notebook (params file + ``--set`` overrides);
+    ``--seed`` replaces ``engine.seed`` as the DAG's seeds matrix does. A ``--path`` name the
+    stage does not take is refused, naming those it takes.
     """
     import argparse
     import json
@@ -159,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("stage", choices=sorted(STAGES))
     parser.add_argument("--variant", default=None, help="train_night variant (md2, he, rnw, steps, ...)")
+    parser.add_argument("--seed", type=int, default=None, help="training stages: replaces engine.seed")
     parser.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the stage's merged section, dotted (engine.max_steps=10); "
@@ -183,11 +263,20 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not name:
             parser.error(f"--path expects NAME=PATH, got {item!r}")
         paths[name] = value
+    accepted = stage_arguments(args.stage)
+    unknown = sorted(set(paths) - set(accepted))
+    if unknown:
+        parser.error(f"stage {args.stage} takes no --path {', '.join(unknown)}; it takes: {', '.join(accepted)}")
+    if "params_path" in accepted:
+        paths.setdefault("params_path", args.params)
     try:
-        cfg = load_stage_config(args.stage, args.params, overrides, variant=args.variant)
+        cfg = load_stage_config(args.stage, args.params, overrides, variant=args.variant, seed=args.seed)
     except ConfigError as exc:
         parser.exit(2, f"error: {exc}\n")
-    result = run_stage(args.stage, cfg, **paths)
+    try:
+        result = run_stage(args.stage, cfg, **paths)
+    except InputError as exc:  # bad input (a config, a refused checkpoint): one line naming it
+        parser.exit(2, f"error: {exc}\n")
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(result, indent=1, default=str))
     return 0

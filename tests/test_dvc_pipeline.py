@@ -1,67 +1,312 @@
-"""The whole DAG on the smoke profile through DVC and papermill, in a copy of the repo:
-`dvc repro report` produces the report, metrics and plots, and a second run does nothing."""
+"""The DAG through DVC and papermill.
+
+Static checks on dvc.yaml and prepare/dvc.yaml (fast): every stage's deps cover every stages/
+module its notebook and entry point import, transitively; every ``-p`` name is a parameter of
+that notebook and every notebook parameter is passed; every command quoted in README.md and
+docs/ exists (an executable, a make target, a python module).
+
+End to end on the smoke profile, in a copy of the repository with a PATH that lacks .venv/bin
+(the stage commands must not depend on PATH): `dvc repro report` produces the report, metrics and
+plots and a second run does nothing; then the documented experiment commands: a queued sweep
+of two values, `dvc queue start`, `dvc exp show --md` with one row per experiment, and
+`dvc plots diff` between them.
+"""
+import ast
 import json
 import os
+import re
+import shlex
 import shutil
 import subprocess
 import sys
+import time
+from importlib.util import find_spec
 from pathlib import Path
 
 import pytest
+import yaml
 
-from stages import profiles
+from stages import notebooks, pipeline, profiles
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
+PIPELINE_FILES = ("dvc.yaml", "prepare/dvc.yaml")
 
+
+# ---------------------------------------------------------------- import coverage of deps
+
+def _module_file(module: str) -> Path | None:
+    p = ROOT / Path(*module.split("."))
+    if (p / "__init__.py").is_file():
+        return p / "__init__.py"
+    if p.with_suffix(".py").is_file():
+        return p.with_suffix(".py")
+    return None
+
+
+def _imports(source: str, package: str) -> set[str]:
+    """The stages.* modules a source text imports (anywhere, lazy imports included)."""
+    out = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parts = package.split(".")
+                mod = ".".join(parts[: len(parts) - node.level + 1] + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.add(mod)
+            out |= {f"{mod}.{a.name}" for a in node.names}  # `from pkg import submodule`
+    return {m for m in out if m == "stages" or m.startswith("stages.")}
+
+
+def _has_code(path: Path) -> bool:
+    """False for a file holding only a docstring (an empty package marker)."""
+    body = ast.parse(path.read_text()).body
+    return any(not (isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)) for n in body)
+
+
+def import_closure(roots: set[str]) -> set[str]:
+    """Files (relative to the repo) of every stages.* module reachable from ``roots``,
+    packages' __init__ files included when they hold code."""
+    seen: set[str] = set()
+    files: set[str] = set()
+    todo = list(roots)
+    while todo:
+        mod = todo.pop()
+        if mod in seen:
+            continue
+        seen.add(mod)
+        parts = mod.split(".")
+        for i in range(1, len(parts)):  # importing a.b.c runs a/__init__ and a/b/__init__
+            todo.append(".".join(parts[:i]))
+        path = _module_file(mod)
+        if path is None:
+            continue  # a name imported from a module, not a module
+        if _has_code(path):
+            files.add(str(path.relative_to(ROOT)))
+        package = mod if path.name == "__init__.py" else ".".join(parts[:-1])
+        todo.extend(_imports(path.read_text(), package))
+    return files
+
+
+def _stages(pipeline_file: str) -> dict[str, dict]:
+    """Stage name -> definition, matrix stages once (their template)."""
+    return yaml.safe_load((ROOT / pipeline_file).read_text())["stages"]
+
+
+def _notebook_of(cmd: str) -> str:
+    m = re.search(r"bin/run-notebook notebooks/(\w+)\.ipynb", cmd)
+    assert m, f"stage command does not run a notebook through bin/run-notebook: {cmd}"
+    return m.group(1)
+
+
+def _notebook_sources(name: str) -> list[str]:
+    nb = json.loads((ROOT / "notebooks" / f"{name}.ipynb").read_text())
+    return ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
+
+
+def uncovered_deps(definition: dict) -> list[str]:
+    """The stages/ files a stage imports (from its notebook's cells and its registry entry
+    point) that none of its deps covers."""
+    nb = _notebook_of(definition["cmd"])
+    roots = {pipeline.spec(nb).module}
+    for src in _notebook_sources(nb):
+        roots |= _imports(src, "")
+    deps = [str(d) for d in definition.get("deps", [])]
+    return sorted(f for f in import_closure(roots)
+                  if not any(f == d or f.startswith(d.rstrip("/") + "/") for d in deps))
+
+
+@pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)
+def test_deps_cover_every_imported_module(pipeline_file):
+    missing = {name: uncovered_deps(d) for name, d in _stages(pipeline_file).items()}
+    missing = {k: v for k, v in missing.items() if v}
+    assert not missing, f"{pipeline_file}: stages import files their deps miss: {missing}"
+
+
+def test_import_coverage_names_a_removed_dep():
+    definition = dict(_stages("dvc.yaml")["train_day"])
+    definition["deps"] = [d for d in definition["deps"] if d != "stages/training"]
+    missing = uncovered_deps(definition)
+    assert "stages/training/engine.py" in missing and "stages/training/checkpoint.py" in missing
+
+
+# ---------------------------------------------------------------- -p names against notebooks
+
+def _notebook_parameters(name: str) -> set[str]:
+    nb = json.loads((ROOT / "notebooks" / f"{name}.ipynb").read_text())
+    cell = next(c for c in nb["cells"] if "parameters" in c.get("metadata", {}).get("tags", []))
+    tree = ast.parse("".join(cell["source"]))
+    return {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+
+
+def _passed(cmd: str) -> list[str]:
+    words = shlex.split(cmd.replace("${", "X").replace("}", "X"))
+    return [words[i + 1] for i, w in enumerate(words) if w == "-p"]
+
+
+@pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)
+def test_every_p_name_is_a_notebook_parameter_and_every_parameter_is_passed(pipeline_file):
+    for name, definition in _stages(pipeline_file).items():
+        nb = _notebook_of(definition["cmd"])
+        passed = _passed(definition["cmd"])
+        params = _notebook_parameters(nb)
+        assert len(passed) == len(set(passed)), f"{pipeline_file}:{name} passes a -p name twice: {passed}"
+        unknown = sorted(set(passed) - params)
+        assert not unknown, f"{pipeline_file}:{name}: -p {unknown} are not parameters of notebooks/{nb}.ipynb ({sorted(params)})"
+        # `overrides` is the user's hook (papermill -y); every other parameter comes from dvc.yaml
+        unpassed = sorted(params - set(passed) - {"overrides"})
+        assert not unpassed, f"{pipeline_file}:{name}: notebooks/{nb}.ipynb parameters {unpassed} are not passed"
+
+
+def test_every_stage_notebook_runs_through_the_launcher():
+    for pipeline_file in PIPELINE_FILES:
+        for name, definition in _stages(pipeline_file).items():
+            assert definition["cmd"].startswith("bin/run-notebook "), f"{pipeline_file}:{name}"
+            assert "papermill" not in definition["cmd"], f"{pipeline_file}:{name} calls papermill from PATH"
+
+
+# ---------------------------------------------------------------- documented commands exist
+
+DOCS = ("README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")))
+
+
+def _quoted_commands(text: str) -> list[str]:
+    """Shell lines of ```bash blocks and inline `code` spans that start like a command."""
+    lines = []
+    for block in re.findall(r"```(?:bash|sh|console)\n(.*?)```", text, re.S):
+        joined = block.replace("\\\n", " ")
+        lines += [ln.split("#")[0].strip() for ln in joined.splitlines()]
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    lines += re.findall(r"`([^`\n]+)`", text)
+    starts = ("make ", ".venv/bin/", "python -m ", "bin/", "torchrun ")
+    return [ln for ln in lines if ln.startswith(starts)]
+
+
+def _make_targets() -> set[str]:
+    return set(re.findall(r"^([A-Za-z][\w-]*):", (ROOT / "Makefile").read_text(), re.M))
+
+
+def _missing_command(cmd: str) -> str | None:
+    first = cmd.split("&&")[0].split("|")[0].split(";")[0]
+    try:
+        words = shlex.split(first)
+    except ValueError:  # an inline span quoting half a command
+        words = first.split()
+    if words[0] == "torchrun":
+        words = words[words.index("-m"):] if "-m" in words else words
+        words = ["python", *words] if words[0] == "-m" else words
+    head = words[0]
+    if head == "make":
+        targets = [w for w in words[1:] if "=" not in w and not w.startswith("-")]
+        bad = [t for t in targets if t not in _make_targets()]
+        return f"make target(s) {bad}" if bad else None
+    if head.startswith(".venv/bin/"):
+        exe = head.split("/")[-1]
+        if exe in ("python", "python3"):
+            words = ["python", *words[1:]]
+        elif shutil.which(exe, path=str(BIN)) is None:
+            return f"executable {exe} (not in the venv)"
+        else:
+            return None
+    if head.startswith("bin/"):
+        return None if (ROOT / head).is_file() and os.access(ROOT / head, os.X_OK) else f"script {head}"
+    if words[0] == "python" and len(words) > 2 and words[1] == "-m":
+        return None if find_spec(words[2]) is not None else f"module {words[2]}"
+    return None
+
+
+@pytest.mark.parametrize("doc", DOCS)
+def test_every_documented_command_exists(doc):
+    commands = _quoted_commands((ROOT / doc).read_text())
+    missing = {c: why for c in commands if (why := _missing_command(c))}
+    assert not missing, f"{doc} quotes commands that do not exist: {missing}"
+
+
+# ---------------------------------------------------------------- end to end on the smoke profile
 
 def _files_of_repo() -> list[str]:
     out = subprocess.run(
         ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
         cwd=ROOT, capture_output=True, text=True, check=True,
     ).stdout.split("\n")
-    return [f for f in out if f and (ROOT / f).is_file()]
+    # metrics/ and the curves under artifacts/ are the local run's, not the repository's
+    return [f for f in out if f and (ROOT / f).is_file() and not f.startswith(("artifacts/", "metrics/"))]
 
 
-def _run(cmd: list[str], cwd: Path) -> str:
-    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", "DVC_NO_ANALYTICS": "1"}
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=env)
-    if proc.returncode != 0:
-        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+def _env() -> dict:
+    """The user's environment without the venv on PATH: stage commands must not need it."""
+    path = os.pathsep.join(p for p in os.environ.get("PATH", "").split(os.pathsep)
+                           if p and Path(p).resolve() != BIN.resolve())
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "NIGHTSTEPS_PYTHON")}
+    return {**env, "PATH": path or "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1"}
+
+
+def _run(cmd: list[str], cwd: Path, check: bool = True) -> str:
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=_env())
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-6000:]}\n{proc.stderr[-6000:]}")
     return proc.stdout + proc.stderr
 
 
-@pytest.mark.slow
-def test_smoke_dag_end_to_end(tmp_path):
-    repo = tmp_path / "repo"
+def _git(repo: Path, *args: str) -> str:
+    return _run(["git", "-c", "user.email=t@t", "-c", "user.name=t", *args], repo)
+
+
+@pytest.fixture(scope="module")
+def smoke_repo(tmp_path_factory):
+    """A git copy of the repository on the smoke profile with its own .venv (a link to this
+    interpreter's environment, as `make venv` would make), after `dvc repro report`."""
+    repo = tmp_path_factory.mktemp("dag") / "repo"
     for rel in _files_of_repo():
         if rel == "dvc.lock":  # the committed lock belongs to the default profile
             continue
         dst = repo / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, dst)
+    (repo / ".venv").symlink_to(BIN.parent, target_is_directory=True)
     profiles.write("smoke", repo / "params.yaml", profiles_dir=repo / "profiles")
-    _run(["git", "init", "-q"], repo)
-    _run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "add", "-A"], repo)
-    _run(["git", "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "smoke"], repo)
-
+    _git(repo, "init", "-q")
+    _git(repo, "add", "-A")
+    _git(repo, "commit", "-qm", "smoke")
+    t0 = time.time()
     out = _run([str(BIN / "dvc"), "repro", "report"], repo)
+    return repo, out, time.time() - t0
+
+
+@pytest.mark.slow
+def test_smoke_dag_end_to_end(smoke_repo):
+    repo, out, _ = smoke_repo
     assert "Running stage 'generate'" in out and "Running stage 'report'" in out
+    assert "prepare_" not in out  # real-data preparation is never reached by the main DAG
+    assert "KeyboardInterrupt" not in out
 
     results = (repo / "artifacts/report/results.md").read_text()
     for row in ("sanity_constant", "sanity_ground_plane", "md2", "steps", "steps_denoise"):
         assert row in results, row
     # the smoke profile lists steps_denoise under denoised_night_methods: its frames went
     # through the train_denoiser model
-    assert "Running stage 'train_denoiser'" in out and "Running stage 'train_night_denoised@steps_denoise'" in out
-    denoised = json.loads((repo / "artifacts/train_night/steps_denoise/summary.json").read_text())
+    assert "Running stage 'train_denoiser'" in out and "Running stage 'train_night_denoised@steps_denoise-1024'" in out
+    denoised = json.loads((repo / "artifacts/train_night/steps_denoise/seed1024/summary.json").read_text())
     assert denoised["method"] == "steps"
     metrics = json.loads((repo / "artifacts/metrics/synthnight/steps.json").read_text())
-    assert metrics["night_test"]["dense"]["protocol"]["gt_kind"] == "dense"
+    assert metrics["night_test"]["dense"]["protocol"]["gt_kind"] == "dense" and metrics["seeds"] == [1024]
+    per_image = json.loads((repo / "artifacts/scores/synthnight/steps/seed1024/per_image.json").read_text())
+    rows = per_image["night_test"]["dense"]
+    assert per_image["seed"] == 1024 and {"seq", "frame", "abs_rel"} <= set(rows[0])
+    assert len(rows) == metrics["night_test"]["dense"]["protocol"]["n_images"]
+    headline = json.loads((repo / "metrics/synthnight.json").read_text())
+    assert set(headline["night_test"]["dense"]) == {"day", "md2", "he", "rnw", "steps", "steps_denoise"}
     assert (repo / "artifacts/train_day/dvclive/plots/metrics").is_dir()
-    for stage in ("generate", "baselines", "train_day", "train_night_steps", "train_denoiser",
-                  "train_night_steps_denoise", "evaluate", "report"):
+    for stage in ("generate", "baselines", "train_day", "train_night_steps_seed1024", "train_denoiser",
+                  "train_night_steps_denoise_seed1024", "score_steps_seed1024", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage
+    # git tracks the headline metrics and the curves, not the rest of artifacts/
+    status = _git(repo, "status", "--porcelain", "--untracked-files=all")
+    assert "metrics/synthnight.json" in status and "dvclive/plots/metrics" in status
+    assert "checkpoints" not in status and "summary.json" not in status
 
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], repo)
     assert "abs_rel" in shown
@@ -69,3 +314,50 @@ def test_smoke_dag_end_to_end(tmp_path):
     again = _run([str(BIN / "dvc"), "repro", "report"], repo)
     assert "Running stage" not in again
     assert "didn't change" in again or "up to date" in again
+
+
+@pytest.mark.slow
+def test_documented_sweep_commands(smoke_repo):
+    """README's sweep, verbatim (but for the venv path): queue two values, run the queue,
+    compare the experiments in a table and their curves."""
+    repo, _, _ = smoke_repo
+    _git(repo, "add", "-A")
+    _git(repo, "commit", "-qm", "baseline run")
+    dvc = str(BIN / "dvc")
+    _run([dvc, "exp", "run", "--queue", "-S", "train_night.steps.loss.sie_weight=0.1,0.3"], repo)
+    _run([dvc, "queue", "start", "--jobs", "1"], repo)
+    deadline = time.time() + 900
+    while re.search(r"Queued|Running", status := _run([dvc, "queue", "status"], repo)):
+        assert time.time() < deadline, status
+        time.sleep(5)
+    assert "Failed" not in status, status + _run([dvc, "queue", "logs", status.split()[0]], repo, check=False)
+    table = _run([dvc, "exp", "show", "--md", "--only-changed"], repo)
+    rows = [ln for ln in table.splitlines() if ln.startswith("|") and "---" not in ln]
+    header, body = rows[0], rows[1:]
+    assert "sie_weight" in header and "steps.abs_rel" in header, table
+    values = {ln.split("|")[header.split("|").index(next(c for c in header.split("|") if "sie_weight" in c))].strip()
+              for ln in body}
+    assert {"0.1", "0.3"} <= values, table
+    names = re.findall(r"^\S+\s+(\S+)\s+\S+\s+Success", status, re.M) or None
+    exps = _run([dvc, "exp", "ls", "--name-only"], repo).split()
+    assert len(exps) >= 2, exps
+    plots = _run([dvc, "plots", "diff", *exps[:2], "--json"], repo)
+    assert "train_night/steps/seed1024/dvclive/plots/metrics" in plots, plots[:2000]
+    assert names is None or len(names) >= 2
+
+
+def test_stage_commands_run_without_the_venv_on_path(tmp_path):
+    """bin/run-notebook finds the checkout's .venv by itself (a queued experiment runs in
+    .dvc/tmp/exps/<run>/, below it)."""
+    repo = tmp_path / "repo"
+    run_dir = repo / ".dvc" / "tmp" / "exps" / "run1"
+    run_dir.mkdir(parents=True)
+    (repo / ".venv").symlink_to(BIN.parent, target_is_directory=True)
+    nb = notebooks.build_notebook(notebooks.SPECS[0])
+    nb.cells = [nb.cells[1], notebooks.nbformat.v4.new_code_cell("import papermill, sys\nprint(sys.executable)")]
+    (run_dir / "in.ipynb").write_text(notebooks.nbformat.writes(nb))
+    out = _run([str(ROOT / "bin/run-notebook"), "in.ipynb", "out/done.ipynb", "-p", "out_dir", "x"], run_dir)
+    done = json.loads((run_dir / "out/done.ipynb").read_text())
+    printed = "".join("".join(o.get("text", "")) for c in done["cells"] for o in c.get("outputs", []))
+    assert str(repo / ".venv") in printed or str(BIN.parent) in printed, printed
+    assert "KeyboardInterrupt" not in out

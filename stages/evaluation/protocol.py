@@ -179,12 +179,15 @@ def evaluate_split(
     region_thresholds: RegionThresholds = RegionThresholds(),
     on_prediction: Callable[[str, str, dict, torch.Tensor, torch.Tensor | None], None] | None = None,
     progress: bool = False,
+    keep_images: bool = False,
 ) -> dict[str, dict]:
     """:func:`evaluate_predictions` against several GT kinds with one prediction per image
     (the predictor runs once per frame whatever the number of GT kinds).
 
     Returns:
-        {gt_kind: result} in the order of ``gt_kinds``.
+        {gt_kind: result} in the order of ``gt_kinds``; with ``keep_images`` each result also
+        has "images": one :func:`stages.evaluation.metrics.evaluate_image` dict per scored
+        frame, plus its "seq" and "frame", in the split file's order.
     """
     protocol.validate("protocol")
     if not gt_kinds:
@@ -222,7 +225,8 @@ def evaluate_split(
                 for kind, layer in layers.items():
                     gt = getattr(reader, layer)(seq, frame)
                     name = f"{split} {seq} {frame}" + ("" if len(layers) == 1 else f" ({kind} GT)")
-                    per_image[kind].append(evaluate_image(pred, gt, protocol, regions, name))
+                    scored = evaluate_image(pred, gt, protocol, regions, name)
+                    per_image[kind].append({"seq": seq, "frame": frame, **scored} if keep_images else scored)
                 if on_prediction is not None:
                     on_prediction(seq, frame, batch, depth[i].detach().cpu(),
                                   None if enhanced is None else enhanced[i].detach().cpu())
@@ -245,5 +249,7 @@ def evaluate_split(
             "region_source": next(iter(sources)) if len(sources) == 1 else "mixed",
             "region_thresholds": {"under_max": region_thresholds.under_max, "over_min": region_thresholds.over_min},
         }
+        if keep_images:
+            result["images"] = per_image[kind]
         results[kind] = result
     return results

@@ -23,6 +23,7 @@ Learning-rate schedules are a pure function of the step, so no scheduler state i
 from __future__ import annotations
 
 import os
+import pickle
 import random
 from pathlib import Path
 from typing import Any, Mapping
@@ -31,12 +32,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from stages.config import InputError
 from stages.io import atomic_path
 
 FORMAT = "nightsteps-train/1"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(InputError, RuntimeError):
     """A checkpoint is missing, unreadable, or does not fit the run; the message names the file."""
 
 
@@ -52,15 +54,36 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
     return path
 
 
+def safe_torch_load(path: str | os.PathLike) -> Any:
+    """``torch.load(path, map_location="cpu", weights_only=True)`` with one-line errors naming
+    the file. A file that needs arbitrary unpickling (a pickled module, a hostile payload) is
+    refused for safety: torch's own message would advise ``weights_only=False``, which is the
+    wrong advice for a file of unknown origin, so it is not repeated.
+
+    Raises:
+        CheckpointError: the file is missing, refused, truncated or not a torch file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" in str(exc).lower():
+            raise CheckpointError(f"{path}: refused for safety: it holds pickled Python objects beyond tensors "
+                                  "and plain data, which could run code when loaded") from None
+        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {str(exc).splitlines()[0]}") from None
+    except Exception as exc:  # torch raises several types for truncated / foreign files
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {first}") from None
+
+
 def load_checkpoint(path: str | os.PathLike) -> dict:
     """Read a checkpoint written by :func:`save_checkpoint` onto the CPU (``weights_only``)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for truncated / foreign files
-        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {exc}") from exc
+    state = safe_torch_load(path)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(f"{path} is not a nightsteps training checkpoint "
