@@ -267,28 +267,72 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
     return nb
 
 
+def build_ablation_notebook() -> nbformat.NotebookNode:
+    """notebooks/ablation.ipynb: papermill parameters name the variants and seeds; the cells
+    call :func:`stages.ablation.run` and show its table and curves."""
+    nb = nbformat.v4.new_notebook()
+    nb.metadata = {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
+                   "language_info": {"name": "python"}}
+    params = nbformat.v4.new_code_cell(
+        'variants = ["steps", "steps_nomask", "steps_mh", "steps_separate"]  # sections under train_night\n'
+        "seeds = [1024]  # each replaces engine.seed\n"
+        'params_path = "params.yaml"\n'
+        'data_dir = "data/synthnight"\n'
+        'out_dir = "artifacts/ablation"  # outside the DAG\'s outputs\n'
+        'artifacts_dir = "artifacts"  # the DAG\'s train_day / pretrain_sie / train_denoiser\n'
+        "overrides = {}  # merged over every variant's section, e.g. {'engine': {'max_steps': 50}}")
+    params.metadata["tags"] = ["parameters"]
+    nb.cells = [
+        nbformat.v4.new_markdown_cell(
+            "# Ablation: a chosen set of night variants\n\n"
+            "Trains each variant of `variants` with each seed of `seeds` (the DAG's `train_night` and "
+            "`score` functions, from its day prior and pretrained SIE), then shows their table (mean ± "
+            "std over seeds) and training curves. Run it with papermill, e.g.\n\n"
+            "    bin/run-notebook notebooks/ablation.ipynb artifacts/notebooks/ablation.ipynb \\\n"
+            "        -y '{variants: [steps, steps_mh], seeds: [1024, 1]}'\n\n"
+            "after `make repro` (it needs the DAG's day prior and SIE). The DVC way to the same "
+            "comparison is a queued sweep (README, Profiles and experiments)."),
+        params,
+        nbformat.v4.new_code_cell(
+            "from stages.ablation import run\n\n"
+            "result = run(variants, seeds, params_path, data_dir, out_dir, artifacts_dir, overrides, progress=True)\nresult"),
+        nbformat.v4.new_code_cell(_markdown_file_cell("result['table']")),
+        nbformat.v4.new_code_cell(_image_cell("result['curves']")),
+    ]
+    for i, cell in enumerate(nb.cells):
+        cell["id"] = f"ablation-{i}"
+    return nb
+
+
+def _dump(nb: nbformat.NotebookNode) -> str:
+    return json.dumps(nb, indent=1, sort_keys=True, ensure_ascii=False) + "\n"
+
+
 def render(spec: NotebookSpec) -> str:
-    return json.dumps(build_notebook(spec), indent=1, sort_keys=True, ensure_ascii=False) + "\n"
+    return _dump(build_notebook(spec))
+
+
+def rendered_notebooks() -> dict[str, str]:
+    """Every generated notebook: name -> file text (the stage notebooks and the ablation one)."""
+    out = {spec.stage: render(spec) for spec in SPECS}
+    out["ablation"] = _dump(build_ablation_notebook())
+    return out
 
 
 def write_all(out_dir: Path = NOTEBOOK_DIR) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for spec in SPECS:
-        path = out_dir / f"{spec.stage}.ipynb"
-        path.write_text(render(spec))
+    for name, text in rendered_notebooks().items():
+        path = out_dir / f"{name}.ipynb"
+        path.write_text(text)
         written.append(path)
     return written
 
 
 def stale(out_dir: Path = NOTEBOOK_DIR) -> list[str]:
-    """Names of stage notebooks that are missing or differ from their specification."""
-    return [
-        spec.stage
-        for spec in SPECS
-        if not (out_dir / f"{spec.stage}.ipynb").is_file()
-        or (out_dir / f"{spec.stage}.ipynb").read_text() != render(spec)
-    ]
+    """Names of generated notebooks that are missing or differ from their specification."""
+    return [name for name, text in rendered_notebooks().items()
+            if not (out_dir / f"{name}.ipynb").is_file() or (out_dir / f"{name}.ipynb").read_text() != text]
 
 
 def main(argv: list[str] | None = None) -> int:

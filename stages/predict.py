@@ -4,13 +4,13 @@ depth arrays, the enhanced image and the bridge mask M_uc, one set of files per 
 Command line (``nightsteps-predict`` is installed by the package; ``python -m stages.predict``
 is the same)::
 
-    nightsteps-predict artifacts/train_night/steps/checkpoints/best.pt night.png clips/ drive.mp4 \\
+    nightsteps-predict artifacts/train_night/steps/seed1024/checkpoints/best.pt night.png clips/ drive.mp4 \\
         --out predictions/ [--height 96 --width 320] [--scale 5.4 | --median-depth 12]
 
 Python::
 
     from stages.predict import predict
-    frames = predict("artifacts/train_night/steps", ["night.png"], "predictions/")
+    frames = predict("artifacts/train_night/steps/seed1024", ["night.png"], "predictions/")
 
 Inputs, in the order given:
 

@@ -182,7 +182,7 @@ def _quoted_commands(text: str) -> list[str]:
     text = re.sub(r"```.*?```", "", text, flags=re.S)
     lines += re.findall(r"`([^`\n]+)`", text)
     starts = ("make ", ".venv/bin/", "python -m ", "bin/", "torchrun ")
-    return [ln for ln in lines if ln.startswith(starts)]
+    return [ln for ln in lines if ln.startswith(starts) and not ln.endswith("/")]  # not a folder name
 
 
 def _make_targets() -> set[str]:

@@ -104,3 +104,36 @@ def test_config_validation():
     cfg = build(EvaluateConfig, {"cap_m": 60, "resize": "bilinear"}, "evaluate")
     assert cfg.protocol(40.0).cap_m == 60.0 and cfg.protocol(40.0).resize == "bilinear"
     assert EvaluateConfig().protocol(80.0).cap_m == 80.0
+
+
+def test_empty_split_is_an_error_naming_the_file(tmp_path):
+    root = make_tiny_dataset(tmp_path / "tiny")
+    (root / "splits" / "night_test.txt").write_text("")
+    cfg = build(EvaluateConfig, {}, "evaluate")
+    with pytest.raises(ValueError, match=r"splits/night_test.txt lists no frames \(evaluate.splits names 'night_test'\)"):
+        run(cfg, root, tmp_path / "metrics")
+    assert not (tmp_path / "metrics").exists()
+
+
+def test_per_image_rows_pair_and_seeds_average(tmp_path):
+    from stages.evaluate import headline, mean_over_seeds
+
+    root = make_tiny_dataset(tmp_path / "tiny")
+    cfg = build(EvaluateConfig, {"max_images": 3, "save_predictions": 0}, "evaluate")
+    run(cfg, root, tmp_path / "m", {"good": halfway, "far": lambda b: {"depth": b["depth_gt"] ** 1.5 + 1}})
+    a = io.read_json(tmp_path / "m" / "per_image" / "good.json")
+    b = io.read_json(tmp_path / "m" / "per_image" / "far.json")
+    rows_a, rows_b = a["night_test"]["dense"], b["night_test"]["dense"]
+    assert [(r["seq"], r["frame"]) for r in rows_a] == [(r["seq"], r["frame"]) for r in rows_b]
+    assert len(rows_a) == 3 and a["seed"] is None
+    mean = np.mean([r["abs_rel"] for r in rows_b])
+    assert np.isclose(io.read_json(tmp_path / "m" / "far.json")["night_test"]["dense"]["abs_rel"], mean)
+
+    one = {**io.read_json(tmp_path / "m" / "far.json"), "seed": 1}
+    two = {**io.read_json(tmp_path / "m" / "good.json"), "method": "far", "seed": 2}
+    avg = mean_over_seeds([one, two])
+    r1, r2, r = one["night_test"]["dense"], two["night_test"]["dense"], avg["night_test"]["dense"]
+    assert avg["seeds"] == [1, 2] and np.isclose(r["abs_rel"], (r1["abs_rel"] + r2["abs_rel"]) / 2)
+    assert np.isclose(r["seed_std"]["abs_rel"], abs(r1["abs_rel"] - r2["abs_rel"]) / 2)
+    top = headline({"far": avg}, "night_test", "dense")["night_test"]["dense"]["far"]
+    assert set(top) == {"abs_rel", "abs_rel_std", "a1"}

@@ -71,17 +71,51 @@ def test_bad_override_names_section_key_and_value():
         pipeline.load_stage_config("train_night", ROOT / "params.yaml")
 
 
-def test_trained_checkpoints_follow_night_methods(tmp_path):
+def test_trained_checkpoints_follow_night_methods_and_seeds(tmp_path):
     params = profiles.render("default")
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(params))
     ckpts = pipeline.trained_checkpoints(path, "artifacts")
-    assert list(ckpts) == ["day", *params["night_methods"]]
-    assert ckpts["day"] == "artifacts/train_day/checkpoints/best.pt"
+    assert list(ckpts) == [(m, s) for m in params["night_methods"] for s in params["seeds"]]
+    assert ckpts[("steps", 1)] == "artifacts/train_night/steps/seed1/checkpoints/best.pt"
     params["night_methods"] = ["nope"]
     path.write_text(yaml.safe_dump(params))
     with pytest.raises(ConfigError, match=r"night_methods \['nope'\] have no section"):
         pipeline.trained_checkpoints(path)
+
+
+@pytest.mark.parametrize("seeds, error", [
+    ([], "seeds must be a non-empty list of integers"), ("1", "seeds must be a non-empty list"),
+    ([1, 1], r"seeds \[1, 1\] lists a seed more than once"), ([1, True], "seeds must be"),
+])
+def test_bad_seeds_are_named(seeds, error):
+    params = {**profiles.render("default"), "seeds": seeds}
+    with pytest.raises(ConfigError, match=error):
+        pipeline.trained_checkpoints(params)
+
+
+def test_seed_replaces_engine_seed():
+    params = profiles.render("smoke")
+    cfg = pipeline.load_stage_config("train_night", params, {"engine": {"seed": 5}}, variant="md2", seed=7)
+    assert cfg.engine.seed == 7
+    with pytest.raises(ConfigError, match="stage 'evaluate' trains nothing"):
+        pipeline.load_stage_config("evaluate", params, seed=7)
+
+
+def test_unknown_top_level_section_is_named(tmp_path):
+    params = profiles.render("smoke")
+    params["evalute"] = {"max_images": 1}
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    with pytest.raises(ConfigError, match=r"unknown top-level section\(s\) 'evalute' \(did you mean 'evaluate'\?\)"):
+        pipeline.load_stage_config("generate", path)
+
+
+def test_yaml_exponent_without_dot_is_a_float(tmp_path):
+    params = profiles.render("smoke")
+    params["train_night"]["md2"]["engine"]["lr"] = "1e-3"  # what PyYAML makes of `lr: 1e-3`
+    assert yaml.safe_load("lr: 1e-3")["lr"] == "1e-3"
+    assert pipeline.load_stage_config("train_night", params, variant="md2").engine.lr == 1e-3
 
 
 @pytest.mark.parametrize("plain, denoised, error", [
@@ -101,20 +135,21 @@ def test_denoised_variants_have_their_own_list(tmp_path, plain, denoised, error)
             pipeline.trained_checkpoints(path)
     else:
         ckpts = pipeline.trained_checkpoints(path, "artifacts")
-        assert list(ckpts) == ["day", *plain, *denoised]
-        assert ckpts["steps_denoise"] == "artifacts/train_night/steps_denoise/checkpoints/best.pt"
+        assert list(ckpts) == [(m, s) for m in [*plain, *denoised] for s in params["seeds"]]
+        assert ckpts[("steps_denoise", 1024)] == "artifacts/train_night/steps_denoise/seed1024/checkpoints/best.pt"
 
 
-def test_dvc_yaml_stage_notebooks_exist():
-    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+@pytest.mark.parametrize("pipeline_file", ["dvc.yaml", "prepare/dvc.yaml"])
+def test_dvc_yaml_stage_notebooks_exist(pipeline_file):
+    dvc = yaml.safe_load((ROOT / pipeline_file).read_text())
     for name, stage in dvc["stages"].items():
         body = stage.get("do", stage)
         words = body["cmd"].split()
-        nb = words[words.index("papermill") + 2]  # papermill [--no-progress-bar] <notebook> <output>
-        assert (ROOT / nb).is_file(), f"dvc.yaml stage {name}: {nb} missing"
+        nb = words[words.index("bin/run-notebook") + 1]  # bin/run-notebook <notebook> <output> ...
+        assert (ROOT / nb).is_file(), f"{pipeline_file} stage {name}: {nb} missing"
         for dep in body.get("deps", []):
             if "${" not in dep and not dep.startswith("artifacts/"):
-                assert (ROOT / dep).exists(), f"dvc.yaml stage {name}: dependency {dep} missing"
+                assert (ROOT / dep).exists(), f"{pipeline_file} stage {name}: dependency {dep} missing"
 
 
 def test_stage_cli_validates_and_runs(tmp_path, capsys):
@@ -131,3 +166,25 @@ def test_stage_cli_validates_and_runs(tmp_path, capsys):
     assert pipeline.main(["baselines", "--params", str(params), "--set", "max_images=2",
                           "--path", f"data_dir={data}", "--path", f"out_dir={tmp_path / 'b'}"]) == 0
     assert (tmp_path / "b" / "enhancement.json").is_file()
+
+
+def test_stage_cli_names_a_path_the_stage_does_not_take(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        pipeline.main(["evaluate", "--path", "checkpoints_root=artifacts"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "stage evaluate takes no --path checkpoints_root; it takes: data_dir, metrics_dir" in err
+
+
+def test_refused_checkpoint_is_one_line(tmp_path):
+    import torch
+
+    from stages.training import CheckpointError, load_checkpoint
+
+    hostile = tmp_path / "hostile.pt"
+    torch.save({"format": "x", "payload": ConfigError("a pickled object")}, hostile)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(hostile)
+    message = str(info.value)
+    assert message == f"{hostile}: refused for safety: it holds pickled Python objects beyond tensors and plain data, which could run code when loaded"
+    assert "weights_only=False" not in message and "\n" not in message
