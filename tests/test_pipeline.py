@@ -186,5 +186,6 @@ def test_refused_checkpoint_is_one_line(tmp_path):
     with pytest.raises(CheckpointError) as info:
         load_checkpoint(hostile)
     message = str(info.value)
-    assert message == f"{hostile}: refused for safety: it holds pickled Python objects beyond tensors and plain data, which could run code when loaded"
+    assert message == (f"{hostile}: refused for safety: it holds the pickled Python object stages.config.ConfigError, "
+                       "beyond tensors and plain data, which could run code when loaded")
     assert "weights_only=False" not in message and "\n" not in message

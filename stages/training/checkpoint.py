@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import pickle
 import random
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -69,10 +70,14 @@ def safe_torch_load(path: str | os.PathLike) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "weights only load failed" in str(exc).lower():
-            raise CheckpointError(f"{path}: refused for safety: it holds pickled Python objects beyond tensors "
-                                  "and plain data, which could run code when loaded") from None
-        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {str(exc).splitlines()[0]}") from None
+        text = str(exc)
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if found:  # the pickle asks for a Python object: loading it could run code
+            raise CheckpointError(f"{path}: refused for safety: it holds the pickled Python object {found.group(1)}, "
+                                  "beyond tensors and plain data, which could run code when loaded") from None
+        detail = re.search(r"WeightsUnpickler error:\s*(.+)", text)
+        reason = detail.group(1).strip() if detail else text.splitlines()[0]
+        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {reason}") from None
     except Exception as exc:  # torch raises several types for truncated / foreign files
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {first}") from None
