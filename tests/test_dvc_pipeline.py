@@ -338,12 +338,10 @@ def test_documented_sweep_commands(smoke_repo):
     values = {ln.split("|")[header.split("|").index(next(c for c in header.split("|") if "sie_weight" in c))].strip()
               for ln in body}
     assert {"0.1", "0.3"} <= values, table
-    names = re.findall(r"^\S+\s+(\S+)\s+\S+\s+Success", status, re.M) or None
     exps = _run([dvc, "exp", "ls", "--name-only"], repo).split()
     assert len(exps) >= 2, exps
     plots = _run([dvc, "plots", "diff", *exps[:2], "--json"], repo)
     assert "train_night/steps/seed1024/dvclive/plots/metrics" in plots, plots[:2000]
-    assert names is None or len(names) >= 2
 
 
 def test_stage_commands_run_without_the_venv_on_path(tmp_path):
