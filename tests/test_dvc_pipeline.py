@@ -359,3 +359,15 @@ def test_stage_commands_run_without_the_venv_on_path(tmp_path):
     printed = "".join("".join(o.get("text", "")) for c in done["cells"] for o in c.get("outputs", []))
     assert str(repo / ".venv") in printed or str(BIN.parent) in printed, printed
     assert "KeyboardInterrupt" not in out
+
+
+@pytest.mark.slow
+def test_ablation_notebook_draws_table_and_curves(smoke_repo):
+    """README's ablation command on the smoke DAG's day prior and SIE: two variants, one seed."""
+    repo, _, _ = smoke_repo
+    _run(["bin/run-notebook", "notebooks/ablation.ipynb", "artifacts/notebooks/ablation.ipynb",
+          "-y", "{variants: [md2, steps_mh], seeds: [1024], out_dir: artifacts/ablation_test}"], repo)
+    table = (repo / "artifacts/ablation_test/table.md").read_text()
+    assert "| md2 | 1 |" in table and "| steps_mh | 1 |" in table and "night_test, dense GT" in table
+    assert (repo / "artifacts/ablation_test/curves.png").stat().st_size > 1000
+    assert (repo / "artifacts/ablation_test/scores/steps_mh/seed1024/per_image.json").is_file()
