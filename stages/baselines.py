@@ -17,7 +17,7 @@ Figures per method (means over the frames):
   frame against the ``day_rgb`` layer (same pose, day lighting). Datasets without day_rgb
   get None and a message saying why;
 * exposure shares of the enhanced frame: under (luma < ``under_max``) and over
-  (luma > ``over_min``), the thresholds of :mod:`stages.evaluation.regions`; the ``none``
+  (luma > ``over_min``), the thresholds of :mod:`stages.imaging`; the ``none``
   row is "before";
 * the share of pixels the hard band mask M_h (``mh_low`` <= gray <= ``mh_high`` on the
   8-bit grayscale) keeps on the enhanced frame.
@@ -44,7 +44,7 @@ from stages.datasets.schema import DatasetReader
 from stages.enhance import classical
 from stages.enhance.masks import hard_band_mask
 from stages.evaluation.protocol import split_entries
-from stages.evaluation.regions import RegionThresholds, exposure_shares
+from stages.imaging import RegionThresholds, exposure_shares
 from stages.evaluation.report import enhancement_table, image_grid
 
 METHODS = ("none", "he", "clahe", "mcie", "nlm", "nlm+clahe")

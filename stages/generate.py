@@ -45,7 +45,7 @@ from stages import io
 from stages.config import ConfigError, build
 from stages.datasets import realism, schema
 from stages.datasets.synthnight.sequence import DONE_MARKER, SequenceJob, render_sequence
-from stages.evaluation.regions import luminance
+from stages.imaging import luminance
 
 SECTION = "generate"
 # seed component per split, so adding sequences to one split leaves the others unchanged

@@ -66,7 +66,7 @@ from tqdm import tqdm
 from stages import io
 from stages.config import ConfigError, build, to_dict
 from stages.depth.nets import disp_to_depth
-from stages.methods.common import resolve_checkpoint
+from stages.methods.checkpoints import resolve_checkpoint
 from stages.methods.predictor import Predictor, load_predictor
 from stages.training import CheckpointError
 

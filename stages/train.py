@@ -6,7 +6,7 @@ pipeline stage     params sections (merged in order)    what it trains
 train_day          train_common, train_day              MonoDepth2 on day_train (the day prior)
 pretrain_sie       train_common, pretrain_sie           the SIE alone on night frames
 train_denoiser     train_common, train_denoiser         the blind-spot denoiser on night frames
-train_night        train_common, train_night.<variant>  md2 / he / rnw / steps / ablations
+train_night        train_common, train_night.<variant>  md2 / he / rnw / steps / sie_md2 / ablations
 =================  ===================================  =========================================
 
 ``run(cfg, data_dir, out_dir, day_checkpoint=None, sie_checkpoint=None,
@@ -50,6 +50,7 @@ from stages.datasets.triplets import TripletDataset
 from stages.evaluation.metrics import DepthProtocol
 from stages.methods.config import TrainStageConfig
 from stages.methods.factory import build_task
+from stages.methods.registry import method_class
 from stages.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint, seed_everything
 
 __all__ = ["TrainStageConfig", "engine_config", "build_datasets", "run"]
@@ -120,10 +121,7 @@ def build_datasets(cfg: TrainStageConfig, data_dir: str | os.PathLike) -> tuple[
             raise ConfigError(f"data.day_split: method {cfg.method} needs unpaired day frames for its GAN prior")
         _check_split(reader, d.day_split, f"data.day_split: unpaired day frames for the {cfg.method} prior")
         day_split = d.day_split
-    if cfg.is_depth or (cfg.method == "sie" and cfg.sie.train_frames == "all"):
-        frame_ids = d.frame_ids
-    else:
-        frame_ids = (0,)
+    frame_ids = method_class(cfg.method).train_frame_ids(cfg)
     common = {"height": d.height, "width": d.width, "num_scales": cfg.model.num_scales, "seed": cfg.engine.seed}
     train = FreshDraws(TripletDataset(data_dir, d.train_split, frame_ids=frame_ids, with_gt=False,
                                       day_split=day_split, augment=d.augment, **common))

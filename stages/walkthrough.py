@@ -34,7 +34,7 @@ from stages import io
 from stages.datasets import realism, schema
 from stages.depth.geometry import warp
 from stages.depth.losses import photometric_error
-from stages.evaluation.regions import luminance, regions_from_intensity
+from stages.imaging import luminance, regions_from_intensity
 
 #: the repository root: the folder holding ``dvc.yaml`` above this package, else the cwd
 REPO_ROOT = (Path(__file__).resolve().parent.parent
@@ -99,7 +99,7 @@ def network_size(height: int, width: int, multiple: int = 32, minimum: int = 64)
 def frame_regions(reader: schema.DatasetReader, seq: str, frame: str) -> np.ndarray:
     """(H, W) uint8 exposure labels (0 normal, 1 under, 2 over): the dataset's ``regions``
     layer where it has one, else the luminance thresholds of the frame
-    (:func:`stages.evaluation.regions.regions_from_intensity`)."""
+    (:func:`stages.imaging.regions_from_intensity`)."""
     if reader.has(seq, "regions"):
         return reader.regions(seq, frame)
     return regions_from_intensity(reader.rgb(seq, frame))
@@ -314,7 +314,7 @@ def load_pretrained_sie(path: str | os.PathLike):
     Raises:
         CheckpointError: the file exists but holds no SIE that fits.
     """
-    from stages.methods.factory import checkpoint_config, load_sie, without_weight_files
+    from stages.methods.checkpoints import checkpoint_config, load_sie, without_weight_files
     from stages.training import load_checkpoint
 
     path = Path(path)

@@ -8,7 +8,7 @@
   per frame (poses.txt).
 * layers: dense ``depth`` (metres), sparse ``lidar`` (every third row of the dense depth),
   and for the night sequence ``regions`` (labels from the luminance thresholds of
-  :mod:`stages.evaluation.regions`) and ``day_rgb`` (the same view lit by day).
+  :mod:`stages.imaging`) and ``day_rgb`` (the same view lit by day).
 * splits: every night frame in night_val / night_test and every day frame in day_test;
   night_train / day_train list the interior frames only (as every prepare stage writes them:
   a training target needs both neighbours).
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.datasets import schema
-from stages.evaluation.regions import regions_from_intensity
+from stages.imaging import regions_from_intensity
 
 CAMERA_HEIGHT_M = 1.5
 STEP_M = 0.5

@@ -1,5 +1,6 @@
 """Tests of stages/enhance/denoiser.py: pixel-shuffle downsampling, the blind-spot network,
-self-supervised training, inference and weight files."""
+self-supervised training (its task: stages/methods/denoiser_training.py), inference and
+weight files."""
 import math
 
 import pytest
@@ -10,7 +11,6 @@ from stages.enhance.denoiser import (
     BlindSpotDenoiser,
     CentreMaskedConv2d,
     DenoiserConfig,
-    DenoiserTask,
     denoise,
     denoise_with_config,
     load_weights,
@@ -19,6 +19,7 @@ from stages.enhance.denoiser import (
     pixel_shuffle_up,
     self_supervised_loss,
 )
+from stages.methods.denoiser_training import DenoiserTask
 
 
 def clean_image(batch: int = 1, size: int = 24) -> torch.Tensor:

@@ -7,7 +7,7 @@ from stages import io
 from stages.baselines import METHODS, BaselinesConfig, enhance_image, mh_keep_share, run
 from stages.config import ConfigError, build
 from stages.datasets.schema import DatasetReader
-from stages.evaluation.regions import exposure_shares
+from stages.imaging import exposure_shares
 
 
 @pytest.fixture(scope="module")

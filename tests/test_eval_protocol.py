@@ -8,7 +8,7 @@ from stages.datasets.schema import DatasetReader, SchemaError, scale_intrinsics
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError
 from stages.evaluation.protocol import (evaluate_predictions, evaluate_split, frame_batch, frame_batches, has_gt,
                                        split_entries)
-from stages.evaluation.regions import RegionThresholds
+from stages.imaging import RegionThresholds
 
 
 @pytest.fixture(scope="module")

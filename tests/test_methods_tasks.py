@@ -201,7 +201,7 @@ def test_bridge_mask_is_taken_from_frame0_last_stage_illumination(monkeypatch):
     b = batch(2, dark=0.3)
     task.sie.eval()  # BatchNorm running statistics: the SIE's output per frame does not depend on F
     task.training_step(b, 0)
-    from stages.enhance.sie import to_gray
+    from stages.imaging import to_gray
     with torch.no_grad():
         expected = task.sie(to_gray(b["color"][:, 0])).mask_illumination
     assert seen["x"].shape == (2, 1, H, W)
@@ -273,7 +273,8 @@ def test_validate_reports_median_scaled_abs_rel():
 
 @pytest.mark.parametrize("frames", ["target", "all"])
 def test_steps_enhances_every_frame_with_its_stage1_illumination(frames):
-    from stages.enhance.sie import enhance, to_gray
+    from stages.enhance.sie import enhance
+    from stages.imaging import to_gray
     task = _task("steps", sie_init="scratch", sie={"train_frames": frames}, loss={"gan_weight": 0.0})
     task.sie.eval()  # running BatchNorm statistics: per-frame results do not depend on batching
     b = batch(2, dark=0.3)

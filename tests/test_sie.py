@@ -1,4 +1,6 @@
-"""Tests of stages/enhance/sie.py: the self-supervised illumination estimator and its loss."""
+"""Tests of stages/enhance/sie.py (the self-supervised illumination estimator and its loss),
+its pretraining task (stages/methods/sie_pretraining.py) and the grayscale / crop helpers it
+uses (stages/imaging.py)."""
 import math
 
 import pytest
@@ -11,15 +13,14 @@ from stages.enhance.sie import (
     SIE,
     SIEConfig,
     SIEOutput,
-    SIETask,
     count_parameters,
     enhance,
     fidelity_loss,
-    random_crop,
     sie_loss,
     smoothness_loss,
-    to_gray,
 )
+from stages.imaging import random_crop, to_gray
+from stages.methods.sie_pretraining import SIETask
 
 
 def dark_image(batch: int = 2, size: int = 24) -> torch.Tensor:

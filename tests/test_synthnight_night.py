@@ -10,7 +10,7 @@ from stages.config import build
 from stages.datasets import realism
 from stages.datasets.synthnight import camera, looks
 from stages.datasets.synthnight.sequence import build_renderer
-from stages.evaluation.regions import luminance
+from stages.imaging import luminance
 from stages.generate import GenerateConfig, plan, smoke_config
 
 

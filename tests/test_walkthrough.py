@@ -139,7 +139,7 @@ def test_most_exposed_picks_the_frame_with_most_unexpected_pixels(tmp_path):
 def test_frame_regions_fall_back_to_intensity_and_labels_resize_by_nearest(tmp_path):
     root = make_tiny_dataset(tmp_path / "tiny", night_regions=False)
     reader = schema.DatasetReader(root)
-    from stages.evaluation.regions import regions_from_intensity
+    from stages.imaging import regions_from_intensity
 
     labels = wt.frame_regions(reader, "night_000", "000000")
     assert np.array_equal(labels, regions_from_intensity(reader.rgb("night_000", "000000")))

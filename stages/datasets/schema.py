@@ -34,10 +34,10 @@ from typing import Iterable, Literal, Sequence
 import numpy as np
 
 from stages import io
+from stages.imaging import REGION_NORMAL, REGION_OVER, REGION_UNDER
 
 SCHEMA_VERSION = 1
 SPLITS = ("day_train", "night_train", "night_val", "night_test", "day_test")
-REGION_NORMAL, REGION_UNDER, REGION_OVER = 0, 1, 2
 OPTIONAL_LAYERS = ("depth", "lidar", "regions", "moving", "day_rgb")
 
 

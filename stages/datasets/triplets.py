@@ -37,7 +37,7 @@ import torch
 from torch.utils.data import Dataset
 
 from stages.datasets import schema
-from stages.evaluation.regions import LUMA_WEIGHTS
+from stages.imaging import luma
 
 _MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
 
@@ -53,21 +53,15 @@ def _to_tensor(rgb: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255.0)
 
 
-def _gray(color: torch.Tensor) -> torch.Tensor:
-    """(..., 3, H, W) -> (..., 1, H, W) Rec. 601 luma."""
-    w = torch.tensor(LUMA_WEIGHTS, dtype=color.dtype).view(3, 1, 1)
-    return (color * w).sum(dim=-3, keepdim=True)
-
-
 def _jitter(color: torch.Tensor, b: float, c: float, s: float, h: float) -> torch.Tensor:
     """Brightness x b, contrast x c about the mean gray, saturation x s about the gray,
     hue rotated by h turns; ``color`` (F, 3, H, W) in [0, 1]."""
     import kornia
 
     out = (color * b).clamp(0, 1)
-    mean = _gray(out).mean(dim=(-3, -2, -1), keepdim=True)
+    mean = luma(out).mean(dim=(-3, -2, -1), keepdim=True)
     out = ((out - mean) * c + mean).clamp(0, 1)
-    g = _gray(out)
+    g = luma(out)
     out = ((out - g) * s + g).clamp(0, 1)
     if h != 0.0:
         out = kornia.enhance.adjust_hue(out, h * 2 * np.pi).clamp(0, 1)
@@ -218,7 +212,7 @@ class TripletDataset(Dataset):
             color = color.flip(-1)
         if self.augment:
             color = _jitter(color, *jitter)
-        item = {"color": color, "gray": _gray(color), "K": self.intrinsics(seq, flip), "seq": seq,
+        item = {"color": color, "gray": luma(color), "K": self.intrinsics(seq, flip), "seq": seq,
                 "frame": frame, "index": index}
         meta = self.reader.meta(seq)
         if (self.root / "sequences" / seq / "poses.txt").is_file():

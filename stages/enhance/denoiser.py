@@ -42,16 +42,14 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from stages.config import to_dict
 from stages.datasets.realism import image_statistics
-from stages.enhance.sie import random_crop, to_gray
-from stages.training.task import TaskBase
+from stages.imaging import to_gray
 
 
 # ----------------------------------------------------------------------------- config
@@ -80,7 +78,7 @@ class DenoiserConfig:
 # ----------------------------------------------------------------------------- pixel shuffle
 
 
-def _check_image(x: Tensor, where: str) -> None:
+def check_image(x: Tensor, where: str) -> None:
     if x.ndim != 4:
         raise ValueError(f"{where}: expected (B, C, H, W), got shape {tuple(x.shape)}")
 
@@ -99,7 +97,7 @@ def pixel_shuffle_down(x: Tensor, stride: int) -> Tensor:
     Returns:
         (B, C, H', W').
     """
-    _check_image(x, "pixel_shuffle_down")
+    check_image(x, "pixel_shuffle_down")
     if stride < 1:
         raise ValueError(f"pixel_shuffle_down: stride must be >= 1, got {stride}")
     if stride == 1:
@@ -115,7 +113,7 @@ def pixel_shuffle_down(x: Tensor, stride: int) -> Tensor:
 def pixel_shuffle_up(mosaic: Tensor, stride: int, size: tuple[int, int]) -> Tensor:
     """Inverse of :func:`pixel_shuffle_down`: mosaic (B, C, H', W') -> image (B, C, H, W),
     with ``size`` = (H, W) the original size (the zero padding is cropped)."""
-    _check_image(mosaic, "pixel_shuffle_up")
+    check_image(mosaic, "pixel_shuffle_up")
     if stride < 1:
         raise ValueError(f"pixel_shuffle_up: stride must be >= 1, got {stride}")
     h, w = size
@@ -217,7 +215,7 @@ class BlindSpotDenoiser(nn.Module):
     def forward(self, x: Tensor, stride: int = 1) -> Tensor:
         """Args: x (B, C, H, W) in [0, 1]; stride: PD stride (1 = no PD).
         Returns: (B, C, H, W)."""
-        _check_image(x, "BlindSpotDenoiser")
+        check_image(x, "BlindSpotDenoiser")
         mosaic = pixel_shuffle_down(x, stride)
         return pixel_shuffle_up(self.bsn(mosaic), stride, (x.shape[-2], x.shape[-1]))
 
@@ -256,7 +254,7 @@ def denoise(
     Returns:
         (B, C, H, W) in [0, 1].
     """
-    _check_image(rgb, "denoise")
+    check_image(rgb, "denoise")
     if refine_steps < 0 or not 0.0 <= refine_prob <= 1.0:
         raise ValueError(f"denoise: refine_steps must be >= 0 and refine_prob in [0, 1], got {refine_steps}, {refine_prob}")
     estimate = model(rgb, stride)
@@ -284,7 +282,7 @@ def noise_sigma(images: Tensor) -> Tensor:
     Returns:
         (B,) float32, in the units of the images.
     """
-    _check_image(images, "noise_sigma")
+    check_image(images, "noise_sigma")
     if images.shape[1] not in (1, 3):
         raise ValueError(f"noise_sigma: expected 1 or 3 channels, got {images.shape[1]}")
     gray = to_gray(images) if images.shape[1] == 3 else images
@@ -356,87 +354,6 @@ def load_weights(model: nn.Module, path: str | os.PathLike, key: str = "") -> nn
         raise ValueError(f"{path}: shape mismatch (check width/num_blocks): {'; '.join(wrong[:4])}")
     model.load_state_dict(state, strict=True)
     return model
-
-
-# ----------------------------------------------------------------------------- training task
-
-
-def _target_frames(batch: Mapping[str, Any]) -> Tensor:
-    if "color" not in batch:
-        raise KeyError(f"DenoiserTask: the batch has no 'color' (keys: {sorted(batch)})")
-    color = batch["color"]
-    if color.ndim == 5:
-        color = color[:, 0]
-    _check_image(color, "DenoiserTask: batch['color']")
-    return color
-
-
-class DenoiserTask(TaskBase):
-    """Training-engine task that trains the blind-spot denoiser on night frames (optimiser "G").
-
-    Implements :class:`stages.training.task.TaskBase`: ``modules()`` = {"denoiser"},
-    ``param_groups()`` = {"G": one group with ``cfg.lr`` and ``cfg.weight_decay``},
-    ``training_step(batch, step)``, ``validate(batches)``; no extra state; model selection on
-    the validation self-supervised "l1" (min). Uses the target frame of the triplet batch,
-    "color" (B, F, 3, H, W) in [0, 1] (a plain (B, 3, H, W) is accepted too).
-    """
-
-    selection_metric = "l1"
-    selection_mode = "min"
-
-    def __init__(self, cfg: DenoiserConfig | None = None, model: BlindSpotDenoiser | None = None):
-        TaskBase.__init__(self)
-        self.cfg = cfg or DenoiserConfig()
-        self.model = model if model is not None else BlindSpotDenoiser(self.cfg)
-        if self.cfg.init_weights:
-            load_weights(self.model, self.cfg.init_weights, self.cfg.init_weights_key)
-
-    def modules(self) -> dict[str, nn.Module]:
-        return {"denoiser": self.model}
-
-    def param_groups(self) -> dict[str, list[dict]]:
-        return {
-            "G": [{"params": list(self.model.parameters()), "lr": self.cfg.lr, "weight_decay": self.cfg.weight_decay,
-                   "name": "denoiser"}]
-        }
-
-    def hparams(self) -> dict:
-        return to_dict(self.cfg)
-
-    def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Tensor]:
-        """Returns "G" (self-supervised L1 at the training PD stride) and "l1" (its detached copy)."""
-        (noisy,) = random_crop(self.cfg.crop_size, _target_frames(batch))
-        # the engine binds DDP wrappers in self.nets; standalone use falls back to the model
-        loss = self_supervised_loss(self.nets.get("denoiser", self.model), noisy, self.cfg.train_stride)
-        return {"G": loss, "l1": loss.detach()}
-
-    def extra_state(self) -> dict:
-        return {}
-
-    def load_extra_state(self, state: Mapping[str, Any]) -> None:
-        if state:
-            raise ValueError(f"DenoiserTask keeps no extra state, got keys {sorted(state)}")
-
-    @torch.no_grad()
-    def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
-        """Means over images of: "l1" (self-supervised L1 at the training stride, as in training),
-        "sigma_in" and "sigma_out" (:func:`noise_sigma` of the input and of the
-        :func:`denoise` output, [0, 1] units) and their ratio "sigma_ratio" (< 1 = less noise)."""
-        sums = {"l1": 0.0, "sigma_in": 0.0, "sigma_out": 0.0}
-        count = 0
-        for batch in batches:
-            noisy = _target_frames(batch)
-            n = noisy.shape[0]
-            out = denoise(self.model, noisy, self.cfg.test_stride, self.cfg.refine_steps, self.cfg.refine_prob)
-            sums["l1"] += float(self_supervised_loss(self.model, noisy, self.cfg.train_stride)) * n
-            sums["sigma_in"] += float(noise_sigma(noisy).sum())
-            sums["sigma_out"] += float(noise_sigma(out).sum())
-            count += n
-        if count == 0:
-            raise ValueError("DenoiserTask.validate: no validation batches")
-        result = {k: v / count for k, v in sums.items()}
-        result["sigma_ratio"] = result["sigma_out"] / max(result["sigma_in"], 1e-12)
-        return result
 
 
 def denoise_with_config(model: BlindSpotDenoiser, rgb: Tensor, cfg: DenoiserConfig, generator: torch.Generator | None = None) -> Tensor:

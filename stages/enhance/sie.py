@@ -1,5 +1,5 @@
 """Self-supervised illumination estimator (SIE, after SCI), the enhancer that STEPS trains
-jointly with depth (paper Sec. III-B; METHOD.md sections 2 and 4).
+jointly with depth (paper Sec. III-B; docs/method.md sections 2 and 4).
 
 Retinex view: a night image I is the reflectance (the enhanced image I') times an illumination
 map x, so I' = I / x. The SIE predicts x from the *grayscale* image with a tiny network Phi_E
@@ -12,7 +12,7 @@ self-calibration network Phi_C:
     I^{t+1}      = I + (r^t - s(r^t))                       s = sigmoid output of Phi_C
 
 Conventions: images are float32 in [0, 1]; grayscale (B, 1, H, W), colour (B, 3, H, W) in RGB
-order. Grayscale is ITU-R BT.601 luma (0.299 R + 0.587 G + 0.114 B, :func:`to_gray`).
+order. Grayscale is ITU-R BT.601 luma (0.299 R + 0.587 G + 0.114 B, :func:`stages.imaging.to_gray`).
 
 Decisions (documented because the release is silent or quirky here):
 
@@ -37,15 +37,12 @@ Decisions (documented because the release is silent or quirky here):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
 
-import kornia
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from stages.config import ConfigError, to_dict
-from stages.training.task import TaskBase
+from stages.config import ConfigError
 
 #: the lower clamp of the illumination map (keeps I / x finite)
 ILLUMINATION_MIN = 1e-4
@@ -101,35 +98,6 @@ class SIEConfig:
 
 
 # ----------------------------------------------------------------------------- functions
-
-
-def to_gray(rgb: Tensor) -> Tensor:
-    """ITU-R BT.601 luma of an RGB image.
-
-    Args:
-        rgb: (B, 3, H, W) in [0, 1], RGB order.
-
-    Returns:
-        (B, 1, H, W) in [0, 1]: 0.299 R + 0.587 G + 0.114 B.
-    """
-    if rgb.ndim != 4 or rgb.shape[1] != 3:
-        raise ValueError(f"to_gray: expected an RGB batch (B, 3, H, W), got shape {tuple(rgb.shape)}")
-    return kornia.color.rgb_to_grayscale(rgb)
-
-
-def random_crop(size: int, *images: Tensor) -> tuple[Tensor, ...]:
-    """The same random ``size`` x ``size`` window of every image (..., H, W); a side shorter
-    than ``size`` is kept whole, and ``size`` = 0 returns the images unchanged. Draws from
-    torch's global generator (seeded by the training engine)."""
-    if not size:
-        return images
-    h, w = images[0].shape[-2:]
-    if any(im.shape[-2:] != (h, w) for im in images):
-        raise ValueError(f"random_crop: images differ in size: {[tuple(im.shape) for im in images]}")
-    ch, cw = min(size, h), min(size, w)
-    top = int(torch.randint(0, h - ch + 1, ()).item())
-    left = int(torch.randint(0, w - cw + 1, ()).item())
-    return tuple(im[..., top : top + ch, left : left + cw] for im in images)
 
 
 def enhance(rgb: Tensor, illumination: Tensor) -> Tensor:
@@ -398,117 +366,3 @@ def sie_loss(
 def sie_loss_from_config(output: SIEOutput, cfg: SIEConfig) -> dict[str, Tensor]:
     """:func:`sie_loss` with the weights of ``cfg``."""
     return sie_loss(output, cfg.fidelity_weight, cfg.smooth_weight, cfg.smooth_sigma, cfg.smooth_value_scale)
-
-
-# ----------------------------------------------------------------------------- training task
-
-
-def _batch_gray(batch: Mapping[str, Any], frames: str) -> tuple[Tensor, Tensor | None]:
-    """Grayscale (N, 1, H, W) and matching colour (N, 3, H, W) or None from a triplet batch;
-    ``frames`` = "target" takes frame index 0, "all" flattens every frame into the batch."""
-    if "gray" in batch:
-        gray = batch["gray"]
-    elif "color" in batch:
-        color = batch["color"]
-        gray = to_gray(color.flatten(0, 1)).unflatten(0, color.shape[:2])
-    else:
-        raise KeyError(f"SIETask: the batch has neither 'gray' nor 'color' (keys: {sorted(batch)})")
-    if gray.ndim != 5 or gray.shape[2] != 1:
-        raise ValueError(f"SIETask: batch['gray'] must be (B, F, 1, H, W), got {tuple(gray.shape)}")
-    color = batch.get("color")
-    if frames == "target":
-        return gray[:, 0], (color[:, 0] if color is not None else None)
-    return gray.flatten(0, 1), (color.flatten(0, 1) if color is not None else None)
-
-
-class SIETask(TaskBase):
-    """Training-engine task that pre-trains the SIE alone on night frames (one optimiser, "G").
-
-    Implements :class:`stages.training.task.TaskBase`: ``modules()`` = {"sie"},
-    ``param_groups()`` = {"G": one group with ``cfg.lr`` and ``cfg.weight_decay``},
-    ``training_step(batch, step)``, ``validate(batches)``; no extra state; model selection on
-    the validation "loss" (min). The batch is the triplet-dataset dict: "gray"
-    (B, F, 1, H, W) in [0, 1] (or "color" (B, F, 3, H, W), converted with :func:`to_gray`).
-    """
-
-    selection_metric = "loss"
-    selection_mode = "min"
-
-    def __init__(self, cfg: SIEConfig | None = None, model: SIE | None = None):
-        TaskBase.__init__(self)
-        self.cfg = cfg or SIEConfig()
-        self.model = model if model is not None else SIE(self.cfg)
-
-    def modules(self) -> dict[str, nn.Module]:
-        return {"sie": self.model}
-
-    def param_groups(self) -> dict[str, list[dict]]:
-        return {
-            "G": [{"params": list(self.model.parameters()), "lr": self.cfg.lr, "weight_decay": self.cfg.weight_decay,
-                   "name": "sie"}]
-        }
-
-    def hparams(self) -> dict:
-        return to_dict(self.cfg)
-
-    def _losses(self, batch: Mapping[str, Any], crop: int = 0) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
-        gray, color = _batch_gray(batch, self.cfg.train_frames)
-        if color is None:
-            (gray,) = random_crop(crop, gray)
-        else:
-            gray, color = random_crop(crop, gray, color)
-        # the engine binds DDP wrappers in self.nets; standalone use falls back to the model
-        out = self.nets.get("sie", self.model)(gray)
-        losses = sie_loss_from_config(out, self.cfg)
-        enhanced = enhance(color if color is not None else gray, out.illumination[0])
-        return losses, gray, out.illumination[0], enhanced
-
-    def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Tensor]:
-        """Returns "G" (the loss to minimise) and detached scalar logs: "fidelity", "smooth",
-        "illumination_mean" (stage 1) and "enhanced_mean"."""
-        losses, _, x, enhanced = self._losses(batch, self.cfg.crop_size)
-        return {
-            "G": losses["loss"],
-            "fidelity": losses["fidelity"].detach(),
-            "smooth": losses["smooth"].detach(),
-            "illumination_mean": x.detach().mean(),
-            "enhanced_mean": enhanced.detach().mean(),
-        }
-
-    def extra_state(self) -> dict:
-        return {}
-
-    def load_extra_state(self, state: Mapping[str, Any]) -> None:
-        if state:
-            raise ValueError(f"SIETask keeps no extra state, got keys {sorted(state)}")
-
-    @torch.no_grad()
-    def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
-        """Means over ``batches`` (weighted by images) of: "loss", "fidelity", "smooth",
-        "input_mean" (grayscale input brightness, [0, 1]), "enhanced_mean" (stage-1 enhanced
-        colour brightness, [0, 1]) and "illumination_mean". Runs in eval mode (BN running
-        statistics) and restores the previous mode."""
-        was_training = self.model.training
-        self.model.eval()
-        sums: dict[str, float] = {}
-        count = 0
-        try:
-            for batch in batches:
-                losses, gray, x, enhanced = self._losses(batch)
-                n = gray.shape[0]
-                values = {
-                    "loss": losses["loss"],
-                    "fidelity": losses["fidelity"],
-                    "smooth": losses["smooth"],
-                    "input_mean": gray.mean(),
-                    "enhanced_mean": enhanced.mean(),
-                    "illumination_mean": x.mean(),
-                }
-                for key, value in values.items():
-                    sums[key] = sums.get(key, 0.0) + float(value) * n
-                count += n
-        finally:
-            self.model.train(was_training)
-        if count == 0:
-            raise ValueError("SIETask.validate: no validation batches")
-        return {key: value / count for key, value in sums.items()}

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from stages.config import ConfigError
-from stages.evaluation.regions import REGION_NAMES
+from stages.imaging import REGION_NAMES
 
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 # Garg / Eigen crop of KITTI, in the (top, bottom, left, right) fractions used by Monodepth2;

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from stages import io
 from stages.datasets.schema import DatasetReader, SchemaError, scale_intrinsics, validate_entries
 from stages.evaluation.metrics import DepthProtocol, EvaluationError, aggregate, evaluate_image
-from stages.evaluation.regions import LUMA_WEIGHTS, RegionThresholds, regions_from_intensity
+from stages.imaging import RegionThresholds, luma, regions_from_intensity
 
 GT_LAYERS = {"dense": "depth", "sparse": "lidar"}
 PredictFn = Callable[[dict], "torch.Tensor | Mapping[str, torch.Tensor]"]
@@ -69,8 +69,7 @@ def frame_batch(reader: DatasetReader, seq: str, frame: str, num_scales: int = 4
     rgb = reader.rgb(seq, frame)
     h, w = rgb.shape[:2]
     color = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
-    weights = torch.tensor(LUMA_WEIGHTS, dtype=torch.float32).view(3, 1, 1)
-    gray = (color * weights).sum(0, keepdim=True)
+    gray = luma(color)
     K = reader.meta(seq).K_array
     Ks = [scale_intrinsics(K, (w // 2**s) / w, (h // 2**s) / h) for s in range(num_scales)]
     batch = {

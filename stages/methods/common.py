@@ -1,13 +1,14 @@
-"""Pieces every method shares: network builders, checkpoint lookup, the input preprocessing
-(denoiser, classical enhancement) and the frame-0 inference path used by validation and by
-the predictor.
+"""Pieces every method shares: network builders, the input preprocessing (denoiser, classical
+enhancement) and the two halves of every depth method's frame-0 inference
+(:func:`frame0_input`, :func:`depth_prediction`); each method's ``frame0`` puts its own step
+(STEPS: the SIE) between them.
 
 Preprocessing order, the same in training, validation and prediction::
 
     night RGB (B, F, 3, H, W) in [0, 1]
       -> denoiser (frozen, when ``denoise``)            stages.enhance.denoiser.denoise
       -> classical enhancement (``input_enhancement``)  he | clahe | mcie (stages.enhance.classical)
-      -> SIE (STEPS): x = Phi_E(gray), I' = clamp(I / x, 0, 1)   stages.enhance.sie
+      -> the method's own step (STEPS, SIE+MD2: x = Phi_E(gray), I' = clamp(I / x, 0, 1))
       -> depth / pose nets and the photometric loss
 
 The photometric loss compares the *enhanced* frames (the HE+MonoDepth2 row trains on
@@ -15,8 +16,6 @@ HE-equalised images, RNW on MCIE-equalised ones, STEPS on I').
 """
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -28,10 +27,8 @@ from stages.depth.nets import POSE_SCALE, DepthNet, PoseNet, disp_to_depth
 from stages.depth.resnet import load_imagenet_weights
 from stages.enhance import classical
 from stages.enhance import denoiser as denoiser_mod
-from stages.enhance.masks import bridge_mask
-from stages.enhance.sie import SIE, SIEConfig, enhance, to_gray
+from stages.enhance.sie import SIE, SIEConfig
 from stages.methods.config import EnhancementConfig, ModelConfig, TrainStageConfig
-from stages.training import CheckpointError
 
 
 # ----------------------------------------------------------------------------- networks
@@ -70,30 +67,6 @@ def build_sie(cfg: SIEConfig) -> SIE:
 
 def build_denoiser(cfg: denoiser_mod.DenoiserConfig) -> denoiser_mod.BlindSpotDenoiser:
     return denoiser_mod.BlindSpotDenoiser(cfg)
-
-
-def resolve_checkpoint(path: str | os.PathLike | None, what: str) -> Path:
-    """A checkpoint file from ``path``: the file itself, or, for a training stage's output
-    folder, ``<path>/checkpoints/best.pt`` (``last.pt`` when no best exists).
-
-    Args:
-        path: file or folder; None / "" is an error.
-        what: for messages, e.g. "day checkpoint (stage train_day)".
-
-    Raises:
-        CheckpointError: naming ``what`` and the path.
-    """
-    if path is None or str(path) == "":
-        raise CheckpointError(f"no {what} given")
-    p = Path(path)
-    if p.is_dir():
-        for name in ("best.pt", "last.pt"):
-            if (p / "checkpoints" / name).is_file():
-                return p / "checkpoints" / name
-        raise CheckpointError(f"{what}: {p} holds neither checkpoints/best.pt nor checkpoints/last.pt")
-    if not p.is_file():
-        raise CheckpointError(f"{what} not found: {p}")
-    return p
 
 
 # ----------------------------------------------------------------------------- preprocessing
@@ -178,52 +151,37 @@ def resize_to(images: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- inference
 
-def frame0_inference(color: torch.Tensor, cfg: TrainStageConfig, depth_fn: Callable[[torch.Tensor], list],
-                     sie: SIE | None = None, denoiser: nn.Module | None = None,
-                     with_mask: bool = False) -> dict[str, torch.Tensor]:
-    """The trained pipeline on the target frame, at the network resolution.
+def frame0_input(color: torch.Tensor, cfg: TrainStageConfig, denoiser: nn.Module | None = None) -> torch.Tensor:
+    """The target frame as every depth method's networks see it before the method's own step.
 
     Args:
         color: (B, F, 3, h, w) or (B, 3, h, w) RGB in [0, 1]; only frame 0 is used, resized
             to ``cfg.data.height x cfg.data.width`` when it has another size.
         cfg: the stage config the networks were trained with.
-        depth_fn: maps (B, 3, H, W) to a list whose first item is the scale-0 disparity.
-        sie: the SIE (STEPS), evaluated in its current mode (eval for inference).
         denoiser: the frozen denoiser when ``cfg.denoise``.
-        with_mask: also return the bridge mask M_uc and its illumination (runs the SIE's
-            training stages; STEPS only).
 
     Returns:
-        "disp" (B, 1, H, W) in [0, 1]; "depth" (B, 1, H, W) metres (up to scale);
-        "input" (B, 3, H, W) the frame fed to the depth net; for STEPS also "enhanced"
-        (= "input", I'), "illumination" (B, 1, H, W) x (stage 1) and, with ``with_mask``,
-        "bridge_mask" (B, 1, H, W) M_uc and "mask_illumination".
+        (B, 3, H, W) in [0, 1]: resized, denoised (``denoise``), classically enhanced
+        (``input_enhancement``).
     """
     frame = frames_of(color)[:, :1]
     h, w = cfg.data.height, cfg.data.width
     frame = resize_to(frame[:, 0], h, w)[:, None]
-    frame = preprocess(frame, cfg, denoiser)[:, 0]
-    out: dict[str, torch.Tensor] = {}
-    if cfg.method == "steps":
-        if sie is None:
-            raise ValueError("frame0_inference: method 'steps' needs its SIE")
-        gray = to_gray(frame)
-        if with_mask:
-            so = sie(gray)
-            x = so.illumination[0]
-            out["mask_illumination"] = so.mask_illumination
-            out["bridge_mask"] = bridge_mask(so.mask_illumination, cfg.loss.mask_a, cfg.loss.mask_b,
-                                             cfg.loss.mask_p, cfg.loss.mask_q, cfg.loss.mask_lb_floor)
-        else:
-            x = sie.estimate_illumination(gray)
-        frame = enhance(frame, x)
-        out["illumination"] = x
-        out["enhanced"] = frame
-    elif cfg.input_enhancement != "none" or cfg.denoise:
-        out["enhanced"] = frame
-    disp = depth_fn(frame)[0]
-    out["input"] = frame
-    out["disp"] = disp
-    out["depth"] = disp_to_depth(disp, cfg.model.min_depth, cfg.model.max_depth)
-    return out
+    return preprocess(frame, cfg, denoiser)[:, 0]
 
+
+def depth_prediction(frame: torch.Tensor, cfg: TrainStageConfig,
+                     depth_fn: Callable[[torch.Tensor], list]) -> dict[str, torch.Tensor]:
+    """The depth net on the frame it is fed.
+
+    Args:
+        frame: (B, 3, H, W) in [0, 1], the depth net's input.
+        cfg: the stage config (``model.min_depth`` / ``max_depth``).
+        depth_fn: maps (B, 3, H, W) to a list whose first item is the scale-0 disparity.
+
+    Returns:
+        "input" (the frame), "disp" (B, 1, H, W) in [0, 1], "depth" (B, 1, H, W) metres (up
+        to scale).
+    """
+    disp = depth_fn(frame)[0]
+    return {"input": frame, "disp": disp, "depth": disp_to_depth(disp, cfg.model.min_depth, cfg.model.max_depth)}

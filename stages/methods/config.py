@@ -8,7 +8,8 @@ modules can import it without importing the stage.
 
 Sections (each a nested mapping in params.yaml)::
 
-    method              md2 | rnw | steps | sie | denoiser
+    method              a registered method (stages.methods.registry): md2 | rnw | steps |
+                        sie_md2 | sie | denoiser
     init                scratch | day   (depth + pose nets of a night method start from the
                         day model; see TrainStageConfig.init)
     input_enhancement   none | he | clahe | mcie   (applied to the triplet before the nets)
@@ -25,8 +26,9 @@ Sections (each a nested mapping in params.yaml)::
     denoiser            the blind-spot denoiser (stages.enhance.denoiser.DenoiserConfig)
     engine              the training loop (stages.training.TrainConfig)
 
-Every number's origin is METHOD.md sections 2-4 (the release's values are the defaults where
-the release has one).
+Every number's origin is docs/method.md sections 2-4 (the release's values are the defaults
+where the release has one). The checks that concern one method live in its task class
+(``validate_config``), called from :meth:`TrainStageConfig.validate`.
 """
 from __future__ import annotations
 
@@ -37,10 +39,8 @@ from stages.config import ConfigError, build, to_dict
 from stages.depth.nets import MAX_SCALES
 from stages.enhance.denoiser import DenoiserConfig
 from stages.enhance.sie import SIEConfig
+from stages.methods.registry import method_class
 from stages.training import TrainConfig
-
-METHODS = ("md2", "rnw", "steps", "sie", "denoiser")
-DEPTH_METHODS = ("md2", "rnw", "steps")
 
 
 @dataclass(frozen=True)
@@ -153,12 +153,13 @@ class TrainStageConfig:
     so the night methods differ by what they add, not by how far they got from noise.
     """
 
-    method: str = field(default="md2", metadata={"choices": METHODS, "help": "what to train"})
+    method: str = field(default="md2", metadata={"help": "what to train: a registered method (stages.methods.registry)"})
     init: str = field(default="day", metadata={"choices": ("scratch", "day"),
                                                "help": "depth+pose start for night methods (train_day itself: scratch)"})
     input_enhancement: str = field(default="none", metadata={"choices": ("none", "he", "clahe", "mcie"),
                                                              "help": "classical enhancement of the triplet before the nets"})
-    mask: str = field(default="none", metadata={"choices": ("none", "mh", "muc"), "help": "STEPS photometric pixel weight"})
+    mask: str = field(default="none", metadata={"choices": ("none", "mh", "muc"),
+                                                "help": "STEPS photometric pixel weight (M_h, M_uc; other methods: none)"})
     joint: bool = field(default=True, metadata={"help": "STEPS: depth losses train the SIE (false = frozen, 'separate')"})
     sie_init: str = field(default="pretrained", metadata={"choices": ("pretrained", "scratch"),
                                                           "help": "STEPS: SIE from the pretrain_sie checkpoint or scratch"})
@@ -175,30 +176,26 @@ class TrainStageConfig:
     engine: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self, section: str) -> None:
-        m = self.method
-        if m != "steps":
-            if self.mask == "muc":
-                raise ConfigError(f"{section}.mask: 'muc' needs the SIE's illumination, i.e. method 'steps' (got {m!r})")
-            if not self.joint:
-                raise ConfigError(f"{section}.joint: false only applies to method 'steps' (got {m!r})")
-        if m == "steps" and not self.joint and self.sie_init != "pretrained":
-            raise ConfigError(f"{section}.joint: false (separate) freezes the SIE, so sie_init must be "
-                              f"'pretrained', got {self.sie_init!r}")
-        if m in ("sie", "denoiser"):
-            for key, default in (("input_enhancement", "none"), ("mask", "none")):
-                if getattr(self, key) != default:
-                    raise ConfigError(f"{section}.{key}: {getattr(self, key)!r} has no meaning for method {m!r}")
-            if m == "denoiser" and self.denoise:
-                raise ConfigError(f"{section}.denoise: method 'denoiser' trains the denoiser; it cannot also apply one")
+        method_class(self.method, f"{section}.method").validate_config(self, section)
+
+    def require_defaults(self, section: str, keys: tuple[str, ...]) -> None:
+        """ConfigError naming the first of ``keys`` (top-level fields) not at its default:
+        settings that mean nothing for the method."""
+        defaults = {f.name: f.default for f in fields(self)}
+        for key in keys:
+            if getattr(self, key) != defaults[key]:
+                raise ConfigError(f"{section}.{key}: {getattr(self, key)!r} has no meaning for method {self.method!r}")
 
     @property
     def is_depth(self) -> bool:
-        return self.method in DEPTH_METHODS
+        """A depth method (validated on depth GT, loadable as a predictor)."""
+        return method_class(self.method).is_depth
 
     @property
     def uses_prior(self) -> bool:
-        """RNW and STEPS regularise with the frozen day depth net (unless gan_weight is 0)."""
-        return self.method in ("rnw", "steps") and self.loss.gan_weight > 0
+        """The method's batches carry unpaired day frames for its GAN prior (RNW and STEPS
+        unless ``loss.gan_weight`` is 0)."""
+        return method_class(self.method).uses_day_frames(self)
 
 
 def flatten(mapping: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """Monodepth2 (``md2``) as a task of the training engine, and the multi-scale photometric
 objective that every depth method (MD2, HE+MD2, RNW, STEPS) is built on.
 
-The objective (Monodepth2 as the STEPS/RNW release uses it, METHOD.md section 4), per
+The objective (Monodepth2 as the STEPS/RNW release uses it, docs/method.md section 4), per
 output scale s = 0 .. S-1:
 
 1. the disparity disp_s (B, 1, H/2^s, W/2^s) is upsampled bilinearly to the full input
@@ -20,7 +20,7 @@ MD2, HE/CLAHE/MCIE-enhanced for the HE row and RNW, I' for STEPS (:mod:`stages.m
 """
 from __future__ import annotations
 
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -28,13 +28,15 @@ from torch import nn
 
 from stages.depth.geometry import pose_from_axis_angle, warp
 from stages.depth.losses import StaticMask, edge_aware_smoothness, min_reprojection_loss, photometric_error
+from stages.config import ConfigError
 from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
-from stages.enhance.masks import hard_band_mask
-from stages.enhance.sie import to_gray
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError, aggregate, evaluate_image
-from stages.methods.common import build_depth_net, build_pose_net, frame0_inference, frames_of, preprocess
+from stages.methods.checkpoints import PathLike, load_denoiser, resolve_checkpoint
+from stages.methods.common import (build_denoiser, build_depth_net, build_pose_net, depth_prediction, frame0_input,
+                                   frames_of, preprocess)
 from stages.methods.config import TrainStageConfig, task_hparams
-from stages.training import TaskBase
+from stages.methods.registry import register
+from stages.training import CheckpointError, TaskBase, load_weights
 
 
 def pose_pairs(target: torch.Tensor, sources: Sequence[torch.Tensor], frame_ids: Sequence[int]) -> torch.Tensor:
@@ -136,10 +138,11 @@ def multiscale_photometric_loss(
     return {"loss": total / n, "photometric": photo_sum / n, "smoothness": smooth_sum / n, "automask": auto_share}
 
 
+@register("md2")
 class Monodepth2Task(TaskBase):
     """MonoDepth2 on (optionally classically enhanced / denoised) frames: ``method: md2``,
     also the day prior (``train_day``: the same task on day_train) and the HE+MonoDepth2 row
-    (``input_enhancement: he``).
+    (``input_enhancement: he``); the base of every depth method.
 
     Modules: "depth" (:class:`DepthNet`), "pose" (:class:`PoseNet`), and the frozen
     "denoiser" when ``cfg.denoise``. One optimiser "G". Selection: median-scaled abs_rel on
@@ -158,6 +161,9 @@ class Monodepth2Task(TaskBase):
 
     selection_metric = "abs_rel"
     selection_mode = "min"
+    is_depth = True
+    #: the predictor can return STEPS's bridge mask M_uc ("bridge_mask")
+    mask_output = False
 
     def __init__(self, cfg: TrainStageConfig, *, depth: DepthNet | None = None, pose: PoseNet | None = None,
                  denoiser: nn.Module | None = None, protocol: DepthProtocol | None = None):
@@ -172,6 +178,102 @@ class Monodepth2Task(TaskBase):
         self.denoiser = denoiser if cfg.denoise else None
         self.protocol = protocol or DepthProtocol()
         self.static = StaticMask(cfg.loss.static_quantile, cfg.loss.static_momentum) if cfg.loss.static_mask else None
+
+    # ------------------------------------------------------------------ what the method needs
+    # (class methods: answered from the stage config, before anything is built; see
+    # stages.methods.registry)
+
+    @classmethod
+    def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
+        """Checks of the stage config that concern the method (ConfigError naming the key)."""
+        if cfg.mask != "none":
+            raise ConfigError(f"{section}.mask: {cfg.mask!r} is a STEPS photometric pixel weight (muc needs the "
+                              f"SIE's illumination), i.e. method 'steps'; method {cfg.method!r} takes 'none'")
+        if not cfg.joint:
+            raise ConfigError(f"{section}.joint: false only applies to method 'steps' (got {cfg.method!r})")
+
+    @classmethod
+    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
+        """{checkpoint kind: why} for :meth:`build` (kinds of stages.methods.checkpoints)."""
+        needs = {}
+        if cfg.init == "day":
+            needs["day"] = f"init: day (method {cfg.method!r}) starts from the day model (or set init: scratch)"
+        if cfg.denoise:
+            needs["denoiser"] = "denoise: true needs the trained denoiser (or a weight file)"
+        return needs
+
+    @classmethod
+    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
+        """Whether training batches need unpaired day frames (``batch["day_color"]``)."""
+        return False
+
+    @classmethod
+    def train_frame_ids(cls, cfg: TrainStageConfig) -> tuple[int, ...]:
+        """Frame ids of a training sample: the triplet of ``data.frame_ids``."""
+        return cfg.data.frame_ids
+
+    @classmethod
+    def build(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike],
+              protocol: DepthProtocol | None = None) -> "Monodepth2Task":
+        """The task with its checkpoints loaded (``files``: kind -> path, see
+        :meth:`checkpoint_needs`)."""
+        return cls(cfg, protocol=protocol, **cls.build_parts(cfg, files))
+
+    @classmethod
+    def build_parts(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike]) -> dict[str, Any]:
+        """The constructor's network arguments, loaded: the denoiser, then the depth and pose
+        nets (copied from the day model with ``init: day``). Subclasses append theirs (the
+        order fixes the draws of the seeded initialisation)."""
+        denoiser = load_denoiser(files.get("denoiser"), cfg) if cfg.denoise else None
+        depth, pose = build_depth_net(cfg.model), build_pose_net(cfg.model)
+        if cfg.init == "day":
+            file = resolve_checkpoint(files.get("day"), "day checkpoint (stage train_day)")
+            try:
+                load_weights(file, {"depth": depth, "pose": pose})
+            except CheckpointError as exc:
+                raise CheckpointError(f"init: day copies the day model's depth and pose nets, so model.* must match "
+                                      f"the train_day stage: {exc}") from exc
+        return {"depth": depth, "pose": pose, "denoiser": denoiser}
+
+    # ------------------------------------------------------------------ inference
+    # (validation and stages.methods.predictor.Predictor run the same two class methods)
+
+    @classmethod
+    def inference_modules(cls, cfg: TrainStageConfig) -> dict[str, Callable[[], nn.Module]]:
+        """The modules :meth:`frame0` calls, by checkpoint name: a builder of each from
+        ``cfg`` (untrained; the predictor loads their weights). Builders, so that asking for
+        the names draws no random initialisation."""
+        mods: dict[str, Callable[[], nn.Module]] = {"depth": lambda: build_depth_net(cfg.model)}
+        if cfg.denoise:
+            mods["denoiser"] = lambda: build_denoiser(cfg.denoiser)
+        return mods
+
+    @classmethod
+    def frame0(cls, cfg: TrainStageConfig, nets: Mapping[str, Callable], color: torch.Tensor,
+               with_mask: bool = False) -> dict[str, torch.Tensor]:
+        """The trained pipeline on the target frame, at the network resolution.
+
+        Args:
+            cfg: the stage config the networks were trained with.
+            nets: the :meth:`inference_modules` by name (any callables with their outputs;
+                the predictor passes the fused depth net).
+            color: (B, F, 3, h, w) or (B, 3, h, w) RGB in [0, 1]; frame 0 is used, resized to
+                ``cfg.data.height x cfg.data.width`` when it has another size.
+            with_mask: also return the method's photometric mask (STEPS's M_uc); ignored by
+                methods without one (``mask_output`` False).
+
+        Returns:
+            "disp" (B, 1, H, W) in [0, 1]; "depth" (B, 1, H, W) metres (up to scale); "input"
+            (B, 3, H, W) the frame fed to the depth net; "enhanced" (= "input") for methods
+            with an enhancer (classical, denoiser; STEPS adds "illumination" and, with
+            ``with_mask``, "bridge_mask" and "mask_illumination").
+        """
+        frame = frame0_input(color, cfg, nets.get("denoiser"))
+        out: dict[str, torch.Tensor] = {}
+        if cfg.input_enhancement != "none" or cfg.denoise:
+            out["enhanced"] = frame
+        out.update(depth_prediction(frame, cfg, nets["depth"]))
+        return out
 
     # ------------------------------------------------------------------ engine protocol
 
@@ -212,10 +314,8 @@ class Monodepth2Task(TaskBase):
         return {"frames": preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))}
 
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
-        """(B, 1, H, W) weight of the photometric terms, or None. ``mask: mh`` gives M_h on the
-        enhanced target's grayscale; STEPS adds M_uc."""
-        if self.cfg.mask == "mh":
-            return hard_band_mask(to_gray(prep["frames"][:, 0]), self.cfg.loss.mh_low, self.cfg.loss.mh_high)
+        """(B, 1, H, W) weight of the photometric terms, or None (none here; STEPS's M_h /
+        M_uc override this hook)."""
         return None
 
     def depth_loss(self, prep: Mapping[str, Any], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
@@ -253,9 +353,10 @@ class Monodepth2Task(TaskBase):
     # ------------------------------------------------------------------ validation
 
     def infer(self, batch: Mapping[str, Any] | torch.Tensor, with_mask: bool = False) -> dict[str, torch.Tensor]:
-        """The method's prediction for frame 0 with the current (bound) networks."""
-        return frame0_inference(frames_of(batch), self.cfg, self.nets["depth"], sie=self.nets.get("sie"),
-                                denoiser=self.nets.get("denoiser", self.denoiser), with_mask=with_mask)
+        """:meth:`frame0` with the current (bound) networks."""
+        names = self.inference_modules(self.cfg)
+        nets = {n: self.nets.get(n, m) for n, m in self.modules().items() if n in names}
+        return self.frame0(self.cfg, nets, frames_of(batch), with_mask=with_mask)
 
     @torch.no_grad()
     def validate(self, val_batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:

@@ -4,7 +4,8 @@ and run exactly the preprocessing it trained with.
 Every checkpoint written by :mod:`stages.train` stores the resolved stage config (as the
 task's hparams, see :func:`~stages.methods.config.task_hparams`), so the networks, the
 input resolution, the classical enhancement, the denoiser and the SIE are all rebuilt from
-it; no params file is needed.
+it; no params file is needed. The method's task class says which modules its inference
+needs (``inference_modules``) and runs it (``frame0``): the same code validation runs.
 
 Example::
 
@@ -24,10 +25,10 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from stages.methods.common import (build_denoiser, build_depth_net, build_sie, frame0_inference, frames_of,
-                                   resolve_checkpoint)
+from stages.methods.checkpoints import checkpoint_config, resolve_checkpoint, without_weight_files
+from stages.methods.common import frames_of
 from stages.methods.config import TrainStageConfig
-from stages.methods.factory import without_weight_files, checkpoint_config
+from stages.methods.registry import method_class
 from stages.training import CheckpointError, load_checkpoint
 
 
@@ -37,12 +38,13 @@ class Predictor:
     Args:
         cfg: the stage config it was trained with.
         depth: the trained depth net (copied into the fast inference form when ``fast``).
-        sie: the trained SIE (STEPS), else None.
+        sie: the trained SIE (STEPS, SIE+MD2), else None.
         denoiser: the trained denoiser (``cfg.denoise``), else None.
         device: where to run.
         fast: use :meth:`DepthNet.fuse_for_inference` (BatchNorm folded, channels-last,
             scale 0 only); False runs the plain net in eval mode (same output to rounding).
-        with_mask: STEPS: also return the bridge mask M_uc (runs the SIE's three stages).
+        with_mask: STEPS: also return the bridge mask M_uc (runs the SIE's three stages);
+            ignored by methods without a mask output.
         info: checkpoint metadata (file, step, kind, best, metrics).
 
     :meth:`predict` returns (all at the network input size H x W = ``cfg.data.height x
@@ -56,7 +58,8 @@ class Predictor:
     def __init__(self, cfg: TrainStageConfig, depth: nn.Module, sie: nn.Module | None = None,
                  denoiser: nn.Module | None = None, device: str | torch.device = "cpu", fast: bool = True,
                  with_mask: bool = True, info: Mapping[str, Any] | None = None):
-        if not cfg.is_depth:
+        self.task_class = method_class(cfg.method)
+        if not self.task_class.is_depth:
             raise ValueError(f"Predictor: method {cfg.method!r} is not a depth method")
         self.cfg = cfg
         self.device = torch.device(device)
@@ -65,7 +68,7 @@ class Predictor:
         self.depth = depth.fuse_for_inference((0,), channels_last=cpu, prepack=cpu) if fast else depth
         self.sie = sie.to(self.device).eval() if sie is not None else None
         self.denoiser = denoiser.to(self.device).eval() if denoiser is not None else None
-        self.with_mask = with_mask and cfg.method == "steps"
+        self.with_mask = with_mask and self.task_class.mask_output
         self.info = dict(info or {})
 
     @property
@@ -82,8 +85,9 @@ class Predictor:
         """See the class docstring. ``batch``: a triplet-dataset batch (frame 0 of "color" is
         used) or a (B, 3, h, w) / (B, F, 3, h, w) tensor."""
         color = frames_of(batch).to(self.device, torch.float32)
-        out = frame0_inference(color, self.cfg, self.depth, sie=self.sie, denoiser=self.denoiser,
-                               with_mask=self.with_mask)
+        nets = {name: m for name, m in (("depth", self.depth), ("sie", self.sie), ("denoiser", self.denoiser))
+                if m is not None}
+        out = self.task_class.frame0(self.cfg, nets, color, with_mask=self.with_mask)
         out.pop("input")
         return out
 
@@ -120,10 +124,14 @@ def load_predictor(checkpoint_path: str | os.PathLike, device: str | torch.devic
     state = load_checkpoint(file)
     cfg = without_weight_files(checkpoint_config(state, file))
     if not cfg.is_depth:
-        raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not a depth model (md2, rnw, steps)")
-    depth = _load_module(build_depth_net(cfg.model), state, "depth", file)
-    sie = _load_module(build_sie(cfg.sie), state, "sie", file) if cfg.method == "steps" else None
-    den = _load_module(build_denoiser(cfg.denoiser), state, "denoiser", file) if cfg.denoise else None
+        raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not a depth model (md2, rnw, steps, ...)")
+    mods = {name: _load_module(build(), state, name, file)
+            for name, build in method_class(cfg.method).inference_modules(cfg).items()}
+    unknown = sorted(set(mods) - {"depth", "sie", "denoiser"})
+    if unknown:
+        raise CheckpointError(f"{file}: method {cfg.method!r} infers with modules {unknown} that the Predictor "
+                              "does not hold (depth, sie, denoiser)")
     info = {"file": str(file), "step": state.get("step"), "kind": state.get("kind"), "best": state.get("best"),
             "metrics": state.get("metrics")}
-    return Predictor(cfg, depth, sie, den, device=device, fast=fast, with_mask=with_mask, info=info)
+    return Predictor(cfg, mods["depth"], mods.get("sie"), mods.get("denoiser"), device=device, fast=fast,
+                     with_mask=with_mask, info=info)

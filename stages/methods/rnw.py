@@ -3,7 +3,7 @@ training engine: ``method: rnw``.
 
 MonoDepth2 (:class:`~stages.methods.monodepth2.Monodepth2Task`) on MCIE-enhanced frames
 (``input_enhancement: mcie``), with RNW's static mask on the identity errors
-(``loss.static_mask``) and a daytime depth prior through a GAN (METHOD.md sections 2 and 4):
+(``loss.static_mask``) and a daytime depth prior through a GAN (docs/method.md sections 2 and 4):
 
 * the *frozen* day depth net (the ``train_day`` model) predicts disparities on unpaired day
   frames (``batch["day_color"]``): the real samples;
@@ -23,10 +23,13 @@ from torch import nn
 
 from stages.depth.discriminator import ImagePool, PatchDiscriminator, lsgan_loss, position_disparity_input
 from stages.depth.nets import DepthNet
+from stages.methods.checkpoints import PathLike, load_day_prior
 from stages.methods.config import TrainStageConfig
 from stages.methods.monodepth2 import Monodepth2Task
+from stages.methods.registry import register
 
 
+@register("rnw")
 class RNWTask(Monodepth2Task):
     """Modules: "depth", "pose", "disc" (trained), "day_prior" (frozen), ["denoiser"]
     (frozen). Optimisers "G" (depth + pose) then "D" (disc).
@@ -51,6 +54,26 @@ class RNWTask(Monodepth2Task):
         self.disc = PatchDiscriminator(3, cfg.model.disc_width) if self.day_prior is not None else None
         self.pool = ImagePool(cfg.model.pool_size, seed=cfg.engine.seed)
         self._prior_fast: nn.Module | None = None
+
+    @classmethod
+    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
+        """The GAN prior (unless ``loss.gan_weight`` is 0) reads unpaired day frames."""
+        return cfg.loss.gan_weight > 0
+
+    @classmethod
+    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
+        needs = super().checkpoint_needs(cfg)
+        if cls.uses_day_frames(cfg):
+            needs.setdefault("day", f"method {cfg.method!r} needs the frozen day depth prior (or set "
+                                    "loss.gan_weight: 0)")
+        return needs
+
+    @classmethod
+    def build_parts(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike]) -> dict[str, Any]:
+        """MD2's parts, then the frozen day prior (when the GAN is on)."""
+        parts = super().build_parts(cfg, files)
+        parts["day_prior"] = load_day_prior(files.get("day"))[0] if cls.uses_day_frames(cfg) else None
+        return parts
 
     def modules(self) -> dict[str, nn.Module]:
         mods = super().modules()

@@ -2,7 +2,7 @@
 
 RNW's frame (:class:`~stages.methods.rnw.RNWTask`: MonoDepth2 + frozen day prior + PatchGAN)
 with the self-supervised illumination estimator (SIE) in front of the depth and pose nets
-(METHOD.md sections 1-4):
+(docs/method.md sections 1-4):
 
 * every frame of the triplet (after the optional frozen denoiser) goes through the SIE as
   grayscale: illumination x = Phi_E(gray); the enhanced colour triplet
@@ -23,18 +23,57 @@ with the self-supervised illumination estimator (SIE) in front of the depth and 
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import torch
 from torch import nn
 
-from stages.enhance.masks import bridge_mask
-from stages.enhance.sie import SIE, enhance, sie_loss_from_config, to_gray
-from stages.methods.common import build_sie, frames_of, preprocess
-from stages.methods.config import TrainStageConfig
+from stages.config import ConfigError
+from stages.enhance.masks import bridge_mask, hard_band_mask
+from stages.enhance.sie import SIE, enhance, sie_loss_from_config
+from stages.imaging import to_gray
+from stages.methods.checkpoints import PathLike, load_sie
+from stages.methods.common import build_sie, depth_prediction, frame0_input, frames_of, preprocess
+from stages.methods.config import LossConfig, TrainStageConfig
+from stages.methods.registry import register
 from stages.methods.rnw import RNWTask
 
 
+def muc(mask_illumination: torch.Tensor, loss: LossConfig) -> torch.Tensor:
+    """The bridge mask M_uc (B, 1, H, W) in (0, 1] of the last-stage illumination, with the
+    band and fall-off settings of ``loss`` (``mask_a``, ``mask_b``, ``mask_p``, ``mask_q``,
+    ``mask_lb_floor``)."""
+    return bridge_mask(mask_illumination, loss.mask_a, loss.mask_b, loss.mask_p, loss.mask_q, loss.mask_lb_floor)
+
+
+def sie_enhance_frame(sie: Callable, frame: torch.Tensor, mask_loss: LossConfig | None = None) -> dict[str, torch.Tensor]:
+    """The SIE's inference on one frame batch: illumination x (stage 1) and I' = clamp(I / x, 0, 1).
+
+    Args:
+        sie: the SIE (in its current mode; eval for inference).
+        frame: (B, 3, H, W) RGB in [0, 1], after the common preprocessing.
+        mask_loss: when given, run every stage (not just stage 1) and also return the bridge
+            mask M_uc with these settings.
+
+    Returns:
+        "illumination" (B, 1, H, W) in [1e-4, 1], "enhanced" (B, 3, H, W) in [0, 1]; with
+        ``mask_loss`` also "mask_illumination" (B, 1, H, W) and "bridge_mask" (B, 1, H, W).
+    """
+    gray = to_gray(frame)
+    out: dict[str, torch.Tensor] = {}
+    if mask_loss is not None:
+        so = sie(gray)
+        x = so.illumination[0]
+        out["mask_illumination"] = so.mask_illumination
+        out["bridge_mask"] = muc(so.mask_illumination, mask_loss)
+    else:
+        x = sie.estimate_illumination(gray)
+    out["illumination"] = x
+    out["enhanced"] = enhance(frame, x)
+    return out
+
+
+@register("steps")
 class STEPSTask(RNWTask):
     """Modules: "depth", "pose", "sie" (trained when ``joint``, else frozen), "disc",
     "day_prior" (frozen), ["denoiser"] (frozen). Optimisers "G" (depth + pose, and the SIE
@@ -46,9 +85,47 @@ class STEPSTask(RNWTask):
         **kwargs: see :class:`RNWTask` (``day_prior``) and :class:`Monodepth2Task`.
     """
 
+    mask_output = True
+
     def __init__(self, cfg: TrainStageConfig, *, sie: SIE | None = None, **kwargs: Any):
         super().__init__(cfg, **kwargs)
         self.sie = sie if sie is not None else build_sie(cfg.sie)
+
+    @classmethod
+    def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
+        """Any ``mask``; ``joint: false`` (separate) freezes the SIE, so it must be pretrained."""
+        if not cfg.joint and cfg.sie_init != "pretrained":
+            raise ConfigError(f"{section}.joint: false (separate) freezes the SIE, so sie_init must be "
+                              f"'pretrained', got {cfg.sie_init!r}")
+
+    @classmethod
+    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
+        needs = super().checkpoint_needs(cfg)
+        if cfg.sie_init == "pretrained":
+            needs["sie"] = ("method 'steps' with sie_init: pretrained starts from the pretrained SIE (or set "
+                            "sie_init: scratch, joint training only)")
+        return needs
+
+    @classmethod
+    def build_parts(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike]) -> dict[str, Any]:
+        """RNW's parts, then the SIE (pretrained, or freshly initialised)."""
+        parts = super().build_parts(cfg, files)
+        parts["sie"] = load_sie(files.get("sie"), cfg) if cfg.sie_init == "pretrained" else build_sie(cfg.sie)
+        return parts
+
+    @classmethod
+    def inference_modules(cls, cfg: TrainStageConfig) -> dict[str, Callable[[], nn.Module]]:
+        return {**super().inference_modules(cfg), "sie": lambda: build_sie(cfg.sie)}
+
+    @classmethod
+    def frame0(cls, cfg: TrainStageConfig, nets: Mapping[str, Callable], color: torch.Tensor,
+               with_mask: bool = False) -> dict[str, torch.Tensor]:
+        """MD2's frame-0 pipeline with the SIE before the depth net (see
+        :func:`sie_enhance_frame`; ``with_mask`` runs all its stages for M_uc)."""
+        frame = frame0_input(color, cfg, nets.get("denoiser"))
+        out = sie_enhance_frame(nets["sie"], frame, cfg.loss if with_mask else None)
+        out.update(depth_prediction(out["enhanced"], cfg, nets["depth"]))
+        return out
 
     def modules(self) -> dict[str, nn.Module]:
         return {**super().modules(), "sie": self.sie}
@@ -99,10 +176,13 @@ class STEPSTask(RNWTask):
         return out, out.illumination[0].reshape(b, f, *out.illumination[0].shape[1:]), per_frame[:, 0]
 
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
+        """``mask: muc``: M_uc of frame 0's last-stage illumination; ``mh``: the hard band M_h
+        on the enhanced target's grayscale (0..255 levels ``loss.mh_low``..``mh_high``);
+        ``none``: None."""
         if self.cfg.mask == "muc":
-            loss = self.cfg.loss
-            return bridge_mask(prep["mask_illumination"], loss.mask_a, loss.mask_b, loss.mask_p, loss.mask_q,
-                               loss.mask_lb_floor)
+            return muc(prep["mask_illumination"], self.cfg.loss)
+        if self.cfg.mask == "mh":
+            return hard_band_mask(to_gray(prep["frames"][:, 0]), self.cfg.loss.mh_low, self.cfg.loss.mh_high)
         return super().pixel_weight(prep)
 
     def extra_generator_loss(self, prep: Mapping[str, Any], batch: Mapping[str, Any]) -> tuple[torch.Tensor | None, dict]:

@@ -28,7 +28,7 @@ Ground-truth conventions (as written by ``stages.generate``):
   as invalid.
 * ``lidar``: sparse depth from the LiDAR (0 = no return), only points the camera also sees.
 * ``regions``: from the noise-free display image with the project's luminance thresholds
-  (:mod:`stages.evaluation.regions`: luma < 0.05 under-exposed (1), > 0.90 over-exposed (2)).
+  (:mod:`stages.imaging`: luma < 0.05 under-exposed (1), > 0.90 over-exposed (2)).
 * ``moving``: 1 on the independently moving cars.
 * ``poses.txt``: camera-to-world; world x right, y forward, z up at the start of the road.
 * ``day_rgb`` (night_val, night_test): the same frame (scene, pose, moving cars) lit by day.

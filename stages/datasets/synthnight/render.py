@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.evaluation.regions import regions_from_intensity
+from stages.imaging import regions_from_intensity
 
 from . import camera as cam
 from . import lidar as lidar_mod

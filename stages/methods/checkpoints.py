@@ -1,0 +1,127 @@
+"""The checkpoints a method needs from other stages, and their loaders.
+
+A method declares what it needs with ``checkpoint_needs(cfg)`` ({kind: why}); the kinds are
+the keys of :data:`CHECKPOINT_STAGES`, each written by one stage and passed to
+:func:`stages.train.run` as ``<kind>_checkpoint``. Arguments are files or training-stage
+output folders (see :func:`resolve_checkpoint`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from stages.depth.nets import DepthNet
+from stages.enhance import denoiser as denoiser_mod
+from stages.enhance.sie import SIE
+from stages.methods.common import build_denoiser, build_depth_net, build_sie
+from stages.methods.config import TrainStageConfig, config_from_hparams
+from stages.training import CheckpointError, load_checkpoint, load_weights
+from stages.training.checkpoint import FORMAT
+
+PathLike = str | os.PathLike | None
+
+#: checkpoint kind -> the stage that writes it
+CHECKPOINT_STAGES = {"day": "train_day", "sie": "pretrain_sie", "denoiser": "train_denoiser"}
+
+
+def is_given(path: PathLike) -> bool:
+    return path is not None and str(path) != ""
+
+
+def resolve_checkpoint(path: PathLike, what: str) -> Path:
+    """A checkpoint file from ``path``: the file itself, or, for a training stage's output
+    folder, ``<path>/checkpoints/best.pt`` (``last.pt`` when no best exists).
+
+    Args:
+        path: file or folder; None / "" is an error.
+        what: for messages, e.g. "day checkpoint (stage train_day)".
+
+    Raises:
+        CheckpointError: naming ``what`` and the path.
+    """
+    if not is_given(path):
+        raise CheckpointError(f"no {what} given")
+    p = Path(path)  # type: ignore[arg-type]
+    if p.is_dir():
+        for name in ("best.pt", "last.pt"):
+            if (p / "checkpoints" / name).is_file():
+                return p / "checkpoints" / name
+        raise CheckpointError(f"{what}: {p} holds neither checkpoints/best.pt nor checkpoints/last.pt")
+    if not p.is_file():
+        raise CheckpointError(f"{what} not found: {p}")
+    return p
+
+
+def require(files: Mapping[str, PathLike], needs: Mapping[str, str]) -> None:
+    """Raise naming the first needed checkpoint that ``files`` lacks.
+
+    Args:
+        files: kind -> path (None / "" = not given).
+        needs: kind -> why (a method's ``checkpoint_needs``), e.g. "init: day (method 'md2')
+            starts from the day model".
+
+    Raises:
+        CheckpointError: "<why>: pass <kind>_checkpoint (the <stage> stage's checkpoint)".
+    """
+    for kind, why in needs.items():
+        if kind not in CHECKPOINT_STAGES:
+            raise ValueError(f"unknown checkpoint kind {kind!r}; known: {list(CHECKPOINT_STAGES)}")
+        if not is_given(files.get(kind)):
+            raise CheckpointError(f"{why}: pass {kind}_checkpoint (the {CHECKPOINT_STAGES[kind]} stage's checkpoint)")
+
+
+def checkpoint_config(state: Mapping[str, Any], path: Path) -> TrainStageConfig:
+    """The stage config stored in a checkpoint written by :mod:`stages.train`."""
+    hp = state.get("task")
+    if not hp or "method" not in hp:
+        raise CheckpointError(f"{path}: the checkpoint stores no stage config (task hparams); "
+                              "was it written by stages.train?")
+    return config_from_hparams(hp, state.get("config"), where=str(path))
+
+
+def without_weight_files(cfg: TrainStageConfig) -> TrainStageConfig:
+    """The config with ImageNet / init weight files removed: rebuilt nets get their weights
+    from the checkpoint, and the files need not exist on this machine."""
+    model = dataclasses.replace(cfg.model, imagenet_weights="", pose_imagenet_weights="")
+    den = dataclasses.replace(cfg.denoiser, init_weights="")
+    return dataclasses.replace(cfg, model=model, denoiser=den)
+
+
+def load_day_prior(path: PathLike) -> tuple[DepthNet, Path, TrainStageConfig]:
+    """The trained day depth net (architecture from its checkpoint), its file and config."""
+    file = resolve_checkpoint(path, "day checkpoint (stage train_day)")
+    state = load_checkpoint(file)
+    cfg = without_weight_files(checkpoint_config(state, file))
+    if not cfg.is_depth:
+        raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not a depth model (expected train_day)")
+    net = build_depth_net(cfg.model)
+    load_weights(file, {"depth": net})
+    return net, file, cfg
+
+
+def load_sie(path: PathLike, cfg: TrainStageConfig) -> SIE:
+    """The pretrained SIE (pretrain_sie checkpoint) built with ``cfg.sie``."""
+    file = resolve_checkpoint(path, "SIE checkpoint (stage pretrain_sie)")
+    sie = build_sie(cfg.sie)
+    load_weights(file, {"sie": sie})
+    return sie
+
+
+def load_denoiser(path: PathLike, cfg: TrainStageConfig) -> nn.Module:
+    """The trained denoiser: a train_denoiser checkpoint, or a user's weight file."""
+    file = resolve_checkpoint(path, "denoiser checkpoint (stage train_denoiser)")
+    model = build_denoiser(without_weight_files(cfg).denoiser)
+    try:
+        is_ours = torch.load(file, map_location="cpu", weights_only=True).get("format") == FORMAT
+    except Exception:  # unreadable files get the denoiser loader's message
+        is_ours = False
+    if is_ours:
+        load_weights(file, {"denoiser": model})
+    else:
+        denoiser_mod.load_weights(model, file, cfg.denoiser.init_weights_key)
+    return model

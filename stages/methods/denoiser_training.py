@@ -1,0 +1,133 @@
+"""Denoiser training (the ``train_denoiser`` stage) as a task of the training engine:
+``method: denoiser``.
+
+The blind-spot denoiser (:mod:`stages.enhance.denoiser`, after AP-BSN) trained
+self-supervised on night frames; depth methods with ``denoise: true`` run it frozen first.
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+import torch
+from torch import Tensor, nn
+
+from stages.config import ConfigError, to_dict
+from stages.enhance.denoiser import (BlindSpotDenoiser, DenoiserConfig, check_image, denoise, load_weights,
+                                     noise_sigma, self_supervised_loss)
+from stages.evaluation.metrics import DepthProtocol
+from stages.imaging import random_crop
+from stages.methods.checkpoints import PathLike
+from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.registry import register
+from stages.training.task import TaskBase
+
+
+def _target_frames(batch: Mapping[str, Any]) -> Tensor:
+    if "color" not in batch:
+        raise KeyError(f"DenoiserTask: the batch has no 'color' (keys: {sorted(batch)})")
+    color = batch["color"]
+    if color.ndim == 5:
+        color = color[:, 0]
+    check_image(color, "DenoiserTask: batch['color']")
+    return color
+
+
+@register("denoiser")
+class DenoiserTask(TaskBase):
+    """Training-engine task that trains the blind-spot denoiser on night frames (optimiser "G").
+
+    Implements :class:`stages.training.task.TaskBase`: ``modules()`` = {"denoiser"},
+    ``param_groups()`` = {"G": one group with ``cfg.lr`` and ``cfg.weight_decay``},
+    ``training_step(batch, step)``, ``validate(batches)``; no extra state; model selection on
+    the validation self-supervised "l1" (min). Uses the target frame of the triplet batch,
+    "color" (B, F, 3, H, W) in [0, 1] (a plain (B, 3, H, W) is accepted too).
+    """
+
+    selection_metric = "l1"
+    selection_mode = "min"
+    is_depth = False
+
+    def __init__(self, cfg: DenoiserConfig | None = None, model: BlindSpotDenoiser | None = None, *,
+                 stage_cfg: TrainStageConfig | None = None):
+        TaskBase.__init__(self)
+        self.cfg = cfg or DenoiserConfig()
+        self.model = model if model is not None else BlindSpotDenoiser(self.cfg)
+        if self.cfg.init_weights:
+            load_weights(self.model, self.cfg.init_weights, self.cfg.init_weights_key)
+        self.stage_cfg = stage_cfg
+
+    # the stage: see stages.methods.registry
+
+    @classmethod
+    def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
+        cfg.require_defaults(section, ("input_enhancement", "mask"))
+        if cfg.denoise:
+            raise ConfigError(f"{section}.denoise: method 'denoiser' trains the denoiser; it cannot also apply one")
+
+    @classmethod
+    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
+        return {}
+
+    @classmethod
+    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
+        return False
+
+    @classmethod
+    def train_frame_ids(cls, cfg: TrainStageConfig) -> tuple[int, ...]:
+        """The target frame only."""
+        return (0,)
+
+    @classmethod
+    def build(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike],
+              protocol: DepthProtocol | None = None) -> "DenoiserTask":
+        """The train_denoiser task of a stage config (selection on the validation
+        self-supervised L1; the stage config as hparams)."""
+        return cls(cfg.denoiser, stage_cfg=cfg)
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"denoiser": self.model}
+
+    def param_groups(self) -> dict[str, list[dict]]:
+        return {
+            "G": [{"params": list(self.model.parameters()), "lr": self.cfg.lr, "weight_decay": self.cfg.weight_decay,
+                   "name": "denoiser"}]
+        }
+
+    def hparams(self) -> dict:
+        """The stage config (flattened) when built for a stage, else the denoiser config."""
+        return task_hparams(self.stage_cfg) if self.stage_cfg is not None else to_dict(self.cfg)
+
+    def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Tensor]:
+        """Returns "G" (self-supervised L1 at the training PD stride) and "l1" (its detached copy)."""
+        (noisy,) = random_crop(self.cfg.crop_size, _target_frames(batch))
+        # the engine binds DDP wrappers in self.nets; standalone use falls back to the model
+        loss = self_supervised_loss(self.nets.get("denoiser", self.model), noisy, self.cfg.train_stride)
+        return {"G": loss, "l1": loss.detach()}
+
+    def extra_state(self) -> dict:
+        return {}
+
+    def load_extra_state(self, state: Mapping[str, Any]) -> None:
+        if state:
+            raise ValueError(f"DenoiserTask keeps no extra state, got keys {sorted(state)}")
+
+    @torch.no_grad()
+    def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+        """Means over images of: "l1" (self-supervised L1 at the training stride, as in training),
+        "sigma_in" and "sigma_out" (:func:`noise_sigma` of the input and of the
+        :func:`denoise` output, [0, 1] units) and their ratio "sigma_ratio" (< 1 = less noise)."""
+        sums = {"l1": 0.0, "sigma_in": 0.0, "sigma_out": 0.0}
+        count = 0
+        for batch in batches:
+            noisy = _target_frames(batch)
+            n = noisy.shape[0]
+            out = denoise(self.model, noisy, self.cfg.test_stride, self.cfg.refine_steps, self.cfg.refine_prob)
+            sums["l1"] += float(self_supervised_loss(self.model, noisy, self.cfg.train_stride)) * n
+            sums["sigma_in"] += float(noise_sigma(noisy).sum())
+            sums["sigma_out"] += float(noise_sigma(out).sum())
+            count += n
+        if count == 0:
+            raise ValueError("DenoiserTask.validate: no validation batches")
+        result = {k: v / count for k, v in sums.items()}
+        result["sigma_ratio"] = result["sigma_out"] / max(result["sigma_in"], 1e-12)
+        return result

@@ -1,0 +1,165 @@
+"""SIE pretraining (the ``pretrain_sie`` stage) as a task of the training engine: ``method: sie``.
+
+The self-supervised illumination estimator (:mod:`stages.enhance.sie`) trained alone on night
+frames with its own loss (fidelity + 24-neighbour smoothness over its stages); STEPS and
+SIE+MD2 start from this checkpoint (``sie_init: pretrained``).
+"""
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+import torch
+from torch import Tensor, nn
+
+from stages.config import to_dict
+from stages.enhance.sie import SIE, SIEConfig, enhance, sie_loss_from_config
+from stages.evaluation.metrics import DepthProtocol
+from stages.imaging import random_crop, to_gray
+from stages.methods.checkpoints import PathLike
+from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.registry import register
+from stages.training.task import TaskBase
+
+
+def _batch_gray(batch: Mapping[str, Any], frames: str) -> tuple[Tensor, Tensor | None]:
+    """Grayscale (N, 1, H, W) and matching colour (N, 3, H, W) or None from a triplet batch;
+    ``frames`` = "target" takes frame index 0, "all" flattens every frame into the batch."""
+    if "gray" in batch:
+        gray = batch["gray"]
+    elif "color" in batch:
+        color = batch["color"]
+        gray = to_gray(color.flatten(0, 1)).unflatten(0, color.shape[:2])
+    else:
+        raise KeyError(f"SIETask: the batch has neither 'gray' nor 'color' (keys: {sorted(batch)})")
+    if gray.ndim != 5 or gray.shape[2] != 1:
+        raise ValueError(f"SIETask: batch['gray'] must be (B, F, 1, H, W), got {tuple(gray.shape)}")
+    color = batch.get("color")
+    if frames == "target":
+        return gray[:, 0], (color[:, 0] if color is not None else None)
+    return gray.flatten(0, 1), (color.flatten(0, 1) if color is not None else None)
+
+
+@register("sie")
+class SIETask(TaskBase):
+    """Training-engine task that pre-trains the SIE alone on night frames (one optimiser, "G").
+
+    Implements :class:`stages.training.task.TaskBase`: ``modules()`` = {"sie"},
+    ``param_groups()`` = {"G": one group with ``cfg.lr`` and ``cfg.weight_decay``},
+    ``training_step(batch, step)``, ``validate(batches)``; no extra state; model selection on
+    the validation "loss" (min). The batch is the triplet-dataset dict: "gray"
+    (B, F, 1, H, W) in [0, 1] (or "color" (B, F, 3, H, W), converted with :func:`to_gray`).
+    """
+
+    selection_metric = "loss"
+    selection_mode = "min"
+    is_depth = False
+
+    def __init__(self, cfg: SIEConfig | None = None, model: SIE | None = None, *,
+                 stage_cfg: TrainStageConfig | None = None):
+        TaskBase.__init__(self)
+        self.cfg = cfg or SIEConfig()
+        self.model = model if model is not None else SIE(self.cfg)
+        self.stage_cfg = stage_cfg
+
+    # the stage: see stages.methods.registry
+
+    @classmethod
+    def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
+        cfg.require_defaults(section, ("input_enhancement", "mask"))
+
+    @classmethod
+    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
+        return {}
+
+    @classmethod
+    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
+        return False
+
+    @classmethod
+    def train_frame_ids(cls, cfg: TrainStageConfig) -> tuple[int, ...]:
+        """Frame 0 only, or the triplet with ``sie.train_frames: all``."""
+        return cfg.data.frame_ids if cfg.sie.train_frames == "all" else (0,)
+
+    @classmethod
+    def build(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike],
+              protocol: DepthProtocol | None = None) -> "SIETask":
+        """The pretrain_sie task of a stage config (the SIE from ``cfg.sie``; selection on
+        the validation SIE loss; the stage config as hparams, so the checkpoint describes
+        itself)."""
+        return cls(cfg.sie, stage_cfg=cfg)
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"sie": self.model}
+
+    def param_groups(self) -> dict[str, list[dict]]:
+        return {
+            "G": [{"params": list(self.model.parameters()), "lr": self.cfg.lr, "weight_decay": self.cfg.weight_decay,
+                   "name": "sie"}]
+        }
+
+    def hparams(self) -> dict:
+        """The stage config (flattened, :func:`~stages.methods.config.task_hparams`) when built
+        for a stage, else the SIE config."""
+        return task_hparams(self.stage_cfg) if self.stage_cfg is not None else to_dict(self.cfg)
+
+    def _losses(self, batch: Mapping[str, Any], crop: int = 0) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+        gray, color = _batch_gray(batch, self.cfg.train_frames)
+        if color is None:
+            (gray,) = random_crop(crop, gray)
+        else:
+            gray, color = random_crop(crop, gray, color)
+        # the engine binds DDP wrappers in self.nets; standalone use falls back to the model
+        out = self.nets.get("sie", self.model)(gray)
+        losses = sie_loss_from_config(out, self.cfg)
+        enhanced = enhance(color if color is not None else gray, out.illumination[0])
+        return losses, gray, out.illumination[0], enhanced
+
+    def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Tensor]:
+        """Returns "G" (the loss to minimise) and detached scalar logs: "fidelity", "smooth",
+        "illumination_mean" (stage 1) and "enhanced_mean"."""
+        losses, _, x, enhanced = self._losses(batch, self.cfg.crop_size)
+        return {
+            "G": losses["loss"],
+            "fidelity": losses["fidelity"].detach(),
+            "smooth": losses["smooth"].detach(),
+            "illumination_mean": x.detach().mean(),
+            "enhanced_mean": enhanced.detach().mean(),
+        }
+
+    def extra_state(self) -> dict:
+        return {}
+
+    def load_extra_state(self, state: Mapping[str, Any]) -> None:
+        if state:
+            raise ValueError(f"SIETask keeps no extra state, got keys {sorted(state)}")
+
+    @torch.no_grad()
+    def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+        """Means over ``batches`` (weighted by images) of: "loss", "fidelity", "smooth",
+        "input_mean" (grayscale input brightness, [0, 1]), "enhanced_mean" (stage-1 enhanced
+        colour brightness, [0, 1]) and "illumination_mean". Runs in eval mode (BN running
+        statistics) and restores the previous mode."""
+        was_training = self.model.training
+        self.model.eval()
+        sums: dict[str, float] = {}
+        count = 0
+        try:
+            for batch in batches:
+                losses, gray, x, enhanced = self._losses(batch)
+                n = gray.shape[0]
+                values = {
+                    "loss": losses["loss"],
+                    "fidelity": losses["fidelity"],
+                    "smooth": losses["smooth"],
+                    "input_mean": gray.mean(),
+                    "enhanced_mean": enhanced.mean(),
+                    "illumination_mean": x.mean(),
+                }
+                for key, value in values.items():
+                    sums[key] = sums.get(key, 0.0) + float(value) * n
+                count += n
+        finally:
+            self.model.train(was_training)
+        if count == 0:
+            raise ValueError("SIETask.validate: no validation batches")
+        return {key: value / count for key, value in sums.items()}
