@@ -197,6 +197,7 @@ train_night:
     sie_init: pretrained
     denoise: true
     loss: {static_mask: true}
+  sie_md2: {method: sie_md2}
 evaluate:
   cap_m: null
   min_depth_m: 1.0e-05

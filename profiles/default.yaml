@@ -135,7 +135,7 @@ train_common:
     frame_ids: [0, -1, 1]
     augment: false
     max_val_images: 24
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target}  # stages 2-3 on frame 0 only; paper profiles: all
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target}  # stages 2-3 and the SIE loss on frame 0 only
   denoiser: {width: 16, num_blocks: 2}
   unit: steps
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 120, device: auto,
@@ -198,6 +198,9 @@ train_night:
     sie_init: pretrained
     denoise: true
     loss: {static_mask: true}
+  # the pretrained SIE frozen in front of Monodepth2 (no GAN, no mask): how much of STEPS is the
+  # enhancer alone (not in night_methods: add it there to train and score it)
+  sie_md2: {method: sie_md2}
 evaluate:
   cap_m: null
   min_depth_m: 1.0e-05

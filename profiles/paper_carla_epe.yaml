@@ -1,4 +1,5 @@
-# Paper profile for carla_epe (overlay on default.yaml): the release's hyper-parameters (GPU).
+# Paper profile for carla_epe (overlay on default.yaml): the release has no CARLA-EPE config; this
+# is the nuScenes one with CARLA-EPE's 40 m cap (docs/release_configs.md).
 # Prepare the data first: see docs/datasets.md.
 data: {name: carla_epe, dir: data/carla_epe}
 train_common:
@@ -13,9 +14,10 @@ train_common:
     frame_ids: [0, -1, 1]
     augment: true
     max_val_images: 200
-  # train_frames all: the SIE (all 3 stages, its loss) on every frame of the triplet; the CPU
-  # default runs stages 2-3 on frame 0 only (the only frame whose M_uc is used), 3x cheaper
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: all}
+  # train_frames target: the SIE's loss on frame 0 only, as released (the release runs the SIE
+  # per frame and per scale and keeps frame 0's loss averaged over 5 scales; we run it at full
+  # resolution: docs/release_configs.md)
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: target}
   unit: epochs
   engine:
     seed: 1024

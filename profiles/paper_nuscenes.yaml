@@ -1,4 +1,5 @@
-# Paper profile for nuscenes (overlay on default.yaml): the release's hyper-parameters (GPU).
+# Paper profile for nuscenes (overlay on default.yaml): the release's nuScenes config (GPU), line
+# by line in docs/release_configs.md (each difference there is a stated choice).
 # Prepare the data first: see docs/datasets.md.
 data: {name: nuscenes, dir: data/nuscenes}
 # the paper's nuScenes STEPS row uses denoised frames (AbsRel 0.292; 0.303 without)
@@ -15,9 +16,10 @@ train_common:
     frame_ids: [0, -1, 1]
     augment: true
     max_val_images: 200
-  # train_frames all: the SIE (all 3 stages, its loss) on every frame of the triplet; the CPU
-  # default runs stages 2-3 on frame 0 only (the only frame whose M_uc is used), 3x cheaper
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: all}
+  # train_frames target: the SIE's loss on frame 0 only, as released (the release runs the SIE
+  # per frame and per scale and keeps frame 0's loss averaged over 5 scales; we run it at full
+  # resolution: docs/release_configs.md)
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: target}
   unit: epochs
   engine:
     seed: 1024
@@ -64,6 +66,8 @@ train_night:
     method: rnw
     input_enhancement: mcie
     loss: {static_mask: true}
+  # M_uc on (the paper; the authors say use_illu_mask should be true, the 04dfbbd config ships
+  # False: mask: none is that)
   steps:
     method: steps
     mask: muc

@@ -1,25 +1,30 @@
-# Paper profile for robotcar (overlay on default.yaml): the release's hyper-parameters (GPU).
+# Paper profile for robotcar (overlay on default.yaml): the release's RobotCar config (GPU), line
+# by line in docs/release_configs.md (each difference there is a stated choice).
 # Prepare the data first: see docs/datasets.md.
 data: {name: robotcar, dir: data/robotcar}
 train_common:
   init: day
   model: {encoder_layers: 50, encoder_width: 1.0, pose_layers: 18, pose_width: 1.0, num_scales: 5, min_depth: 0.1,
     max_depth: 100.0, disc_width: 1.0, pool_size: 50, imagenet_weights: '', pose_imagenet_weights: ''}
-  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1,
-    mask_b: 0.9, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92, static_quantile: 0.2, static_momentum: 0.98}
+  # S_weight 0.1; M_uc band as the release lists it (illu_min 0.05, illu_max 0.1); static mask
+  # quantile 0.1 as listed (the mask itself is off: use_static_mask False)
+  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, gan_weight: 0.0004, sie_weight: 0.1, mask_a: 0.05,
+    mask_b: 0.1, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92, static_mask: false, static_quantile: 0.1,
+    static_momentum: 0.98}
   data:
-    height: 384
-    width: 768
+    height: 320
+    width: 576
     frame_ids: [0, -1, 1]
     augment: true
     max_val_images: 200
-  # train_frames all: the SIE (all 3 stages, its loss) on every frame of the triplet; the CPU
-  # default runs stages 2-3 on frame 0 only (the only frame whose M_uc is used), 3x cheaper
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: all}
+  # train_frames target: the SIE's loss on frame 0 only, as released (the release runs the SIE
+  # per frame and per scale and keeps frame 0's loss averaged over 5 scales; we run it at full
+  # resolution: docs/release_configs.md)
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: target}
   unit: epochs
   engine:
     seed: 1024
-    batch_size: 1
+    batch_size: 4   # imgs_per_gpu 4 (x 8 GPUs in the release: 32 keeps its effective batch on one GPU)
     num_workers: 4
     optimizer: adam
     lr: 0.0001
@@ -58,41 +63,44 @@ train_denoiser:
 train_night:
   md2: {method: md2}
   he: {method: md2, input_enhancement: he}
+  # use_equ False and use_static_mask False in the release's RobotCar config: no MCIE, no static
+  # mask (spelled out: the overlay is merged into default.yaml's variants, which set both)
   rnw:
     method: rnw
-    input_enhancement: mcie
-    loss: {static_mask: true}
+    input_enhancement: none
+    loss: {static_mask: false}
+  # M_uc on (the paper's method; the release's RobotCar config switches it off: mask: none is that)
   steps:
     method: steps
     mask: muc
     joint: true
     sie_init: scratch
-    loss: {static_mask: true}
+    loss: {static_mask: false}
   steps_nomask:
     method: steps
     mask: none
     joint: true
     sie_init: scratch
-    loss: {static_mask: true}
+    loss: {static_mask: false}
   steps_mh:
     method: steps
     mask: mh
     joint: true
     sie_init: scratch
-    loss: {static_mask: true}
+    loss: {static_mask: false}
   steps_separate:
     method: steps
     mask: none
     joint: false
     sie_init: pretrained
-    loss: {static_mask: true}
+    loss: {static_mask: false}
   steps_denoise:
     method: steps
     mask: muc
     joint: true
     sie_init: scratch
     denoise: true
-    loss: {static_mask: true}
+    loss: {static_mask: false}
 evaluate:
   cap_m: 60.0
   splits: [night_test, day_test]

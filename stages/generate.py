@@ -234,7 +234,7 @@ def _realism_markdown(report: dict) -> str:
     lines = ["# SynthNight realism: night grayscale statistics per look", "",
              report["definition"], "",
              "SynthNight value = median over the sampled night frames; real range = min..max over the "
-             "real frames of SYNTHNIGHT.md; accepted = real range widened by the margin "
+             "real frames of docs/synthnight.md; accepted = real range widened by the margin "
              "(stages/datasets/realism.py).", ""]
     for look, r in report["looks"].items():
         lines += [f"## {look} ({r['frames']} frames; all within: {r['all_within']}; "

@@ -6,7 +6,7 @@ the robust standard deviation (1.4826 x median absolute deviation) of the image 
 5 x 5 Gaussian blur (sigma 1), a measure of pixel-level noise that ignores smooth structure.
 
 ``REAL_NIGHT_FRAMES`` holds the values measured on six real frames (three nuScenes, three
-RobotCar; ``/work/shared/design/SYNTHNIGHT.md``), and ``REAL_NIGHT_REFERENCE`` the per-look
+RobotCar; docs/synthnight.md), and ``REAL_NIGHT_REFERENCE`` the per-look
 range [min, max] over those frames. :func:`check_against_reference` tells whether a set of
 statistics lies inside a look's range widened by a margin (a third of the range's width, at
 least ``MIN_MARGIN[stat]``): three frames per look only hint at the spread of real footage,
@@ -22,7 +22,7 @@ DEFINITION = ("Grayscale = Rec. 601 luma in [0, 1]; median, p5, p95 = percentile
               "minus its 5x5 Gaussian blur (sigma 1).")
 STATS = ("median", "p5", "p95", "share_lt_0.05", "share_lt_0.10", "share_gt_0.90", "share_gt_0.98", "noise")
 
-# per frame: median, p5, p95, <0.05, <0.10, >0.90, >0.98, noise (SYNTHNIGHT.md)
+# per frame: median, p5, p95, <0.05, <0.10, >0.90, >0.98, noise (docs/synthnight.md)
 _ROWS = {
     "nuscenes": {
         "night A (768x384)": (0.039, 0.012, 0.416, 0.61, 0.82, 0.000, 0.0001, 0.013),

@@ -1,4 +1,4 @@
-"""Self-supervised blind-spot denoiser for night frames (after AP-BSN; METHOD.md sections 2, 8).
+"""Self-supervised blind-spot denoiser for night frames (after AP-BSN; docs/method.md sections 2, 8).
 
 STEPS denoised nuScenes frames offline with AP-BSN pretrained on SIDD, which cannot be
 downloaded here. AP-BSN needs no clean images, so we train a compact one on the night frames
@@ -271,7 +271,7 @@ def denoise(
 
 
 def noise_sigma(images: Tensor) -> Tensor:
-    """No-reference noise level per image, the ``noise`` statistic SYNTHNIGHT.md measures on
+    """No-reference noise level per image, the ``noise`` statistic docs/synthnight.md lists for
     real night frames (:func:`stages.datasets.realism.image_statistics`): the robust standard
     deviation (1.4826 x median absolute deviation) of the grayscale image minus its 5x5
     Gaussian blur (sigma 1).

@@ -1,6 +1,6 @@
 """Depth metrics and the evaluation protocol as named parameters.
 
-The protocol (METHOD.md section 5, as released by RNW / STEPS, itself Monodepth2's):
+The protocol (docs/method.md section 5, as released by RNW / STEPS, itself Monodepth2's):
 
 1. the predicted depth (h, w) is resized to the GT size (H, W) (``resize``: "nearest" as
    released, or "bilinear");

@@ -45,7 +45,7 @@ from stages.training import TrainConfig
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Depth, pose and discriminator networks (METHOD.md section 2)."""
+    """Depth, pose and discriminator networks (docs/method.md section 2)."""
 
     encoder_layers: int = field(default=18, metadata={"choices": (18, 34, 50),
                                                       "help": "depth encoder ResNet depth (release: 50)"})
@@ -75,7 +75,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Loss weights and mask parameters (METHOD.md sections 3 and 4)."""
+    """Loss weights and mask parameters (docs/method.md sections 3 and 4)."""
 
     ssim_alpha: float = field(default=0.85, metadata={"min": 0, "max": 1, "help": "SSIM share of the photometric error"})
     smoothness: float = field(default=1e-3, metadata={"min": 0, "help": "edge-aware smoothness weight (divided by 2^s)"})
@@ -144,7 +144,7 @@ class TrainStageConfig:
     ``init`` decides how the depth and pose nets of a *night* method start: "scratch" (or the
     ImageNet files in ``model.imagenet_weights`` / ``model.pose_imagenet_weights``) or "day"
     (copied from the train_day checkpoint). "day" is the default and the stand-in for the
-    release's ImageNet initialisation, which cannot be downloaded here (METHOD.md section 8):
+    release's ImageNet initialisation, which cannot be downloaded here (docs/method.md section 8):
     every night method gets the same start. Evidence (default SynthNight, 64x192, ResNet-18
     x0.5, batch 4): MonoDepth2 from scratch needs ~300 steps to get below the ground-plane
     sanity row on day_test (abs_rel 0.55 at 100 steps, 0.50 at 200, 0.35 at 300, 0.32 at
