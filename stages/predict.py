@@ -53,9 +53,10 @@ import dataclasses
 import os
 import re
 import sys
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -89,38 +90,56 @@ class PredictError(ValueError):
 
 @dataclass(frozen=True)
 class PredictConfig:
-    """Options of the predict command (everything but the checkpoint, the inputs and out_dir)."""
+    """Options of the predict command (everything but the checkpoint, the inputs and out_dir),
+    declared once: :func:`predict` takes them as keyword arguments and the command line's flags
+    are made from these fields (``metadata["cli"]``: the argparse settings that differ from
+    ``--<name-with-dashes>`` of the field's type)."""
 
-    height: int | None = field(default=None, metadata={"gt": 0, "help": "network input height (multiple of 32; default: trained size)"})
-    width: int | None = field(default=None, metadata={"gt": 0, "help": "network input width (multiple of 32; default: trained size)"})
-    scale: float | None = field(default=None, metadata={"gt": 0, "help": "metres per model unit: multiplies depth"})
-    median_depth_m: float | None = field(default=None, metadata={"gt": 0, "help": "rescale each frame so its median depth is this (metres)"})
-    device: str = field(default="cpu", metadata={"help": "torch device: cpu, cuda, cuda:1, ..."})
-    batch_size: int = field(default=1, metadata={"min": 1, "help": "frames per forward pass"})
-    save: tuple[str, ...] = field(default=SAVE_KINDS, metadata={"help": f"outputs to write, of {list(SAVE_KINDS)}"})
-    colormap: str = field(default="magma", metadata={"help": "matplotlib colour map of the depth PNG"})
-    depth_range: tuple[float, float] | None = field(default=None, metadata={"gt": 0, "help": "fixed (near, far) of the depth PNG colours; default per-image percentiles"})
+    height: int | None = field(default=None, metadata={"gt": 0, "help": "network input height, multiple of 32 (default: the trained size)"})
+    width: int | None = field(default=None, metadata={"gt": 0, "help": "network input width, multiple of 32 (default: the trained size)"})
+    scale: float | None = field(default=None, metadata={"gt": 0, "help": "metres per model unit: multiplies the up-to-scale depth"})
+    median_depth_m: float | None = field(default=None, metadata={
+        "gt": 0, "help": "rescale each frame so its median depth is this many metres",
+        "cli": {"flag": "--median-depth", "metavar": "METRES"}})
+    device: str = field(default="cpu", metadata={"help": "torch device: cpu, cuda, cuda:1, ... (default: cpu)"})
+    batch_size: int = field(default=1, metadata={"min": 1, "help": "frames per forward pass (default: 1)"})
+    save: tuple[str, ...] = field(default=SAVE_KINDS, metadata={
+        "help": "outputs to write (default: all)", "cli": {"nargs": "+", "choices": SAVE_KINDS}})
+    colormap: str = field(default="magma", metadata={"help": "matplotlib colour map of the depth PNG (default: magma)"})
+    depth_range: tuple[float, float] | None = field(default=None, metadata={
+        "gt": 0, "help": "fixed colour range of the depth PNG, in the output's depth unit (default: per-image "
+                         "5th-95th percentile of inverse depth)",
+        "cli": {"nargs": 2, "type": float, "metavar": ("NEAR", "FAR")}})
 
     def validate(self, section: str) -> None:
+        def at(key: str) -> str:
+            return f"{section}.{key} ({cli_flag(key)})"
+
         for key in ("height", "width"):
             value = getattr(self, key)
             if value is not None and value % 32:
-                raise ConfigError(f"{section}.{key} (--{key}): {value} is not a multiple of 32 (the encoder's stride)")
+                raise ConfigError(f"{at(key)}: {value} is not a multiple of 32 (the encoder's stride)")
         if self.scale is not None and self.median_depth_m is not None:
             raise ConfigError(f"{section}.scale / median_depth_m: give one of them, not both "
                               f"(scale={self.scale}, median_depth_m={self.median_depth_m})")
         unknown = [s for s in self.save if s not in SAVE_KINDS]
         if unknown or not self.save:
-            raise ConfigError(f"{section}.save (--save): {list(self.save)} must be a non-empty subset of {list(SAVE_KINDS)}")
+            raise ConfigError(f"{at('save')}: {list(self.save)} must be a non-empty subset of {list(SAVE_KINDS)}")
         if self.depth_range is not None and not self.depth_range[0] < self.depth_range[1]:
-            raise ConfigError(f"{section}.depth_range (--depth-range): need near < far, got {list(self.depth_range)}")
+            raise ConfigError(f"{at('depth_range')}: need near < far, got {list(self.depth_range)}")
         import matplotlib  # here, not at import time: only the colour mapping needs it
 
         if self.colormap not in matplotlib.colormaps:
-            raise ConfigError(f"{section}.colormap (--colormap): {self.colormap!r} is not a matplotlib colour map "
+            raise ConfigError(f"{at('colormap')}: {self.colormap!r} is not a matplotlib colour map "
                               "(e.g. magma, plasma, viridis, turbo, gray)")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(f"{section}.device (--device): {self.device!r} but CUDA is not available here")
+            raise ConfigError(f"{at('device')}: {self.device!r} but CUDA is not available here")
+
+
+def cli_flag(name: str) -> str:
+    """The command-line flag of :class:`PredictConfig` field ``name``."""
+    f = {f.name: f for f in dataclasses.fields(PredictConfig)}[name]
+    return f.metadata.get("cli", {}).get("flag", "--" + name.replace("_", "-"))
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -462,14 +481,13 @@ def run(cfg: PredictConfig, checkpoint: str | os.PathLike, inputs: Sequence[str 
 
 
 def predict(checkpoint: str | os.PathLike, inputs: Sequence[str | os.PathLike] | str | os.PathLike,
-            out_dir: str | os.PathLike, *, height: int | None = None, width: int | None = None,
-            scale: float | None = None, median_depth_m: float | None = None, device: str = "cpu",
-            batch_size: int = 1, save: Sequence[str] = SAVE_KINDS, colormap: str = "magma",
-            depth_range: tuple[float, float] | None = None, progress: bool = True) -> list[dict]:
+            out_dir: str | os.PathLike, *, progress: bool = True, **options: Any) -> list[dict]:
     """Depth (and, for STEPS, the enhanced image and M_uc) for images, folders and videos.
 
-    Keyword arguments are the fields of :class:`PredictConfig` (validated; ConfigError names
-    the one at fault); ``inputs`` may be one path. See :func:`run` for the rest.
+    ``options`` are the fields of :class:`PredictConfig` (height, width, scale,
+    median_depth_m, device, batch_size, save, colormap, depth_range), validated (ConfigError
+    names the one at fault, an unknown name included); ``inputs`` may be one path. See
+    :func:`run` for the rest.
 
     Example::
 
@@ -478,10 +496,8 @@ def predict(checkpoint: str | os.PathLike, inputs: Sequence[str | os.PathLike] |
     """
     if isinstance(inputs, (str, os.PathLike)):
         inputs = [inputs]
-    options = {"height": height, "width": width, "scale": scale, "median_depth_m": median_depth_m,
-               "device": device, "batch_size": batch_size, "save": list(save), "colormap": colormap,
-               "depth_range": None if depth_range is None else list(depth_range)}
-    cfg = build(PredictConfig, options, "predict")
+    plain = {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()}
+    cfg = build(PredictConfig, plain, "predict")
     return run(cfg, checkpoint, list(inputs), out_dir, progress=progress)
 
 
@@ -489,6 +505,8 @@ def predict(checkpoint: str | os.PathLike, inputs: Sequence[str | os.PathLike] |
 
 
 def _parser() -> argparse.ArgumentParser:
+    """The command line: the checkpoint, the inputs, ``--out``, ``--no-progress`` and one flag
+    per :class:`PredictConfig` field (unset flags keep the field's default)."""
     p = argparse.ArgumentParser(
         prog="nightsteps-predict",
         description="Depth (up to scale unless --scale / --median-depth), enhanced image and bridge mask M_uc "
@@ -496,20 +514,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", metavar="CHECKPOINT", help="best.pt / last.pt written by the train stage, or a training stage's output folder")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="image files, folders of images, videos (mp4, avi, ...)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
-    p.add_argument("--height", type=int, help="network input height, multiple of 32 (default: the trained size)")
-    p.add_argument("--width", type=int, help="network input width, multiple of 32 (default: the trained size)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--scale", type=float, help="metres per model unit: multiplies the up-to-scale depth")
-    g.add_argument("--median-depth", type=float, dest="median_depth_m", metavar="METRES",
-                   help="rescale each frame so its median depth is this many metres")
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--batch-size", type=int, default=1, help="frames per forward pass (default: 1)")
-    p.add_argument("--save", nargs="+", choices=SAVE_KINDS, default=list(SAVE_KINDS),
-                   help="outputs to write (default: all)")
-    p.add_argument("--colormap", default="magma", help="matplotlib colour map of the depth PNG (default: magma)")
-    p.add_argument("--depth-range", nargs=2, type=float, metavar=("NEAR", "FAR"),
-                   help="fixed colour range of the depth PNG, in the output's depth unit (default: per-image "
-                        "5th-95th percentile of inverse depth)")
+    hints = typing.get_type_hints(PredictConfig)
+    for f in dataclasses.fields(PredictConfig):
+        cli = dict(f.metadata.get("cli", {}))
+        flag = cli.pop("flag", cli_flag(f.name))
+        if "type" not in cli:
+            kinds = [t for t in typing.get_args(hints[f.name]) if t is not type(None)] or [hints[f.name]]
+            cli["type"] = kinds[0] if kinds[0] in (int, float, str) else str
+        p.add_argument(flag, dest=f.name, default=None, help=f.metadata["help"], **cli)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -517,12 +529,11 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """``nightsteps-predict``; returns 0, or exits with status 2 and a one-line error."""
     parser = _parser()
-    args = parser.parse_args(argv)
+    args = vars(parser.parse_args(argv))
+    fixed = {k: args.pop(k) for k in ("checkpoint", "inputs", "out", "no_progress")}
+    options = {k: v for k, v in args.items() if v is not None}
     try:
-        predict(args.checkpoint, args.inputs, args.out, height=args.height, width=args.width, scale=args.scale,
-                median_depth_m=args.median_depth_m, device=args.device, batch_size=args.batch_size,
-                save=args.save, colormap=args.colormap,
-                depth_range=tuple(args.depth_range) if args.depth_range else None, progress=not args.no_progress)
+        predict(fixed["checkpoint"], fixed["inputs"], fixed["out"], progress=not fixed["no_progress"], **options)
     except (PredictError, ConfigError, CheckpointError) as exc:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     return 0

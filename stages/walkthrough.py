@@ -34,7 +34,7 @@ from stages import io
 from stages.datasets import realism, schema
 from stages.depth.geometry import warp
 from stages.depth.losses import photometric_error
-from stages.imaging import luminance, regions_from_intensity
+from stages.imaging import REGION_NORMAL, REGION_OVER, REGION_UNDER, luminance, regions_from_intensity
 
 #: the repository root: the folder holding ``dvc.yaml`` above this package, else the cwd
 REPO_ROOT = (Path(__file__).resolve().parent.parent
@@ -115,7 +115,7 @@ def most_exposed(reader: schema.DatasetReader, entries: Sequence[tuple[str, str]
     best, best_share = 0, -1.0
     for i in range(0, len(entries), step):
         labels = frame_regions(reader, *entries[i])
-        share = float((labels != schema.REGION_NORMAL).mean())
+        share = float((labels != REGION_NORMAL).mean())
         if share > best_share:
             best, best_share = i, share
     return best
@@ -240,10 +240,10 @@ def mean_by_region(values: torch.Tensor | np.ndarray, regions: torch.Tensor | np
     ok = np.ones(v.shape, bool) if valid is None else plain(valid, "valid").astype(bool)
     mov = np.zeros(v.shape, bool) if moving is None else plain(moving, "moving").astype(bool)
     static = ok & ~mov
-    over = r == schema.REGION_OVER
+    over = r == REGION_OVER
     masks = {
-        "normal": static & (r == schema.REGION_NORMAL),
-        "under": static & (r == schema.REGION_UNDER),
+        "normal": static & (r == REGION_NORMAL),
+        "under": static & (r == REGION_UNDER),
         "over": static & over,
         "over halo": static & _halo(over, halo_px),
     }

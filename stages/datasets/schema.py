@@ -11,6 +11,7 @@ Layout under a dataset root ``data/<name>/``::
     sequences/<seq>/depth/<frame>.npy    dense GT depth, metres, float32 (H, W); 0 = unknown
     sequences/<seq>/lidar/<frame>.npy    sparse GT depth, metres, float32 (H, W); 0 = no return
     sequences/<seq>/regions/<frame>.png  uint8 (H, W): 0 normal, 1 under-, 2 over-exposed
+                                         (stages.imaging.REGION_*)
     sequences/<seq>/moving/<frame>.png   uint8 (H, W): 1 on independently moving objects
     sequences/<seq>/day_rgb/<frame>.png  matched day rendering of a night frame (same pose)
     sequences/<seq>/poses.txt            one line per frame: 12 floats, the top 3x4 rows of the
@@ -34,7 +35,6 @@ from typing import Iterable, Literal, Sequence
 import numpy as np
 
 from stages import io
-from stages.imaging import REGION_NORMAL, REGION_OVER, REGION_UNDER
 
 SCHEMA_VERSION = 1
 SPLITS = ("day_train", "night_train", "night_val", "night_test", "day_test")

@@ -9,17 +9,17 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from stages.config import ConfigError, to_dict
+from stages.config import ConfigError
 from stages.enhance.denoiser import (BlindSpotDenoiser, DenoiserConfig, check_image, denoise, load_weights,
                                      noise_sigma, self_supervised_loss)
 from stages.evaluation.metrics import DepthProtocol
 from stages.imaging import random_crop
 from stages.methods.checkpoints import PathLike
-from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.config import TrainStageConfig
+from stages.methods.network_training import NetworkTrainingTask
 from stages.methods.registry import register
-from stages.training.task import TaskBase
 
 
 def _target_frames(batch: Mapping[str, Any]) -> Tensor:
@@ -33,49 +33,30 @@ def _target_frames(batch: Mapping[str, Any]) -> Tensor:
 
 
 @register("denoiser")
-class DenoiserTask(TaskBase):
+class DenoiserTask(NetworkTrainingTask):
     """Training-engine task that trains the blind-spot denoiser on night frames (optimiser "G").
 
-    Implements :class:`stages.training.task.TaskBase`: ``modules()`` = {"denoiser"},
-    ``param_groups()`` = {"G": one group with ``cfg.lr`` and ``cfg.weight_decay``},
-    ``training_step(batch, step)``, ``validate(batches)``; no extra state; model selection on
-    the validation self-supervised "l1" (min). Uses the target frame of the triplet batch,
+    :class:`~stages.methods.network_training.NetworkTrainingTask` with ``modules()`` =
+    {"denoiser"}; model selection on the validation self-supervised "l1" (min). Uses the target frame of the triplet batch,
     "color" (B, F, 3, H, W) in [0, 1] (a plain (B, 3, H, W) is accepted too).
     """
 
     selection_metric = "l1"
     selection_mode = "min"
-    is_depth = False
+    module_name = "denoiser"
 
     def __init__(self, cfg: DenoiserConfig | None = None, model: BlindSpotDenoiser | None = None, *,
                  stage_cfg: TrainStageConfig | None = None):
-        TaskBase.__init__(self)
-        self.cfg = cfg or DenoiserConfig()
-        self.model = model if model is not None else BlindSpotDenoiser(self.cfg)
+        cfg = cfg or DenoiserConfig()
+        super().__init__(cfg, model if model is not None else BlindSpotDenoiser(cfg), stage_cfg)
         if self.cfg.init_weights:
             load_weights(self.model, self.cfg.init_weights, self.cfg.init_weights_key)
-        self.stage_cfg = stage_cfg
-
-    # the stage: see stages.methods.registry
 
     @classmethod
     def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
-        cfg.require_defaults(section, ("input_enhancement", "mask"))
+        super().validate_config(cfg, section)
         if cfg.denoise:
             raise ConfigError(f"{section}.denoise: method 'denoiser' trains the denoiser; it cannot also apply one")
-
-    @classmethod
-    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
-        return {}
-
-    @classmethod
-    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
-        return False
-
-    @classmethod
-    def train_frame_ids(cls, cfg: TrainStageConfig) -> tuple[int, ...]:
-        """The target frame only."""
-        return (0,)
 
     @classmethod
     def build(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike],
@@ -84,32 +65,12 @@ class DenoiserTask(TaskBase):
         self-supervised L1; the stage config as hparams)."""
         return cls(cfg.denoiser, stage_cfg=cfg)
 
-    def modules(self) -> dict[str, nn.Module]:
-        return {"denoiser": self.model}
-
-    def param_groups(self) -> dict[str, list[dict]]:
-        return {
-            "G": [{"params": list(self.model.parameters()), "lr": self.cfg.lr, "weight_decay": self.cfg.weight_decay,
-                   "name": "denoiser"}]
-        }
-
-    def hparams(self) -> dict:
-        """The stage config (flattened) when built for a stage, else the denoiser config."""
-        return task_hparams(self.stage_cfg) if self.stage_cfg is not None else to_dict(self.cfg)
-
     def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Tensor]:
         """Returns "G" (self-supervised L1 at the training PD stride) and "l1" (its detached copy)."""
         (noisy,) = random_crop(self.cfg.crop_size, _target_frames(batch))
         # the engine binds DDP wrappers in self.nets; standalone use falls back to the model
         loss = self_supervised_loss(self.nets.get("denoiser", self.model), noisy, self.cfg.train_stride)
         return {"G": loss, "l1": loss.detach()}
-
-    def extra_state(self) -> dict:
-        return {}
-
-    def load_extra_state(self, state: Mapping[str, Any]) -> None:
-        if state:
-            raise ValueError(f"DenoiserTask keeps no extra state, got keys {sorted(state)}")
 
     @torch.no_grad()
     def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:

@@ -21,11 +21,11 @@ from torch import nn
 
 from stages.enhance.sie import SIE
 from stages.methods.checkpoints import PathLike, load_sie
-from stages.methods.common import build_sie, depth_prediction, frame0_input, frames_of, preprocess
+from stages.methods.common import build_sie, frames_of, preprocess
 from stages.methods.config import TrainStageConfig
 from stages.methods.monodepth2 import Monodepth2Task
 from stages.methods.registry import register
-from stages.methods.steps import sie_enhance_frame
+from stages.methods.steps import sie_enhance_frame, sie_frame0
 
 
 @register("sie_md2")
@@ -65,10 +65,9 @@ class SIEMonodepth2Task(Monodepth2Task):
     @classmethod
     def frame0(cls, cfg: TrainStageConfig, nets: Mapping[str, Callable], color: torch.Tensor,
                with_mask: bool = False) -> dict[str, torch.Tensor]:
-        """MD2's frame-0 pipeline on the SIE-enhanced frame ("illumination", "enhanced" added)."""
-        out = sie_enhance_frame(nets["sie"], frame0_input(color, cfg, nets.get("denoiser")))
-        out.update(depth_prediction(out["enhanced"], cfg, nets["depth"]))
-        return out
+        """MD2's frame-0 pipeline on the SIE-enhanced frame ("illumination", "enhanced" added;
+        no mask)."""
+        return sie_frame0(cfg, nets, color)
 
     def modules(self) -> dict[str, nn.Module]:
         return {**super().modules(), "sie": self.sie}

@@ -9,16 +9,15 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from stages.config import to_dict
 from stages.enhance.sie import SIE, SIEConfig, enhance, sie_loss_from_config
 from stages.evaluation.metrics import DepthProtocol
 from stages.imaging import random_crop, to_gray
 from stages.methods.checkpoints import PathLike
-from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.config import TrainStageConfig
+from stages.methods.network_training import NetworkTrainingTask
 from stages.methods.registry import register
-from stages.training.task import TaskBase
 
 
 def _batch_gray(batch: Mapping[str, Any], frames: str) -> tuple[Tensor, Tensor | None]:
@@ -40,40 +39,22 @@ def _batch_gray(batch: Mapping[str, Any], frames: str) -> tuple[Tensor, Tensor |
 
 
 @register("sie")
-class SIETask(TaskBase):
+class SIETask(NetworkTrainingTask):
     """Training-engine task that pre-trains the SIE alone on night frames (one optimiser, "G").
 
-    Implements :class:`stages.training.task.TaskBase`: ``modules()`` = {"sie"},
-    ``param_groups()`` = {"G": one group with ``cfg.lr`` and ``cfg.weight_decay``},
-    ``training_step(batch, step)``, ``validate(batches)``; no extra state; model selection on
-    the validation "loss" (min). The batch is the triplet-dataset dict: "gray"
+    :class:`~stages.methods.network_training.NetworkTrainingTask` with ``modules()`` =
+    {"sie"}; model selection on the validation "loss" (min). The batch is the triplet-dataset dict: "gray"
     (B, F, 1, H, W) in [0, 1] (or "color" (B, F, 3, H, W), converted with :func:`to_gray`).
     """
 
     selection_metric = "loss"
     selection_mode = "min"
-    is_depth = False
+    module_name = "sie"
 
     def __init__(self, cfg: SIEConfig | None = None, model: SIE | None = None, *,
                  stage_cfg: TrainStageConfig | None = None):
-        TaskBase.__init__(self)
-        self.cfg = cfg or SIEConfig()
-        self.model = model if model is not None else SIE(self.cfg)
-        self.stage_cfg = stage_cfg
-
-    # the stage: see stages.methods.registry
-
-    @classmethod
-    def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
-        cfg.require_defaults(section, ("input_enhancement", "mask"))
-
-    @classmethod
-    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
-        return {}
-
-    @classmethod
-    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
-        return False
+        cfg = cfg or SIEConfig()
+        super().__init__(cfg, model if model is not None else SIE(cfg), stage_cfg)
 
     @classmethod
     def train_frame_ids(cls, cfg: TrainStageConfig) -> tuple[int, ...]:
@@ -87,20 +68,6 @@ class SIETask(TaskBase):
         the validation SIE loss; the stage config as hparams, so the checkpoint describes
         itself)."""
         return cls(cfg.sie, stage_cfg=cfg)
-
-    def modules(self) -> dict[str, nn.Module]:
-        return {"sie": self.model}
-
-    def param_groups(self) -> dict[str, list[dict]]:
-        return {
-            "G": [{"params": list(self.model.parameters()), "lr": self.cfg.lr, "weight_decay": self.cfg.weight_decay,
-                   "name": "sie"}]
-        }
-
-    def hparams(self) -> dict:
-        """The stage config (flattened, :func:`~stages.methods.config.task_hparams`) when built
-        for a stage, else the SIE config."""
-        return task_hparams(self.stage_cfg) if self.stage_cfg is not None else to_dict(self.cfg)
 
     def _losses(self, batch: Mapping[str, Any], crop: int = 0) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
         gray, color = _batch_gray(batch, self.cfg.train_frames)
@@ -125,13 +92,6 @@ class SIETask(TaskBase):
             "illumination_mean": x.detach().mean(),
             "enhanced_mean": enhanced.detach().mean(),
         }
-
-    def extra_state(self) -> dict:
-        return {}
-
-    def load_extra_state(self, state: Mapping[str, Any]) -> None:
-        if state:
-            raise ValueError(f"SIETask keeps no extra state, got keys {sorted(state)}")
 
     @torch.no_grad()
     def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:

@@ -73,6 +73,17 @@ def sie_enhance_frame(sie: Callable, frame: torch.Tensor, mask_loss: LossConfig 
     return out
 
 
+def sie_frame0(cfg: TrainStageConfig, nets: Mapping[str, Callable], color: torch.Tensor,
+               mask_loss: LossConfig | None = None) -> dict[str, torch.Tensor]:
+    """The frame-0 inference of a method with the SIE in front of its depth net (STEPS,
+    SIE+MD2): :func:`~stages.methods.common.frame0_input`, :func:`sie_enhance_frame` (with
+    ``mask_loss``: every stage and M_uc), the depth net on I'. See
+    :meth:`~stages.methods.monodepth2.Monodepth2Task.frame0` for the arguments and outputs."""
+    out = sie_enhance_frame(nets["sie"], frame0_input(color, cfg, nets.get("denoiser")), mask_loss)
+    out.update(depth_prediction(out["enhanced"], cfg, nets["depth"]))
+    return out
+
+
 @register("steps")
 class STEPSTask(RNWTask):
     """Modules: "depth", "pose", "sie" (trained when ``joint``, else frozen), "disc",
@@ -120,12 +131,9 @@ class STEPSTask(RNWTask):
     @classmethod
     def frame0(cls, cfg: TrainStageConfig, nets: Mapping[str, Callable], color: torch.Tensor,
                with_mask: bool = False) -> dict[str, torch.Tensor]:
-        """MD2's frame-0 pipeline with the SIE before the depth net (see
-        :func:`sie_enhance_frame`; ``with_mask`` runs all its stages for M_uc)."""
-        frame = frame0_input(color, cfg, nets.get("denoiser"))
-        out = sie_enhance_frame(nets["sie"], frame, cfg.loss if with_mask else None)
-        out.update(depth_prediction(out["enhanced"], cfg, nets["depth"]))
-        return out
+        """MD2's frame-0 pipeline with the SIE before the depth net (:func:`sie_frame0`;
+        ``with_mask`` runs all its stages for M_uc)."""
+        return sie_frame0(cfg, nets, color, cfg.loss if with_mask else None)
 
     def modules(self) -> dict[str, nn.Module]:
         return {**super().modules(), "sie": self.sie}
