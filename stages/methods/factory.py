@@ -2,16 +2,9 @@
 
 The method's task class (:func:`~stages.methods.registry.method_class`) declares what it needs
 (``checkpoint_needs``) and builds itself (``build``); this module only checks that every
-needed checkpoint was given, so that a missing one fails before anything is built. What each
-registered method needs (``python -m stages.architecture`` prints the same table from the
-registry)::
-
-    md2        day checkpoint with init: day; denoiser checkpoint with denoise: true
-    rnw        + day checkpoint for the frozen prior (unless loss.gan_weight: 0)
-    steps      + SIE checkpoint unless sie_init: scratch
-    sie_md2    day checkpoint with init: day; SIE checkpoint (always: the SIE is frozen)
-    sie        -
-    denoiser   -
+needed checkpoint was given, so that a missing one fails before anything is built (each
+method's ``checkpoint_needs`` says what it needs and why; ``python -m stages.architecture``
+lists the registered methods).
 
 Checkpoint arguments are files or training-stage output folders (see
 :func:`~stages.methods.checkpoints.resolve_checkpoint`).
