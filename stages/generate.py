@@ -45,7 +45,7 @@ from stages import io
 from stages.config import ConfigError, build
 from stages.datasets import realism, schema
 from stages.datasets.synthnight.sequence import DONE_MARKER, SequenceJob, render_sequence
-from stages.evaluation.regions import luminance
+from stages.imaging import luminance
 
 SECTION = "generate"
 # seed component per split, so adding sequences to one split leaves the others unchanged
@@ -234,7 +234,7 @@ def _realism_markdown(report: dict) -> str:
     lines = ["# SynthNight realism: night grayscale statistics per look", "",
              report["definition"], "",
              "SynthNight value = median over the sampled night frames; real range = min..max over the "
-             "real frames of SYNTHNIGHT.md; accepted = real range widened by the margin "
+             "real frames of docs/synthnight.md; accepted = real range widened by the margin "
              "(stages/datasets/realism.py).", ""]
     for look, r in report["looks"].items():
         lines += [f"## {look} ({r['frames']} frames; all within: {r['all_within']}; "
