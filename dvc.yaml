@@ -26,6 +26,7 @@ stages:
       - stages/datasets/synthnight
       - stages/evaluation/regions.py
       - stages/generate.py
+      - stages/imaging.py
       - stages/io.py
       - stages/pipeline.py
     params:
@@ -52,6 +53,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/report.py
+      - stages/imaging.py
       - stages/io.py
       - stages/pipeline.py
       - ${data.dir}
@@ -82,6 +84,7 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/regions.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -117,6 +120,7 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/regions.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -160,6 +164,7 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/regions.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -197,6 +202,7 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/regions.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -241,6 +247,7 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/regions.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -287,6 +294,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -322,6 +330,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -358,6 +367,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/pipeline.py
@@ -394,6 +404,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/report.py
+      - stages/imaging.py
       - stages/io.py
       - stages/pipeline.py
       - stages/report.py
