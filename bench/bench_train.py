@@ -18,10 +18,25 @@ stay comparable.
     .venv/bin/python bench/bench_train.py                     # CPU, 2 threads, default profile
     .venv/bin/python bench/bench_train.py --device cuda       # on a GPU when available
     .venv/bin/python bench/bench_train.py --height 64 --width 192 --batch 8
+    .venv/bin/python bench/bench_train.py --variants md2,steps --before --op-profile 25
+
+Beside each figure: FLOP per step (``torch.utils.flop_counter`` over one whole step: forward
+and backward of every network, G and D), executed GFLOP/s (FLOP / step time) and its share of
+the fp32 matmul baseline (2048x2048, measured before and after the timed steps of this run;
+the mean is used), and the reference figures of issue 9 measured on another host, whose
+matmul baseline was 126 GFLOP/s (compare shares, not times).
+
+``--before`` also times each variant with the photometric objective as it was before the
+batched implementation (``tests/test_depth_loss_reference.py``: the per-scale, per-source
+loops and kornia's box_blur SSIM), so the speed-up is a ratio within one run.
+``--op-profile N`` prints torch.profiler's top-N ops by CPU time (with input shapes and FLOPs)
+of one step per variant; ``--profile`` is the params profile, as in every bench script.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -29,6 +44,7 @@ import time
 from pathlib import Path
 
 import torch
+import yaml
 from torch.utils.data import Dataset
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,10 +55,19 @@ from stages.datasets.schema import scale_intrinsics  # noqa: E402
 from stages.methods.common import build_depth_net, build_sie  # noqa: E402
 from stages.methods.config import TrainStageConfig  # noqa: E402
 from stages.methods.factory import build_task  # noqa: E402
+from stages.methods import monodepth2 as md2_module  # noqa: E402
 from stages.methods.monodepth2 import Monodepth2Task  # noqa: E402
 from stages.methods.rnw import RNWTask  # noqa: E402
 from stages.methods.steps import STEPSTask  # noqa: E402
 from stages.training import Trainer  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "tests"))
+
+# Issue 9's figures (2 threads, fp32, a host whose 2048^2 fp32 matmul ran 126 GFLOP/s):
+# (FLOP per step, seconds per step) of the step before this work, keyed by (variant, size).
+ISSUE9_HOST_MATMUL = 126.0
+ISSUE9_REFERENCE = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (36.3e9, 2.68),
+                    ("steps", "paper"): (363e9, 12.8)}
 
 VARIANTS = ("md2", "he", "rnw", "steps", "pretrain_sie", "train_denoiser")
 STAGE_SECTIONS = ("pretrain_sie", "train_denoiser")  # variants that are whole stages
@@ -94,6 +119,9 @@ def variant_config(params: dict, variant: str, args: argparse.Namespace) -> Trai
               "val_every": 0, "device": args.device, "num_workers": 0}
     if args.batch:
         engine["batch_size"] = args.batch
+    for item in args.engine:
+        key, _, value = item.partition("=")
+        engine[key] = yaml.safe_load(value)
     data = {}
     if args.height:
         data["height"] = args.height
@@ -116,13 +144,73 @@ def build_task_for(cfg: TrainStageConfig):
     return STEPSTask(cfg, day_prior=prior, sie=build_sie(cfg.sie))
 
 
-def measure(cfg: TrainStageConfig, warmup: int) -> float:
-    task = build_task_for(cfg)
-    clock = StepClock()
+def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
+    """fp32 GFLOP/s of an n x n matmul on this process's threads (best of ``repeats``)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+@contextlib.contextmanager
+def reference_objective(enabled: bool):
+    """Swap in the pre-batching photometric objective (tests/test_depth_loss_reference.py)."""
+    if not enabled:
+        yield
+        return
+    from test_depth_loss_reference import reference_loss
+    saved = md2_module.multiscale_photometric_loss
+    md2_module.multiscale_photometric_loss = reference_loss
+    try:
+        yield
+    finally:
+        md2_module.multiscale_photometric_loss = saved
+
+
+def fit(cfg: TrainStageConfig, logger, max_steps: int | None = None) -> None:
+    engine = cfg.engine if max_steps is None else dataclasses.replace(cfg.engine, max_steps=max_steps)
     with tempfile.TemporaryDirectory() as tmp:
-        Trainer(task, cfg.engine, tmp, SyntheticTriplets(cfg), logger=clock, progress=False).fit()
+        Trainer(build_task_for(cfg), engine, tmp, SyntheticTriplets(cfg), logger=logger, progress=False).fit()
+
+
+def measure(cfg: TrainStageConfig, warmup: int) -> float:
+    clock = StepClock()
+    fit(cfg, clock)
     diffs = [b - a for a, b in zip(clock.times, clock.times[1:])]
     return statistics.median(diffs[warmup:])
+
+
+def step_flops(cfg: TrainStageConfig) -> int:
+    """FLOP of one training step (all networks, forward and backward), torch.utils.flop_counter."""
+    from torch.utils.flop_counter import FlopCounterMode
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fit(cfg, StepClock(), max_steps=1)
+    return counter.get_total_flops()
+
+
+def op_profile(cfg: TrainStageConfig, rows: int) -> str:
+    """torch.profiler's top ops by self CPU time over one step after two warm-up steps."""
+    from torch.profiler import ProfilerActivity, profile, schedule
+
+    class Profiled(StepClock):
+        def __init__(self, prof):
+            super().__init__()
+            self.prof = prof
+
+        def log(self, values, step):
+            if any(k.startswith("train/") for k in values):
+                self.prof.step()
+
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True, with_flops=True,
+                 schedule=schedule(wait=0, warmup=2, active=1, repeat=1)) as prof:
+        fit(cfg, Profiled(prof), max_steps=4)
+    return prof.key_averages(group_by_input_shape=False).table(sort_by="self_cpu_time_total", row_limit=rows,
+                                                                max_name_column_width=40)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,30 +224,59 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=0)
     parser.add_argument("--width", type=int, default=0)
     parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--before", action="store_true",
+                        help="also time md2/he/rnw/steps with the pre-batching objective (same run)")
+    parser.add_argument("--op-profile", type=int, default=0, metavar="N",
+                        help="print torch.profiler's top N ops (self CPU time) of one step per variant")
+    parser.add_argument("--engine", action="append", default=[], metavar="KEY=VALUE",
+                        help="override an engine key for every variant, e.g. deterministic=false")
+    parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one extra step each)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         print("CUDA is not available", file=sys.stderr)
         return 2
     params = read_params(args.profile)
+    peak_before = matmul_gflops()
+    print(f"  fp32 matmul 2048^2 before: {peak_before:.0f} GFLOP/s", flush=True)
     rows = []
     for variant in args.variants.split(","):
         cfg = variant_config(params, variant, args)
-        t = measure(cfg, args.warmup)
-        rows.append((variant, cfg, t))
-        print(f"  measured {variant}: {t * 1e3:.0f} ms/step", flush=True)
-    base = next((t for v, _, t in rows if v == "md2"), rows[0][2])
+        flops = 0 if args.no_flops else step_flops(cfg)
+        runs = [("", False)] + ([(" (before)", True)] if args.before and variant not in STAGE_SECTIONS else [])
+        for label, ref in runs:
+            with reference_objective(ref):
+                t = measure(cfg, args.warmup)
+                rows.append((variant + label, cfg, t, flops))
+                print(f"  measured {variant}{label}: {t * 1e3:.0f} ms/step, {flops / 1e9:.2f} GFLOP", flush=True)
+                if args.op_profile:
+                    print(f"\n--- torch.profiler, {variant}{label}: one step, top {args.op_profile} ops by self CPU")
+                    print(op_profile(cfg, args.op_profile), flush=True)
+    peak_after = matmul_gflops()
+    peak = (peak_before + peak_after) / 2
+    base = next((t for v, _, t, _ in rows if v == "md2"), rows[0][2])
     c0 = rows[0][1]
     device = torch.cuda.get_device_name() if args.device == "cuda" else f"CPU, {args.threads} threads"
+    size = "default" if (c0.data.height, c0.data.width, c0.engine.batch_size) == (64, 192, 4) else \
+        "paper" if (c0.data.height, c0.data.width, c0.engine.batch_size, c0.model.encoder_layers) == (96, 320, 4, 50) \
+        else None
     print(f"\ntraining throughput ({device}); {c0.data.height}x{c0.data.width}, batch {c0.engine.batch_size}, "
           f"ResNet-{c0.model.encoder_layers} x{c0.model.encoder_width} depth, ResNet-{c0.model.pose_layers} "
           f"x{c0.model.pose_width} pose, {c0.model.num_scales} scales; median of {args.steps} steps after "
-          f"{args.warmup} warm-up")
-    print(f"{'variant':<16}{'batch':>6}{'ms/step':>10}{'samples/s':>12}{'step time vs md2':>18}")
-    for variant, cfg, t in rows:
-        print(f"{variant:<16}{cfg.engine.batch_size:>6}{t * 1e3:>10.0f}{cfg.engine.batch_size / t:>12.2f}{t / base:>18.2f}")
+          f"{args.warmup} warm-up; fp32 matmul baseline of this run {peak:.0f} GFLOP/s "
+          f"({peak_before:.0f} before, {peak_after:.0f} after)")
+    print(f"{'variant':<26}{'batch':>6}{'GFLOP/step':>12}{'ms/step':>10}{'samples/s':>11}{'GFLOP/s':>9}"
+          f"{'of matmul':>11}{'vs md2':>8}   issue 9 reference (host matmul {ISSUE9_HOST_MATMUL:.0f})")
+    for variant, cfg, t, flops in rows:
+        rate = flops / t / 1e9
+        ref = ISSUE9_REFERENCE.get((variant.split(" ")[0], size)) if size else None
+        ref_txt = (f"{ref[0] / 1e9:.1f} G, {ref[1] * 1e3:.0f} ms, {ref[0] / ref[1] / 1e9:.1f} GFLOP/s, "
+                   f"{ref[0] / ref[1] / 1e9 / ISSUE9_HOST_MATMUL:.2f} of matmul") if ref else ""
+        print(f"{variant:<26}{cfg.engine.batch_size:>6}{flops / 1e9:>12.2f}{t * 1e3:>10.0f}"
+              f"{cfg.engine.batch_size / t:>11.2f}{rate:>9.1f}{rate / peak:>11.3f}{t / base:>8.2f}   {ref_txt}")
     print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
-          "and, with crop_size, crops)")
+          "and, with crop_size, crops; '(before)' rows use the pre-batching objective and share the FLOP "
+          "count of their variant)")
     return 0
 
 

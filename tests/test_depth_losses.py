@@ -28,10 +28,13 @@ def test_ssim_dissimilarity_identical_is_zero_and_shape():
 
 def test_ssim_dissimilarity_constant_images_known_value():
     # sigma = 0: SSIM = (2 a b + C1) / (a^2 + b^2 + C1)
+    # In float32 sigma = mean(x^2) - mean(x)^2 carries a rounding error of about eps * b^2 that
+    # the ratio amplifies by 1 / C2 (about 1e-5 absolute here); float64 pins the formula.
     a, b = 0.2, 0.8
-    d = ssim_dissimilarity(torch.full((1, 1, 4, 5), a), torch.full((1, 1, 4, 5), b))
     ssim = (2 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1)
-    assert torch.allclose(d, torch.full_like(d, (1 - ssim) / 2), atol=1e-6)
+    for dtype, atol in ((torch.float32, 3e-5), (torch.float64, 1e-12)):
+        d = ssim_dissimilarity(torch.full((1, 1, 4, 5), a, dtype=dtype), torch.full((1, 1, 4, 5), b, dtype=dtype))
+        assert torch.allclose(d, torch.full_like(d, (1 - ssim) / 2), atol=atol)
 
 
 def test_ssim_dissimilarity_checkerboard_vs_inverse():

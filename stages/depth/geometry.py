@@ -37,7 +37,7 @@ from kornia.geometry.linalg import compose_transformations, inverse_transformati
 MIN_Z = 1e-3
 
 
-def _batched(M: torch.Tensor, batch: int, shape: tuple[int, int], name: str) -> torch.Tensor:
+def batched_matrix(M: torch.Tensor, batch: int, shape: tuple[int, int], name: str) -> torch.Tensor:
     """Return M as (batch, *shape), broadcasting an unbatched or batch-1 matrix."""
     if M.dim() == 2:
         M = M.unsqueeze(0)
@@ -66,7 +66,7 @@ def backproject(depth: torch.Tensor, inv_K: torch.Tensor) -> torch.Tensor:
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be (B, 1, H, W), got {tuple(depth.shape)}")
     b, _, h, w = depth.shape
-    inv_K = _batched(inv_K.to(depth.dtype), b, (3, 3), "inv_K")
+    inv_K = batched_matrix(inv_K.to(depth.dtype), b, (3, 3), "inv_K")
     uv = pixel_grid(h, w, depth.device, depth.dtype).reshape(1, h * w, 2)
     uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)  # (1, N, 3)
     rays = torch.matmul(uv1, inv_K.transpose(1, 2))  # (B, N, 3): rows are inv_K @ [u, v, 1]
@@ -92,10 +92,10 @@ def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor | None = None
     if points.dim() != 4 or points.shape[1] != 3:
         raise ValueError(f"points must be (B, 3, H, W), got {tuple(points.shape)}")
     b, _, h, w = points.shape
-    K = _batched(K.to(points.dtype), b, (3, 3), "K")
+    K = batched_matrix(K.to(points.dtype), b, (3, 3), "K")
     pts = points.reshape(b, 3, h * w).transpose(1, 2)  # (B, N, 3)
     if T is not None:
-        T = _batched(T.to(points.dtype), b, (4, 4), "T")
+        T = batched_matrix(T.to(points.dtype), b, (4, 4), "T")
         pts = transform_points(T, pts)
     uv = project_points(pts, K[:, None])  # (B, N, 2)
     uv = uv.reshape(b, h, w, 2)

@@ -16,7 +16,7 @@ source frame when stacked: (B, N, H, W)).
 from __future__ import annotations
 
 import torch
-from kornia.filters import box_blur
+import torch.nn.functional as F
 from torch import nn
 
 SSIM_C1 = 0.01**2
@@ -53,13 +53,16 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """
     _check_pair(x, y, "ssim_dissimilarity")
 
-    def mean(t: torch.Tensor) -> torch.Tensor:
-        return box_blur(t, (3, 3), border_type="reflect")
-
-    mu_x, mu_y = mean(x), mean(y)
-    sigma_x = mean(x * x) - mu_x * mu_x
-    sigma_y = mean(y * y) - mu_y * mu_y
-    sigma_xy = mean(x * y) - mu_x * mu_y
+    # The five local means in one pass over stacked channels, as two separable 3-tap sums of
+    # shifted views: on a CPU this is faster than five depthwise 3x3 convolutions (kornia's
+    # box_blur) or avg_pool2d, forward and backward (docs/performance.md).
+    stacked = F.pad(torch.cat([x, y, x * x, y * y, x * y], dim=1), (1, 1, 1, 1), mode="reflect")
+    rows = stacked[..., :, :-2] + stacked[..., :, 1:-1] + stacked[..., :, 2:]
+    box = (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
+    mu_x, mu_y, m_xx, m_yy, m_xy = box.chunk(5, dim=1)
+    sigma_x = m_xx - mu_x * mu_x
+    sigma_y = m_yy - mu_y * mu_y
+    sigma_xy = m_xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     den = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     return torch.clamp((1 - num / den) / 2, 0, 1)

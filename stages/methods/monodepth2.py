@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.depth.geometry import pose_from_axis_angle, warp
+from stages.depth.geometry import batched_matrix, pose_from_axis_angle, warp
 from stages.depth.losses import StaticMask, edge_aware_smoothness, min_reprojection_loss, photometric_error
 from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
 from stages.enhance.masks import hard_band_mask
@@ -105,35 +105,44 @@ def multiscale_photometric_loss(
         raise ValueError(f"multiscale_photometric_loss: {len(sources)} sources but {len(poses)} poses")
     if not disps:
         raise ValueError("multiscale_photometric_loss: no disparities")
-    h, w = target.shape[-2:]
-    inv_K = torch.linalg.inv(K.float()).to(target.dtype)
-    identity = None
-    if automask:
-        identity = torch.cat([photometric_error(s, target, alpha) for s in sources], dim=1)
-    elif identity_mask is not None:
+    if not automask and identity_mask is not None:
         raise ValueError("multiscale_photometric_loss: identity_mask (static mask) needs automask=True")
-    total = target.new_zeros(())
-    photo_sum = target.new_zeros(())
+    b, h, w = target.shape[0], *target.shape[-2:]
+    n, n_scales = len(sources), len(disps)
+    # Every photometric term of every scale goes through one warp and one photometric_error
+    # call: on a CPU this step is bound by per-op overhead on small tensors, not by FLOPs
+    # (docs/performance.md), so S x N calls of a dozen ops each became the largest cost.
+    # Stacking order on the batch dim: scale-major, then source, then batch item.
+    K = batched_matrix(K, b, (3, 3), "K")
+    inv_K = torch.linalg.inv(K.float()).to(target.dtype)
+    T = torch.cat([batched_matrix(p, b, (4, 4), f"poses[{i}]") for i, p in enumerate(poses)])  # (N*B, 4, 4)
+    src = torch.cat(list(sources))  # (N*B, 3, H, W)
+    depth = torch.cat([disp_to_depth(d if d.shape[-2:] == (h, w) else
+                                     F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
+                                     min_depth, max_depth) for d in disps])  # (S*B, 1, H, W)
+    sb = n_scales * b
+    depth = depth.view(n_scales, 1, b, 1, h, w).expand(n_scales, n, b, 1, h, w).reshape(sb * n, 1, h, w)
+    warped, _ = warp(src.repeat(n_scales, 1, 1, 1), depth, T.repeat(n_scales, 1, 1), K.repeat(n * n_scales, 1, 1),
+                     padding="border", inv_K=inv_K.repeat(n * n_scales, 1, 1))
+    pred = torch.cat([warped, src]) if automask else warped  # identity terms last, once
+    groups = n_scales + 1 if automask else n_scales
+    tgt = target.unsqueeze(0).expand(groups * n, *target.shape).reshape(groups * n * b, *target.shape[1:])
+    pe = photometric_error(pred, tgt, alpha).view(groups, n, b, h, w).transpose(1, 2)  # (groups, B, N, H, W)
+    reprojection = pe[:n_scales].reshape(sb, n, h, w)
+    identity = pe[n_scales:].expand(n_scales, b, n, h, w).reshape(sb, n, h, w) if automask else None
+
+    def per_scale(m: torch.Tensor | None) -> torch.Tensor | None:
+        return None if m is None else m.repeat(n_scales, 1, 1, 1)
+
+    # All scales are at full resolution, so the mean over the stacked scales is the mean of
+    # the per-scale means.
+    photo, auto = min_reprojection_loss(reprojection, identity, per_scale(pixel_weight), per_scale(identity_mask))
     smooth_sum = target.new_zeros(())
-    auto_share = target.new_zeros(())
     for s, disp in enumerate(disps):
-        up = disp if disp.shape[-2:] == (h, w) else F.interpolate(disp, size=(h, w), mode="bilinear",
-                                                                   align_corners=False)
-        depth = disp_to_depth(up, min_depth, max_depth)
-        errors = []
-        for src, T in zip(sources, poses):
-            warped, _ = warp(src, depth, T, K, padding="border", inv_K=inv_K)
-            errors.append(photometric_error(warped, target, alpha))
-        photo, auto = min_reprojection_loss(torch.cat(errors, dim=1), identity, pixel_weight, identity_mask)
         scaled_target = target if disp.shape[-2:] == (h, w) else F.interpolate(target, size=disp.shape[-2:], mode="area")
-        smooth = smoothness / (2 ** s) * edge_aware_smoothness(disp, scaled_target)
-        total = total + photo + smooth
-        photo_sum = photo_sum + photo.detach()
-        smooth_sum = smooth_sum + smooth.detach()
-        if s == 0:
-            auto_share = auto.mean().detach()
-    n = len(disps)
-    return {"loss": total / n, "photometric": photo_sum / n, "smoothness": smooth_sum / n, "automask": auto_share}
+        smooth_sum = smooth_sum + smoothness / (2 ** s) * edge_aware_smoothness(disp, scaled_target)
+    return {"loss": photo + smooth_sum / n_scales, "photometric": photo.detach(),
+            "smoothness": smooth_sum.detach() / n_scales, "automask": auto[:b].mean().detach()}
 
 
 class Monodepth2Task(TaskBase):
