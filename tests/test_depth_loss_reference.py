@@ -109,6 +109,17 @@ def test_ssim_matches_kornia_box_blur():
     assert torch.allclose(photometric_error(x, y), reference_photometric_error(x, y), rtol=1e-12, atol=1e-14)
 
 
+def test_grouped_views_equal_one_call_per_view():
+    g = torch.Generator().manual_seed(4)
+    target = torch.rand(2, 3, 9, 11, generator=g, dtype=torch.float64)
+    views = torch.rand(3, 2, 3, 9, 11, generator=g, dtype=torch.float64)
+    grouped = photometric_error(views.reshape(6, 3, 9, 11), target).view(3, 2, 1, 9, 11)
+    for i in range(3):
+        assert torch.allclose(grouped[i], reference_photometric_error(views[i], target), rtol=1e-12, atol=1e-14)
+        assert torch.allclose(ssim_dissimilarity(views.reshape(6, 3, 9, 11), target).view(3, 2, 3, 9, 11)[i],
+                              reference_ssim_dissimilarity(views[i], target), rtol=1e-12, atol=1e-14)
+
+
 def test_broadcast_intrinsics_and_pose_match_batched():
     target, sources, disps, aa, tr, K, _, _ = _inputs(torch.float64)
     poses = [pose_from_axis_angle(aa[i], tr[i]) for i in range(2)]

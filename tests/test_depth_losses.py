@@ -65,8 +65,10 @@ def test_photometric_error_constant_shift_known_value():
 
 
 def test_photometric_error_exceptions():
-    with pytest.raises(ValueError, match="photometric_error: expected two"):
+    with pytest.raises(ValueError, match=r"photometric_error: expected \(G \* B, C, H, W\)"):
         photometric_error(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 5))
+    with pytest.raises(ValueError, match="photometric_error: expected"):  # 3 views for 2 targets
+        photometric_error(torch.rand(3, 3, 4, 4), torch.rand(2, 3, 4, 4))
     with pytest.raises(ValueError, match="alpha must be in"):
         photometric_error(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 4), alpha=1.5)
 

@@ -33,6 +33,26 @@ def _check_pair(x: torch.Tensor, y: torch.Tensor, what: str) -> None:
                          f"{tuple(x.shape)} and {tuple(y.shape)}")
 
 
+def _groups(x: torch.Tensor, y: torch.Tensor, what: str) -> int:
+    """How many groups of y's batch x holds: x is (G * B, C, H, W), y (B, C, H, W)."""
+    if x.dim() != 4 or y.dim() != 4 or x.shape[1:] != y.shape[1:] or y.shape[0] == 0 or x.shape[0] % y.shape[0]:
+        raise ValueError(f"{what}: expected (G * B, C, H, W) and (B, C, H, W) tensors of one image shape, got "
+                         f"{tuple(x.shape)} and {tuple(y.shape)}")
+    return x.shape[0] // y.shape[0]
+
+
+def box_mean3(t: torch.Tensor) -> torch.Tensor:
+    """3x3 local mean of (N, C, H, W) with reflect padding (kornia's ``box_blur(t, (3, 3),
+    border_type="reflect")`` up to float rounding), H and W >= 2.
+
+    Two separable 3-tap sums of shifted views: on a CPU this is faster, forward and backward,
+    than the depthwise 3x3 convolution of box_blur or avg_pool2d (docs/performance.md).
+    """
+    p = F.pad(t, (1, 1, 1, 1), mode="reflect")
+    rows = p[..., :, :-2] + p[..., :, 1:-1] + p[..., :, 2:]
+    return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
+
+
 def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Per-pixel structural dissimilarity ``clamp((1 - SSIM(x, y)) / 2, 0, 1)``.
 
@@ -40,10 +60,13 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     assume images in [0, 1]).
 
     Args:
-        x, y: (B, C, H, W) images in [0, 1], H and W >= 2 (reflect padding).
+        x: (B, C, H, W) images in [0, 1], H and W >= 2 (reflect padding); or (G * B, C, H, W),
+            G images per y image, group-major (x[g * B + i] is compared with y[i]), so that
+            many views of one target share the target's local statistics.
+        y: (B, C, H, W) images in [0, 1].
 
     Returns:
-        (B, C, H, W) in [0, 1]: 0 where x and y agree locally; 1 for perfectly anti-correlated
+        x's shape, in [0, 1]: 0 where x and y agree locally; 1 for perfectly anti-correlated
         local patterns.
 
     Example:
@@ -51,21 +74,17 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         >>> float(ssim_dissimilarity(x, x).max()) < 1e-6
         True
     """
-    _check_pair(x, y, "ssim_dissimilarity")
-
-    # The five local means in one pass over stacked channels, as two separable 3-tap sums of
-    # shifted views: on a CPU this is faster than five depthwise 3x3 convolutions (kornia's
-    # box_blur) or avg_pool2d, forward and backward (docs/performance.md).
-    stacked = F.pad(torch.cat([x, y, x * x, y * y, x * y], dim=1), (1, 1, 1, 1), mode="reflect")
-    rows = stacked[..., :, :-2] + stacked[..., :, 1:-1] + stacked[..., :, 2:]
-    box = (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
-    mu_x, mu_y, m_xx, m_yy, m_xy = box.chunk(5, dim=1)
+    g = _groups(x, y, "ssim_dissimilarity")
+    b, c, h, w = y.shape
+    mu_y, m_yy = box_mean3(torch.cat([y, y * y], dim=1)).chunk(2, dim=1)
+    xy = (x.view(g, b, c, h, w) * y).view_as(x)
+    mu_x, m_xx, m_xy = box_mean3(torch.cat([x, x * x, xy], dim=1)).view(g, b, 3 * c, h, w).chunk(3, dim=2)
     sigma_x = m_xx - mu_x * mu_x
     sigma_y = m_yy - mu_y * mu_y
     sigma_xy = m_xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     den = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
-    return torch.clamp((1 - num / den) / 2, 0, 1)
+    return torch.clamp((1 - num / den) / 2, 0, 1).view_as(x)
 
 
 def robust_l1(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -80,17 +99,19 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0
     channels.
 
     Args:
-        pred: (B, C, H, W) warped source image in [0, 1].
+        pred: (B, C, H, W) warped source image in [0, 1]; or (G * B, C, H, W), G views per
+            target image, group-major (all warped sources of all scales in one call).
         target: (B, C, H, W) target image in [0, 1].
         alpha: SSIM weight in [0, 1] (0.85 in Monodepth2 and the release).
 
     Returns:
-        (B, 1, H, W) error, >= (1 - alpha) * 1e-3 and <= 1 + small for images in [0, 1].
+        (B, 1, H, W) (or (G * B, 1, H, W)) error, >= (1 - alpha) * 1e-3 and <= 1 + small for
+        images in [0, 1].
     """
-    _check_pair(pred, target, "photometric_error")
+    g = _groups(pred, target, "photometric_error")
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"photometric_error: alpha must be in [0, 1], got {alpha!r}")
-    l1 = robust_l1(pred, target).mean(1, keepdim=True)
+    l1 = robust_l1(pred.view(g, *target.shape), target).view_as(pred).mean(1, keepdim=True)
     if alpha == 0.0:
         return l1
     ssim = ssim_dissimilarity(pred, target).mean(1, keepdim=True)

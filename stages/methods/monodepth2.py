@@ -126,8 +126,7 @@ def multiscale_photometric_loss(
                      padding="border", inv_K=inv_K.repeat(n * n_scales, 1, 1))
     pred = torch.cat([warped, src]) if automask else warped  # identity terms last, once
     groups = n_scales + 1 if automask else n_scales
-    tgt = target.unsqueeze(0).expand(groups * n, *target.shape).reshape(groups * n * b, *target.shape[1:])
-    pe = photometric_error(pred, tgt, alpha).view(groups, n, b, h, w).transpose(1, 2)  # (groups, B, N, H, W)
+    pe = photometric_error(pred, target, alpha).view(groups, n, b, h, w).transpose(1, 2)  # (groups, B, N, H, W)
     reprojection = pe[:n_scales].reshape(sb, n, h, w)
     identity = pe[n_scales:].expand(n_scales, b, n, h, w).reshape(sb, n, h, w) if automask else None
 
