@@ -8,6 +8,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # Pytest options, e.g. `make test PYTEST_ARGS="-k metrics"`.
 PYTEST_ARGS ?=
+# Test processes (pytest-xdist; each test uses one thread, tests/conftest.py). Whole files go to
+# one worker (--dist loadfile) so module-scoped fixtures such as the smoke DAG are built once.
+# `make test PYTEST_WORKERS=0` runs in this process.
+PYTEST_WORKERS ?= 2
 
 .PHONY: repro test bench venv nuscenes notebooks profile clean-venv
 
@@ -35,7 +39,7 @@ repro: $(STAMP)
 	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc repro report
 
 test: $(STAMP)
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

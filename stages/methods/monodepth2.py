@@ -111,7 +111,7 @@ def multiscale_photometric_loss(
     n, n_scales = len(sources), len(disps)
     # Every photometric term of every scale goes through one warp and one photometric_error
     # call: on a CPU this step is bound by per-op overhead on small tensors, not by FLOPs
-    # (docs/performance.md), so S x N calls of a dozen ops each became the largest cost.
+    # (docs/performance.md), and S x N calls of a dozen ops each were its largest cost.
     # Stacking order on the batch dim: scale-major, then source, then batch item.
     K = batched_matrix(K, b, (3, 3), "K")
     inv_K = torch.linalg.inv(K.float()).to(target.dtype)
