@@ -22,7 +22,7 @@ Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
 
 ``<method>.json``::
 
-    {"method": "steps", "dataset": "synthnight", "kind": "method" | "sanity",
+    {"method": "steps", "dataset": "synthnight", "kind": "method" | "oracle" | "sanity",
      "night_test": {"dense": <result>, "sparse": <result>},
      "day_test":   {"dense": <result>, "sparse": <result>},
      "skipped": {"day_test/sparse": "why"},
@@ -55,6 +55,9 @@ experiments with it)::
 
 ``abs_rel_std`` is the standard deviation over seeds (present with two seeds or more).
 
+The day prior is also scored on the matched day renderings of the night frames, as the row
+``oracle_day_views`` (kind "oracle"): the attainable ceiling of a night method of the same budget.
+
 Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
 ``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
 :mod:`stages.evaluation.protocol`). The sanity rows (``sanity_noisy_gt``,
@@ -83,6 +86,20 @@ from stages.evaluation.sanity import constant_predictor, ground_plane_predictor,
 METHOD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 GT_KEYS = {"dense": "depth_gt", "sparse": "lidar_gt"}
 SANITY_NAMES = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
+#: the day prior on the matched day renderings of the night frames: the ceiling of a night method
+ORACLE_DAY_VIEWS = "oracle_day_views"
+
+
+def on_matched_day_views(predict_fn: Callable) -> Callable:
+    """``predict_fn`` fed the matched day rendering of each frame (same camera, geometry and GT,
+    in daylight) instead of the frame itself; frames without one (day splits) go in as they are.
+    With the day prior this is the oracle row: what a model of the same budget reaches when the
+    night is taken away and nothing else changes."""
+    def predict(batch: Mapping[str, Any]):
+        if "day_matched" in batch:
+            batch = {**batch, "color": batch["day_matched"]}
+        return predict_fn(batch)
+    return predict
 
 
 @dataclass(frozen=True)
@@ -158,6 +175,13 @@ class _Saver:
 
 
 HEADLINE_METRICS = ("abs_rel", "a1")
+
+
+def _kind(name: str) -> str:
+    """"sanity" (reference predictors), "oracle" (the day prior on day views) or "method"."""
+    if name in SANITY_NAMES:
+        return "sanity"
+    return "oracle" if name == ORACLE_DAY_VIEWS else "method"
 
 
 def _check_names(methods: Mapping[str, Any]) -> None:
@@ -239,7 +263,7 @@ def _score_methods(cfg: EvaluateConfig, reader: DatasetReader, methods: Mapping[
                 region_thresholds=thresholds, on_prediction=saver, progress=progress, keep_images=True,
             )
             entry = files.setdefault(name, {"method": name, "dataset": reader.info.name,
-                                            "kind": "sanity" if name in SANITY_NAMES else "method"})
+                                            "kind": _kind(name)})
             for kind, result in results.items():
                 images = result.pop("images")
                 per_image.setdefault(name, {}).setdefault(split, {})[kind] = [_image_record(i) for i in images]
@@ -416,6 +440,8 @@ def run(
             if name in methods:
                 raise ValueError(f"evaluate: method {name!r} given both as a function and as checkpoint {path}")
             methods[name] = load_predictor(path)
+    if "day" in methods and ORACLE_DAY_VIEWS not in methods:
+        methods[ORACLE_DAY_VIEWS] = on_matched_day_views(methods["day"])
     clash = sorted(set(runs) & set(methods))
     if clash:
         raise ValueError(f"evaluate: {clash} are both scored here and gathered from {scores_dir}")

@@ -137,3 +137,42 @@ def test_per_image_rows_pair_and_seeds_average(tmp_path):
     assert np.isclose(r["seed_std"]["abs_rel"], abs(r1["abs_rel"] - r2["abs_rel"]) / 2)
     top = headline({"far": avg}, "night_test", "dense")["night_test"]["dense"]["far"]
     assert set(top) == {"abs_rel", "abs_rel_std", "a1"}
+
+
+def test_day_prior_is_also_scored_on_the_matched_day_views(tmp_path):
+    from stages.datasets.schema import DatasetReader
+    from stages.evaluate import ORACLE_DAY_VIEWS
+    from stages.evaluation.protocol import frame_batch
+
+    root = make_tiny_dataset(tmp_path / "tiny", depth_cap_m=30.0)
+    reader = DatasetReader(root)
+    seq, frame = reader.split("night_test")[0]
+    assert reader.has(seq, "day_rgb")
+    b = frame_batch(reader, seq, frame)
+    assert b["day_matched"].shape == b["color"].shape
+    assert not np.array_equal(b["day_matched"].numpy(), b["color"].numpy())
+    fed = []
+
+    def day(batch):  # depth from the image it is fed: day views give other numbers than night frames
+        fed.append(float(batch["color"].mean()))
+        return batch["depth_gt"] * (1.0 + batch["color"][:, 0, :1]) + 0.5
+
+    cfg = build(EvaluateConfig, {"max_images": 2, "save_predictions": 0}, "evaluate")
+    summary = run(cfg, root, tmp_path / "metrics", {"day": day})
+    assert ORACLE_DAY_VIEWS in summary["methods"]
+    oracle = io.read_json(tmp_path / "metrics" / f"{ORACLE_DAY_VIEWS}.json")
+    plain = io.read_json(tmp_path / "metrics" / "day.json")
+    assert oracle["kind"] == "oracle" and plain["kind"] == "method"
+    assert oracle["night_test"]["dense"]["abs_rel"] != plain["night_test"]["dense"]["abs_rel"]
+    assert oracle["day_test"]["dense"]["abs_rel"] == plain["day_test"]["dense"]["abs_rel"]  # no day view of a day frame
+
+
+def test_on_matched_day_views_swaps_the_frame_only_where_there_is_one():
+    import torch
+
+    from stages.evaluate import on_matched_day_views
+
+    fn = on_matched_day_views(lambda batch: batch["color"])
+    night, day = torch.zeros(1, 1, 3, 2, 2), torch.ones(1, 1, 3, 2, 2)
+    assert torch.equal(fn({"color": night, "day_matched": day}), day)
+    assert torch.equal(fn({"color": night}), night)

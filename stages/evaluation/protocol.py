@@ -64,7 +64,9 @@ def frame_batch(reader: DatasetReader, seq: str, frame: str, num_scales: int = 4
         "color" (1, 1, 3, H, W) float32 [0, 1] RGB; "gray" (1, 1, 1, H, W) Rec. 601 luma;
         "K" (1, S, 3, 3) float32 intrinsics at scales 0..S-1 (image size H // 2^s);
         "depth_gt" / "lidar_gt" (1, 1, H, W) metres (0 unknown) where the layer exists;
-        "regions" (1, 1, H, W) int64 where the layer exists; "seq", "frame": lists of one str.
+        "regions" (1, 1, H, W) int64 where the layer exists; "day_matched" (1, 1, 3, H, W)
+        float32, the matched day rendering of the frame, where the layer exists; "seq", "frame":
+        lists of one str.
     """
     rgb = reader.rgb(seq, frame)
     h, w = rgb.shape[:2]
@@ -85,6 +87,9 @@ def frame_batch(reader: DatasetReader, seq: str, frame: str, num_scales: int = 4
         batch["lidar_gt"] = torch.from_numpy(reader.lidar(seq, frame))[None, None]
     if reader.has(seq, "regions"):
         batch["regions"] = torch.from_numpy(reader.regions(seq, frame).astype(np.int64))[None, None]
+    if reader.has(seq, "day_rgb"):
+        day = torch.from_numpy(reader.day_rgb(seq, frame)).permute(2, 0, 1).float().div_(255.0)
+        batch["day_matched"] = day[None, None]
     return batch
 
 
