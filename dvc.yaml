@@ -404,6 +404,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/report.py
+      - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/pipeline.py

@@ -14,8 +14,9 @@ Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
         per_image.json    one run, image by image (below)
         predictions/      <seq>__<frame>.npy (+ .enhanced.png): the first save_predictions frames
     artifacts/metrics/<ds>/                            stage evaluate
-        <method>.json     day, every variant (mean over its seeds), the sanity rows
-        per_image/<method>.json   day and the sanity rows, image by image
+        <method>.json     day, the oracle, every variant (mean over its seeds), the sanity rows
+        per_image/<method>.json   day, the oracle and the sanity rows, image by image; for a
+                          variant {"method", "dataset", "seeds": {"<seed>": its per_image.json}}
     artifacts/predictions/<ds>/                        stage evaluate: the report's figures
         index.json, <method>/<seq>__<frame>.npy (a variant's are those of its first seed)
     metrics/<ds>.json                                  stage evaluate, tracked by git (headline)
@@ -450,6 +451,7 @@ def run(
     files, per_image, jobs, skipped, scored = _score_methods(cfg, reader, methods, pred_root, progress, sanity=True)
     names = list(files)
 
+    seeded_rows: dict[str, dict[str, Any]] = {}
     for variant, seeded in runs.items():
         results = []
         for seed, run_dir in seeded:
@@ -467,6 +469,9 @@ def run(
                 raise ValueError(f"evaluate: {path} scored {got}, this evaluate scores {want}: "
                                  "its score stage ran with other evaluate params")
             results.append(data)
+            rows_path = run_dir / "per_image.json"
+            if rows_path.is_file():
+                seeded_rows.setdefault(variant, {})[str(seed)] = io.read_json(rows_path)
         files[variant] = mean_over_seeds(results)
         names.append(variant)
         scored += [f"{variant} {split} {kind}" for split, kinds in jobs for kind in kinds]
@@ -481,6 +486,10 @@ def run(
         io.write_json(metrics_dir / f"{name}.json", files[name])
     for name, rows in per_image.items():
         io.write_json(metrics_dir / "per_image" / f"{name}.json", _per_image_file(name, None, reader.info.name, rows))
+    for variant, by_seed in seeded_rows.items():
+        # every run of a variant in one file, so the report pairs methods image by image over seeds
+        io.write_json(metrics_dir / "per_image" / f"{variant}.json",
+                      {"method": variant, "dataset": reader.info.name, "seeds": by_seed})
     if pred_root is not None and cfg.save_predictions:
         save_split = jobs[0][0]
         ordered = [list(e) for e in split_entries(reader, save_split, cfg.save_predictions)]

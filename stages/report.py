@@ -42,6 +42,10 @@ class ReportConfig:
     figure_frames: int = field(default=3, metadata={"min": 0, "help": "frames per method figure"})
     colormap: str = field(default="magma", metadata={"help": "matplotlib colour map for depth"})
     error_max: float = field(default=0.5, metadata={"gt": 0, "help": "abs_rel mapped to the brightest error colour"})
+    comparisons: tuple[tuple[str, str], ...] = field(
+        default=(("steps", "rnw"), ("rnw", "md2"), ("steps", "md2"), ("he", "md2")),
+        metadata={"help": "variant pairs (A, B) whose AbsRel difference A - B gets a paired bootstrap interval"})
+    night_floor: str = field(default="md2", metadata={"help": "the night method whose gap to the oracle is the headroom"})
 
 
 def _protocol_from(result: Mapping) -> DepthProtocol:
@@ -160,6 +164,16 @@ def run(
     parts.append(f"## Depth on {cfg.split}, {cfg.gt_kind} GT (Table I)\n")
     parts.append(rep.protocol_summary(metrics, cfg.split, cfg.gt_kind))
     parts.append(rep.metrics_table(metrics, cfg.split, cfg.gt_kind, order))
+    parts.append(f"\n## Headroom on {cfg.split}: the night penalty and the share of it each method recovers\n")
+    parts.append("`oracle_day_views` is the day prior fed the matched day rendering of every night test frame "
+                 "(same camera, geometry and GT, in daylight): what a model of this budget reaches without the "
+                 "night. The share closed is (floor - method) / (floor - oracle), 0% at the floor.\n\n")
+    parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, "oracle_day_views", order))
+    parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
+    parts.append("Paired bootstrap over the test images (the same images for both methods) and over each "
+                 "method's training seeds (drawn independently): 2000 replicates, 95% percentile interval. "
+                 "A difference whose interval contains 0 is marked not significant. Negative = A better.\n\n")
+    parts.append(rep.significance_table(rep.load_per_image(metrics_dir), cfg.split, cfg.gt_kind, cfg.comparisons))
     parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III)\n")
     parts.append(rep.dense_sparse_table(metrics, cfg.split, order))
     parts.append(f"\n## Per exposure region on {cfg.split}, {cfg.gt_kind} GT (Fig. 6)\n")

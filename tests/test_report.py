@@ -43,8 +43,8 @@ def test_tables_from_metrics():
     }
     table = rep.metrics_table(metrics, "night_test", "dense")
     lines = table.splitlines()
-    assert lines[0] == "| Method | AbsRel | SqRel | RMSE | RMSElog | a1 | a2 | a3 | images |"
-    assert lines[2] == "| rnw | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 2 |"
+    assert lines[0] == "| Method | AbsRel | SqRel | RMSE | RMSElog | a1 | a2 | a3 | images | seeds |"
+    assert lines[2] == "| rnw | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 2 | - |"
     assert lines[3].startswith("| steps | 0.200 |")
     ds = rep.dense_sparse_table(metrics, "night_test").splitlines()
     assert ds[2].startswith("| rnw | dense |") and ds[4].startswith("| steps | sparse | 0.300 |")
@@ -77,6 +77,31 @@ def test_image_grid_writes_png(tmp_path):
     with pytest.raises(ValueError, match="nothing to draw"):
         rep.image_grid([[("a", None)]], tmp_path / "h.png")
 
+def test_seed_spread_headroom_and_significance_tables():
+    seeded = fake_result(0.2)
+    seeded["seed_std"] = {"abs_rel": 0.01}
+    metrics = {
+        "md2": {"method": "md2", "kind": "method", "seeds": [1, 2], "night_test": {"dense": fake_result(0.3)}},
+        "steps": {"method": "steps", "kind": "method", "seeds": [1, 2], "night_test": {"dense": seeded}},
+        "oracle_day_views": {"method": "oracle_day_views", "kind": "oracle", "night_test": {"dense": fake_result(0.1)}},
+    }
+    table = rep.metrics_table(metrics, "night_test", "dense", ["md2", "steps"]).splitlines()
+    assert table[3].startswith("| steps | 0.200 ± 0.010 | 0.200 |") and table[3].endswith("| 2 | 2 |")
+    head = rep.headroom_table(metrics, "night_test", "dense", "md2", "oracle_day_views", ["md2", "steps"])
+    assert "md2 0.300 against oracle_day_views 0.100 (AbsRel), +200%" in head
+    assert "| steps | 0.200 ± 0.010 | 50% |" in head and "| md2 | 0.300 | 0% |" in head
+    assert "oracle_day_views |" not in head.split("\n\n", 1)[1]
+    assert "Needs both" in rep.headroom_table(metrics, "night_test", "dense", "rnw", "oracle_day_views")
+
+    def runs(shift, seeds):
+        rows = [{"seq": "s", "frame": f"{i:03d}", "abs_rel": 0.2 + 0.05 * (i % 4) + shift} for i in range(40)]
+        return {"seeds": {str(k): {"night_test": {"dense": rows}} for k in seeds}}
+
+    per_image = {"md2": runs(0.05, [1, 2]), "steps": runs(0.0, [1, 2]), "day": {"method": "day", "night_test": {}}}
+    sig = rep.significance_table(per_image, "night_test", "dense", [("steps", "md2"), ("rnw", "md2")])
+    assert "| steps - md2 | -0.050 [-0.050, -0.050] | 2 | 2 | 40 |" in sig and "rnw" not in sig
+    assert "No per-image" in rep.significance_table(per_image, "day_test", "dense", [("steps", "md2")])
+
 
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
@@ -99,7 +124,7 @@ def test_report_run(pipeline):
                                                  ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"))
     assert row in text
     assert text.index("| good |") < text.index("| sanity_noisy_gt |")
-    for heading in ("(Table I)", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Classical enhancement"):
+    for heading in ("(Table I)", "Headroom on night_test", "Are the differences real?", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Classical enhancement"):
         assert heading in text
     assert "| clahe |" in text and "![classical enhancement](../b/enhancement.png)" in text
     assert set(out["figures"]) == {"good", "sanity_noisy_gt", "sanity_ground_plane", "sanity_constant"}

@@ -30,6 +30,7 @@ from matplotlib.figure import Figure
 
 from stages import io
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, align_prediction
+from stages.evaluation.statistics import compare_methods, gap_closed, per_image_values
 
 METRIC_HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
                   "a1": "a1", "a2": "a2", "a3": "a3"}
@@ -38,6 +39,19 @@ REGIONS = ("normal", "under", "over")
 
 
 # ----------------------------------------------------------------------------- loading
+
+def load_per_image(metrics_dir: str | os.PathLike) -> dict[str, dict]:
+    """``<metrics_dir>/per_image/<method>.json`` keyed by method ({} when the folder is absent)."""
+    folder = Path(metrics_dir) / "per_image"
+    if not folder.is_dir():
+        return {}
+    out = {}
+    for path in sorted(folder.glob("*.json")):
+        data = io.read_json(path)
+        if isinstance(data, dict) and "method" in data:
+            out[data["method"]] = data
+    return out
+
 
 def load_metrics(metrics_dir: str | os.PathLike) -> dict[str, dict]:
     """Every metrics file in ``metrics_dir`` keyed by its method name (files without a
@@ -92,16 +106,70 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def metric_cell(result: Mapping, key: str) -> str:
+    """``"0.123"``, or ``"0.123 ± 0.004"`` (mean ± std over seeds) for a variant trained with
+    several seeds (``result["seed_std"]``, written by the evaluate stage)."""
+    std = (result.get("seed_std") or {}).get(key)
+    return fmt(result.get(key)) if std is None else f"{fmt(result.get(key))} ± {fmt(std)}"
+
+
 def metrics_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: Sequence[str] = ()) -> str:
-    """Table I shape: one row per method with a result for (split, gt_kind)."""
+    """Table I shape: one row per method with a result for (split, gt_kind); variants trained
+    with several seeds show mean ± std over seeds and their seed count."""
     rows = []
     for m in order_methods(list(metrics), order):
         r = result_of(metrics[m], split, gt_kind)
         if r is not None:
-            rows.append([m] + [r.get(k) for k in METRIC_NAMES] + [r["protocol"]["n_images"]])
+            seeds = len(metrics[m].get("seeds") or []) or "-"
+            rows.append([m] + [metric_cell(r, k) for k in METRIC_NAMES] + [r["protocol"]["n_images"], seeds])
     if not rows:
         return f"_No results for {split} / {gt_kind} GT._\n"
-    return markdown_table(["Method"] + [METRIC_HEADERS[k] for k in METRIC_NAMES] + ["images"], rows)
+    return markdown_table(["Method"] + [METRIC_HEADERS[k] for k in METRIC_NAMES] + ["images", "seeds"], rows)
+
+
+def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor: str, ceiling: str,
+                   order: Sequence[str] = (), key: str = "abs_rel") -> str:
+    """The night penalty and how much of it each method recovers: ``floor`` (Monodepth2 on raw
+    night frames) against ``ceiling`` (the day prior on the matched day views), and per
+    method the share of the floor-to-ceiling gap it closes (:func:`gap_closed`)."""
+    lo, hi = result_of(metrics.get(floor, {}), split, gt_kind), result_of(metrics.get(ceiling, {}), split, gt_kind)
+    if lo is None or hi is None:
+        return f"_Needs both {floor} and {ceiling} on {split} / {gt_kind} GT._\n"
+    penalty = lo[key] / hi[key] - 1.0 if hi[key] > 0 else float("nan")
+    lines = [f"Night penalty: {floor} {fmt(lo[key])} against {ceiling} {fmt(hi[key])} "
+             f"({METRIC_HEADERS[key]}), {penalty * 100:+.0f}%.\n\n"]
+    rows = []
+    for m in order_methods(list(metrics), order):
+        r = result_of(metrics[m], split, gt_kind)
+        if r is None or metrics[m].get("kind") != "method" or m in (ceiling,):
+            continue
+        share = gap_closed(r[key], lo[key], hi[key])
+        rows.append([m, metric_cell(r, key), "-" if share is None else f"{share * 100:.0f}%"])
+    return lines[0] + markdown_table(["Method", METRIC_HEADERS[key], f"share of the {floor} to {ceiling} gap closed"], rows)
+
+
+def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,
+                       pairs: Sequence[Sequence[str]], key: str = "abs_rel") -> str:
+    """Paired bootstrap 95% intervals of ``key`` differences A - B over images and seeds
+    (:func:`stages.evaluation.statistics.compare_methods`), from the evaluate stage's
+    ``per_image/<variant>.json`` files ({"seeds": {seed: per-image file}})."""
+    runs = {}
+    for name, data in per_image.items():
+        seeds = data.get("seeds")
+        if not isinstance(seeds, Mapping):
+            continue
+        vals = {}
+        for seed, run in seeds.items():
+            rows = (run.get(split) or {}).get(gt_kind)
+            if rows:
+                vals[seed] = per_image_values(rows, key)
+        if vals:
+            runs[name] = vals
+    found = compare_methods(runs, [tuple(p) for p in pairs])
+    if not found:
+        return f"_No per-image results of the compared variants on {split} / {gt_kind} GT._\n"
+    rows = [[f"{a} - {b}", d.format(), str(d.seeds_a), str(d.seeds_b), str(d.images)] for a, b, d in found]
+    return markdown_table([f"{METRIC_HEADERS[key]} difference", "mean [95% interval]", "seeds A", "seeds B", "images"], rows)
 
 
 def dense_sparse_table(metrics: Mapping[str, dict], split: str, order: Sequence[str] = ()) -> str:
