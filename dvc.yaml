@@ -53,6 +53,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/report.py
+      - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/pipeline.py
