@@ -125,6 +125,7 @@ train_common:
     min_depth: 0.1
     max_depth: 100.0
     pose_init_translation: [0.0, 0.0, -0.1]
+    init_depth: 1.5
     disc_width: 0.5
     pool_size: 50
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9,
@@ -135,7 +136,7 @@ train_common:
     frame_ids: [0, -1, 1]
     augment: false
     max_val_images: 24
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target}
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target, init_offset: 0.12, smooth_value_scale: 255.0}
   denoiser: {width: 16, num_blocks: 2}
   unit: steps
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 120,
@@ -143,7 +144,7 @@ train_common:
 train_day:
   method: md2
   init: scratch
-  data: {train_split: day_train, val_split: night_val, day_split: ''}
+  data: {train_split: day_train, val_split: night_val, val_views: day_matched, day_split: ''}
   engine:
     lr: 0.0005
     max_steps: 500
@@ -155,7 +156,8 @@ train_day:
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
-  engine: {batch_size: 8, max_steps: 80}
+  sie: {lr: 0.001}
+  engine: {batch_size: 8, max_steps: 200, val_every: 50, ckpt_every: 50}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}
@@ -223,7 +225,7 @@ report:
   split: night_test
   gt_kind: dense
   extra_splits: [day_test]
-  method_order: [day, md2, he, rnw, steps]
+  method_order: [day, oracle_day_views, md2, he, rnw, steps]
   figure_frames: 3
   colormap: magma
   error_max: 0.5

@@ -7,7 +7,8 @@ denoised_night_methods: [steps_denoise]
 train_common:
   init: day
   model: {encoder_layers: 50, encoder_width: 1.0, pose_layers: 18, pose_width: 1.0, num_scales: 5, min_depth: 0.1,
-    max_depth: 100.0, disc_width: 1.0, pool_size: 50, imagenet_weights: '', pose_imagenet_weights: ''}
+    max_depth: 100.0, disc_width: 1.0, pool_size: 50, imagenet_weights: '', pose_imagenet_weights: '',
+    pose_init_translation: [0.0, 0.0, 0.0], init_depth: null}
   loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1,
     mask_b: 0.9, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92, static_quantile: 0.2, static_momentum: 0.98}
   data:
@@ -19,7 +20,8 @@ train_common:
   # train_frames target: the SIE's loss on frame 0 only, as released (the release runs the SIE
   # per frame and per scale and keeps frame 0's loss averaged over 5 scales; we run it at full
   # resolution: docs/release_configs.md)
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: target}
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: target,
+    init_offset: 0.5, smooth_value_scale: 1.0}
   unit: epochs
   engine:
     seed: 1024
