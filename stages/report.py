@@ -45,6 +45,10 @@ class ReportConfig:
     comparisons: tuple[tuple[str, str], ...] = field(
         default=(("steps", "rnw"), ("rnw", "md2"), ("steps", "md2"), ("he", "md2")),
         metadata={"help": "variant pairs (A, B) whose AbsRel difference A - B gets a paired bootstrap interval"})
+    ablation: tuple[tuple[str, str], ...] = field(
+        default=(("RNW", "rnw"), ("separate SIE", "steps_separate"), ("joint SIE", "steps_nomask"),
+                 ("joint + M_h", "steps_mh"), ("joint + M_uc", "steps"), ("joint + M_uc + denoise", "steps_denoise")),
+        metadata={"help": "(label, variant) rows of the ablation table (Table II), in order; absent variants are skipped"})
     night_floor: str = field(default="md2", metadata={"help": "the night method whose gap to the oracle is the headroom"})
 
 
@@ -174,6 +178,11 @@ def run(
                  "method's training seeds (drawn independently): 2000 replicates, 95% percentile interval. "
                  "A difference whose interval contains 0 is marked not significant. Negative = A better.\n\n")
     parts.append(rep.significance_table(rep.load_per_image(metrics_dir), cfg.split, cfg.gt_kind, cfg.comparisons))
+    per_image = rep.load_per_image(metrics_dir)
+    parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")
+    parts.append("Each step against the one above it, paired over images and seeds (`make ablations` trains "
+                 "every variant of this table).\n\n")
+    parts.append(rep.ablation_table(metrics, per_image, cfg.split, cfg.gt_kind, cfg.ablation))
     parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III)\n")
     parts.append(rep.dense_sparse_table(metrics, cfg.split, order))
     parts.append(f"\n## Per exposure region on {cfg.split}, {cfg.gt_kind} GT (Fig. 6)\n")

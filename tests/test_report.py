@@ -101,6 +101,10 @@ def test_seed_spread_headroom_and_significance_tables():
     sig = rep.significance_table(per_image, "night_test", "dense", [("steps", "md2"), ("rnw", "md2")])
     assert "| steps - md2 | -0.050 [-0.050, -0.050] | 2 | 2 | 40 |" in sig and "rnw" not in sig
     assert "No per-image" in rep.significance_table(per_image, "day_test", "dense", [("steps", "md2")])
+    abl = rep.ablation_table(metrics, per_image, "night_test", "dense",
+                             [("MD2", "md2"), ("missing", "steps_mh"), ("STEPS", "steps")]).splitlines()
+    assert abl[2] == "| MD2 | md2 | 0.300 | - |"
+    assert abl[3] == "| STEPS | steps | 0.200 ± 0.010 | -0.050 [-0.050, -0.050] |"
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +128,7 @@ def test_report_run(pipeline):
                                                  ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"))
     assert row in text
     assert text.index("| good |") < text.index("| sanity_noisy_gt |")
-    for heading in ("(Table I)", "Headroom on night_test", "Are the differences real?", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Classical enhancement"):
+    for heading in ("(Table I)", "Headroom on night_test", "Are the differences real?", "(Table II)", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Classical enhancement"):
         assert heading in text
     assert "| clahe |" in text and "![classical enhancement](../b/enhancement.png)" in text
     assert set(out["figures"]) == {"good", "sanity_noisy_gt", "sanity_ground_plane", "sanity_constant"}

@@ -148,11 +148,29 @@ def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor:
     return lines[0] + markdown_table(["Method", METRIC_HEADERS[key], f"share of the {floor} to {ceiling} gap closed"], rows)
 
 
-def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,
-                       pairs: Sequence[Sequence[str]], key: str = "abs_rel") -> str:
-    """Paired bootstrap 95% intervals of ``key`` differences A - B over images and seeds
-    (:func:`stages.evaluation.statistics.compare_methods`), from the evaluate stage's
-    ``per_image/<variant>.json`` files ({"seeds": {seed: per-image file}})."""
+def ablation_table(metrics: Mapping[str, dict], per_image: Mapping[str, Mapping], split: str, gt_kind: str,
+                   steps: Sequence[tuple[str, str]], key: str = "abs_rel") -> str:
+    """Table II shape: each ablation step (label, variant) with its mean ± std over seeds and
+    the paired bootstrap interval of its difference to the previous present step."""
+    runs = seeded_runs(per_image, split, gt_kind, key)
+    rows, previous = [], None
+    for label, variant in steps:
+        r = result_of(metrics.get(variant, {}), split, gt_kind)
+        if r is None:
+            continue
+        found = compare_methods(runs, [(variant, previous)]) if previous is not None else []
+        change = found[0][2].format() if found else "-"
+        rows.append([label, variant, metric_cell(r, key), change])
+        previous = variant
+    if not rows:
+        return f"_None of the ablation variants was scored on {split} / {gt_kind} GT._\n"
+    return markdown_table(["Step", "Variant", METRIC_HEADERS[key], "change to the row above [95% interval]"], rows)
+
+
+def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key: str = "abs_rel"
+                ) -> dict[str, dict[str, dict[str, float]]]:
+    """variant -> seed -> {image -> ``key``} from the evaluate stage's ``per_image/<variant>.json``
+    files ({"seeds": {seed: per-image file}}); rows without seeds (day, sanity) are left out."""
     runs = {}
     for name, data in per_image.items():
         seeds = data.get("seeds")
@@ -165,7 +183,14 @@ def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: st
                 vals[seed] = per_image_values(rows, key)
         if vals:
             runs[name] = vals
-    found = compare_methods(runs, [tuple(p) for p in pairs])
+    return runs
+
+
+def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,
+                       pairs: Sequence[Sequence[str]], key: str = "abs_rel") -> str:
+    """Paired bootstrap 95% intervals of ``key`` differences A - B over images and seeds
+    (:func:`stages.evaluation.statistics.compare_methods`) for the ``pairs`` present."""
+    found = compare_methods(seeded_runs(per_image, split, gt_kind, key), [tuple(p) for p in pairs])
     if not found:
         return f"_No per-image results of the compared variants on {split} / {gt_kind} GT._\n"
     rows = [[f"{a} - {b}", d.format(), str(d.seeds_a), str(d.seeds_b), str(d.images)] for a, b, d in found]
