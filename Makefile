@@ -13,7 +13,7 @@ PYTEST_ARGS ?=
 # `make test PYTEST_WORKERS=0` runs in this process.
 PYTEST_WORKERS ?= 2
 
-.PHONY: repro test bench venv nuscenes notebooks profile sweep clean-venv
+.PHONY: repro ablations test bench venv nuscenes notebooks profile sweep clean-venv
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 is required, found {sys.version}"'
@@ -37,6 +37,17 @@ repro: $(STAMP)
 	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
 	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
 	$(VENV)/bin/dvc repro report
+
+# Table II by one command: the ablation variants of the paper (separate SIE, joint SIE, + M_h,
+# + M_uc, + M_uc + denoise) beside MD2 and RNW, each with every seed of `seeds`, as one DVC
+# experiment in the workspace; artifacts/report/results.md then holds the ablation table with
+# paired intervals (`dvc exp show --md` compares it with other experiments).
+ABLATION_METHODS ?= [md2,he,rnw,steps_separate,steps_nomask,steps_mh,steps]
+ABLATION_DENOISED ?= [steps_denoise]
+ablations: $(STAMP)
+	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
+	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
+	$(VENV)/bin/dvc exp run -S 'night_methods=$(ABLATION_METHODS)' -S 'denoised_night_methods=$(ABLATION_DENOISED)'
 
 test: $(STAMP)
 	$(PY) -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
