@@ -49,17 +49,17 @@ notebooks: $(STAMP)
 	$(PY) -m stages.notebooks
 
 # A queued sweep of DVC experiments, e.g.
-#   make sweep SET='train_night.steps.loss.sie_weight=0.1,0.2'
+#   make sweep SET='train_night.steps.mask=mh,none'
 # queues one experiment per value (comma-separated values make a grid; SET may hold several
 # -S arguments: SET="a=1,2 -S b=3"), runs the queue with one worker, waits for it, and prints
-# the comparison table (also: .venv/bin/dvc exp show --md --only-changed).
+# the comparison table. DVC's queue worker runs `dvc` from PATH, hence the venv on PATH here.
 sweep: $(STAMP)
 	@test -n "$(SET)" || { echo "usage: make sweep SET='section.key=value1,value2'" >&2; exit 2; }
 	$(VENV)/bin/dvc exp run --queue -S $(SET)
-	$(VENV)/bin/dvc queue start --jobs 1
+	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc queue start --jobs 1
 	@while $(VENV)/bin/dvc queue status | grep -Eq '(Queued|Running)'; do sleep 10; done
 	$(VENV)/bin/dvc queue status
-	$(VENV)/bin/dvc exp show --md --only-changed
+	$(VENV)/bin/dvc exp show --md --only-changed --drop '/'
 
 clean-venv:
 	rm -rf $(VENV)

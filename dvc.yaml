@@ -6,7 +6,7 @@
 #
 #   make repro                      = dvc repro report   (the whole DAG on the current profile)
 #   dvc exp run -S 'train_night.steps.mask=mh'           (one experiment, compared by dvc exp show)
-#   dvc exp run --queue -S 'train_night.steps.loss.sie_weight=0.1,0.2' && dvc queue start
+#   dvc exp run --queue -S 'train_night.steps.mask=mh,none' && dvc queue start
 #
 # Real-dataset preparation lives in prepare/dvc.yaml, which a plain `dvc repro` / `dvc exp run`
 # never reaches (they read this file): `dvc repro prepare/dvc.yaml:prepare_nuscenes`, see
@@ -61,10 +61,8 @@ stages:
       - artifacts/baselines/${data.name}/enhancement.png
       - artifacts/baselines/${data.name}/enhancement.md:
           cache: false
+      - artifacts/baselines/${data.name}/enhancement.json
       - artifacts/notebooks/baselines.ipynb:
-          cache: false
-    metrics:
-      - artifacts/baselines/${data.name}/enhancement.json:
           cache: false
 
   train_day:

@@ -324,20 +324,22 @@ def test_documented_sweep_commands(smoke_repo):
     _git(repo, "add", "-A")
     _git(repo, "commit", "-qm", "baseline run")
     dvc = str(BIN / "dvc")
-    _run([dvc, "exp", "run", "--queue", "-S", "train_night.steps.loss.sie_weight=0.1,0.3"], repo)
-    _run([dvc, "queue", "start", "--jobs", "1"], repo)
+    _run([dvc, "exp", "run", "--queue", "-S", "train_night.steps.mask=mh,none"], repo)
+    # DVC's queue worker runs `dvc` from PATH (README says so): the one command that needs it
+    subprocess.run([dvc, "queue", "start", "--jobs", "1"], cwd=repo, check=True, capture_output=True,
+                   env={**_env(), "PATH": f"{BIN}{os.pathsep}{_env()['PATH']}"})
     deadline = time.time() + 900
     while re.search(r"Queued|Running", status := _run([dvc, "queue", "status"], repo)):
         assert time.time() < deadline, status
         time.sleep(5)
     assert "Failed" not in status, status + _run([dvc, "queue", "logs", status.split()[0]], repo, check=False)
-    table = _run([dvc, "exp", "show", "--md", "--only-changed"], repo)
+    table = _run([dvc, "exp", "show", "--md", "--only-changed", "--drop", "/"], repo)
     rows = [ln for ln in table.splitlines() if ln.startswith("|") and "---" not in ln]
     header, body = rows[0], rows[1:]
-    assert "sie_weight" in header and "steps.abs_rel" in header, table
-    values = {ln.split("|")[header.split("|").index(next(c for c in header.split("|") if "sie_weight" in c))].strip()
-              for ln in body}
-    assert {"0.1", "0.3"} <= values, table
+    assert "train_night.steps.mask" in header and "steps.abs_rel" in header and "/" not in header, table
+    column = header.split("|").index(next(c for c in header.split("|") if "train_night.steps.mask" in c))
+    values = {ln.split("|")[column].strip() for ln in body}
+    assert {"mh", "none", "muc"} <= values, table
     exps = _run([dvc, "exp", "ls", "--name-only"], repo).split()
     assert len(exps) >= 2, exps
     plots = _run([dvc, "plots", "diff", *exps[:2], "--json"], repo)
