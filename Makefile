@@ -59,7 +59,7 @@ sweep: $(STAMP)
 	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc queue start --jobs 1
 	@while $(VENV)/bin/dvc queue status | grep -Eq '(Queued|Running)'; do sleep 10; done
 	$(VENV)/bin/dvc queue status
-	$(VENV)/bin/dvc exp show --md --only-changed --drop '/'
+	$(VENV)/bin/dvc exp show --md --only-changed --drop '.*/'
 
 clean-venv:
 	rm -rf $(VENV)

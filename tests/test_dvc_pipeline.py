@@ -333,7 +333,7 @@ def test_documented_sweep_commands(smoke_repo):
         assert time.time() < deadline, status
         time.sleep(5)
     assert "Failed" not in status, status + _run([dvc, "queue", "logs", status.split()[0]], repo, check=False)
-    table = _run([dvc, "exp", "show", "--md", "--only-changed", "--drop", "/"], repo)
+    table = _run([dvc, "exp", "show", "--md", "--only-changed", "--drop", ".*/"], repo)
     rows = [ln for ln in table.splitlines() if ln.startswith("|") and "---" not in ln]
     header, body = rows[0], rows[1:]
     assert "train_night.steps.mask" in header and "steps.abs_rel" in header and "/" not in header, table
