@@ -59,7 +59,7 @@ def test_sie_smoothness_weights_come_from_the_stage_input():
         weighted = smoothness_loss(x, stage_input, 10.0, 1.0)
         unweighted = smoothness_loss(x, torch.zeros_like(stage_input), 10.0, 1.0)  # every weight exactly 1
         # stage 1's input is the image in [0, 1]; later inputs I + (r - s) span a little more
-        spread = 1.0 if t == 0 else float(stage_input.max() - stage_input.min())
+        spread = 1.0 if t == 0 else float((stage_input.max() - stage_input.min()).detach())
         assert math.exp(-spread**2 / 200) * unweighted <= weighted <= unweighted
     assert math.exp(-1 / 200) > 0.995
     # edge-aware on 8-bit units (the ablation), the guide decides: a flat-but-one-edge guide keeps
