@@ -143,7 +143,7 @@ def min_reprojection_loss(
             automasking. Treated as constants (gradients still flow if they require grad).
         pixel_weight: (B, 1, H, W) weight in [0, 1] (the bridge mask M_uc) multiplying every
             term, warped and identity, *before* the minimum; the mean is not renormalised
-            (METHOD.md section 3). None means 1.
+            (docs/method.md section 3). None means 1.
         identity_mask: (B, N, H, W) or (B, 1, H, W) in {0, 1} multiplying the identity errors
             after the tie offset (RNW's static mask, :func:`static_mask`): where it is 0 the
             identity term is 0, so the pixel is excluded. None means 1.
