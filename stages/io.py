@@ -5,12 +5,15 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import pickle
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
 import cv2
 import numpy as np
+import torch
 
 
 _UMASK = os.umask(0)
@@ -102,3 +105,28 @@ def read_npy(path: str | os.PathLike) -> np.ndarray:
         return np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise ValueError(f"corrupt or unreadable array: {path} ({exc})") from exc
+
+
+def load_torch(path: str | os.PathLike, error: type[Exception] = ValueError) -> Any:
+    """``torch.load(path, map_location="cpu", weights_only=True)`` with one-line errors naming
+    the file, raised as ``error``. A file that needs arbitrary unpickling (a pickled module, a
+    hostile payload) is refused for safety: torch's own message would advise
+    ``weights_only=False``, the wrong advice for a file of unknown origin, so it is not repeated.
+
+    Raises:
+        ``error``: the file is refused, truncated or not a torch file.
+    """
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        text = str(exc)
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if found:  # the pickle asks for a Python object: loading it could run code
+            raise error(f"{path}: refused for safety: it holds the pickled Python object {found.group(1)}, "
+                        "beyond tensors and plain data, which could run code when loaded") from None
+        detail = re.search(r"WeightsUnpickler error:\s*(.+)", text)
+        reason = detail.group(1).strip() if detail else text.splitlines()[0]
+        raise error(f"corrupt or unreadable checkpoint {path}: {reason}") from None
+    except Exception as exc:  # torch raises several types for truncated / foreign files
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise error(f"corrupt or unreadable checkpoint {path}: {first}") from None

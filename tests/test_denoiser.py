@@ -238,10 +238,10 @@ def test_weight_file_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"weight file not found: .*absent.pt"):
         load_weights(model, tmp_path / "absent.pt")
     (tmp_path / "garbage.pt").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match=r"garbage.pt: cannot be read .* weights_only=True"):
+    with pytest.raises(ValueError, match=r"corrupt or unreadable checkpoint .*garbage.pt"):
         load_weights(model, tmp_path / "garbage.pt")
     torch.save({"cfg": DenoiserConfig()}, tmp_path / "pickled.pt")  # needs full unpickling
-    with pytest.raises(ValueError, match=r"pickled.pt: cannot be read"):
+    with pytest.raises(ValueError, match=r"pickled.pt: refused for safety"):
         load_weights(model, tmp_path / "pickled.pt")
     torch.save({"conv.weight": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match=r"other.pt: weights do not fit BlindSpotDenoiser: missing \['bsn"):

@@ -356,7 +356,7 @@ def test_load_imagenet_weights_errors(tmp_path):
     with pytest.raises(WeightLoadError, match=extra_msg):
         load_imagenet_weights(ResNetEncoder(18), tmp_path / "extra.pth")
     (tmp_path / "garbage.pth").write_bytes(b"not a checkpoint")
-    with pytest.raises(WeightLoadError, match=r"garbage\.pth: cannot be read"):
+    with pytest.raises(WeightLoadError, match=r"corrupt or unreadable checkpoint .*garbage\.pth"):
         load_imagenet_weights(ResNetEncoder(18), tmp_path / "garbage.pth")
 
 

@@ -25,6 +25,8 @@ from typing import Literal
 import torch
 from torch import nn
 
+from stages.io import load_torch
+
 Activation = Literal["leaky_relu", "relu"]
 
 # (block type, blocks per stage) for each supported depth.
@@ -222,10 +224,7 @@ def load_imagenet_weights(encoder: ResNetEncoder, path: str | os.PathLike) -> di
     path = Path(path)
     if not path.is_file():
         raise WeightLoadError(f"ImageNet weight file not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt/unsafe files
-        raise WeightLoadError(f"{path}: cannot be read as a torch state dict ({exc})") from exc
+    state = load_torch(path, WeightLoadError)
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise WeightLoadError(f"{path}: expected a plain state dict of tensors (torchvision format)")
 

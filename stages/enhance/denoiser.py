@@ -50,6 +50,7 @@ from torch import Tensor, nn
 
 from stages.datasets.realism import image_statistics
 from stages.imaging import to_gray
+from stages.io import load_torch
 
 
 # ----------------------------------------------------------------------------- config
@@ -334,10 +335,7 @@ def load_weights(model: nn.Module, path: str | os.PathLike, key: str = "") -> nn
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"weight file not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises pickle/zip/runtime errors of several kinds
-        raise ValueError(f"{path}: cannot be read as a torch weight file with weights_only=True ({exc})") from exc
+    obj = load_torch(path, ValueError)
     state = dict(_find_state_dict(obj, path, key))
     if state and all(k.startswith("module.") for k in state):
         state = {k[len("module."):]: v for k, v in state.items()}

@@ -23,9 +23,7 @@ Learning-rate schedules are a pure function of the step, so no scheduler state i
 from __future__ import annotations
 
 import os
-import pickle
 import random
-import re
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -34,7 +32,7 @@ import torch
 from torch import nn
 
 from stages.config import InputError
-from stages.io import atomic_path
+from stages.io import atomic_path, load_torch
 
 FORMAT = "nightsteps-train/1"
 
@@ -56,31 +54,12 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping[str, Any]) -> Path:
 
 
 def safe_torch_load(path: str | os.PathLike) -> Any:
-    """``torch.load(path, map_location="cpu", weights_only=True)`` with one-line errors naming
-    the file. A file that needs arbitrary unpickling (a pickled module, a hostile payload) is
-    refused for safety: torch's own message would advise ``weights_only=False``, which is the
-    wrong advice for a file of unknown origin, so it is not repeated.
-
-    Raises:
-        CheckpointError: the file is missing, refused, truncated or not a torch file.
-    """
+    """:func:`stages.io.load_torch` (weights only, one-line errors naming the file) raising
+    :class:`CheckpointError`; a missing file is named as a missing checkpoint."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        text = str(exc)
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
-        if found:  # the pickle asks for a Python object: loading it could run code
-            raise CheckpointError(f"{path}: refused for safety: it holds the pickled Python object {found.group(1)}, "
-                                  "beyond tensors and plain data, which could run code when loaded") from None
-        detail = re.search(r"WeightsUnpickler error:\s*(.+)", text)
-        reason = detail.group(1).strip() if detail else text.splitlines()[0]
-        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {reason}") from None
-    except Exception as exc:  # torch raises several types for truncated / foreign files
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise CheckpointError(f"corrupt or unreadable checkpoint {path}: {first}") from None
+    return load_torch(path, CheckpointError)
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
