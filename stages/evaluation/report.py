@@ -40,11 +40,8 @@ REGIONS = ("normal", "under", "over")
 
 # ----------------------------------------------------------------------------- loading
 
-def load_per_image(metrics_dir: str | os.PathLike) -> dict[str, dict]:
-    """``<metrics_dir>/per_image/<method>.json`` keyed by method ({} when the folder is absent)."""
-    folder = Path(metrics_dir) / "per_image"
-    if not folder.is_dir():
-        return {}
+def _by_method(folder: Path) -> dict[str, dict]:
+    """The ``*.json`` files of ``folder`` that carry a "method" key, keyed by it."""
     out = {}
     for path in sorted(folder.glob("*.json")):
         data = io.read_json(path)
@@ -53,18 +50,19 @@ def load_per_image(metrics_dir: str | os.PathLike) -> dict[str, dict]:
     return out
 
 
+def load_per_image(metrics_dir: str | os.PathLike) -> dict[str, dict]:
+    """``<metrics_dir>/per_image/<method>.json`` keyed by method ({} when the folder is absent)."""
+    folder = Path(metrics_dir) / "per_image"
+    return _by_method(folder) if folder.is_dir() else {}
+
+
 def load_metrics(metrics_dir: str | os.PathLike) -> dict[str, dict]:
     """Every metrics file in ``metrics_dir`` keyed by its method name (files without a
     "method" key are ignored). Errors name the file."""
     metrics_dir = Path(metrics_dir)
     if not metrics_dir.is_dir():
         raise FileNotFoundError(f"missing metrics folder: {metrics_dir}")
-    out = {}
-    for path in sorted(metrics_dir.glob("*.json")):
-        data = io.read_json(path)
-        if isinstance(data, dict) and "method" in data:
-            out[data["method"]] = data
-    return out
+    return _by_method(metrics_dir)
 
 
 def order_methods(methods: Sequence[str], order: Sequence[str] = ()) -> list[str]:
