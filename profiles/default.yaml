@@ -7,7 +7,7 @@ night_methods: [md2, he, rnw, steps]
 denoised_night_methods: []
 # every night variant is trained once per seed (dvc.yaml's matrix: train_night@<variant>-<seed>);
 # the report averages over them
-seeds: [1024, 1]  # two seeds fit the 2-core budget; dvc exp run -S "seeds=[1024,1,2]" adds one
+seeds: [1024]  # one seed fits the 2-core budget with the whole DAG; dvc exp run -S "seeds=[1024,1,2]" adds more
 generate:
   seed: 0
   height: 96
