@@ -298,7 +298,7 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert per_image["seed"] == 1024 and {"seq", "frame", "abs_rel"} <= set(rows[0])
     assert len(rows) == metrics["night_test"]["dense"]["protocol"]["n_images"]
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
-    assert set(headline["night_test"]["dense"]) == {"day", "md2", "he", "rnw", "steps", "steps_denoise"}
+    assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "md2", "he", "rnw", "steps", "steps_denoise"}
     assert (repo / "artifacts/train_day/dvclive/plots/metrics").is_dir()
     for stage in ("generate", "baselines", "train_day", "train_night_steps_seed1024", "train_denoiser",
                   "train_night_steps_denoise_seed1024", "score_steps_seed1024", "evaluate", "report"):
