@@ -104,11 +104,15 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def metric_cell(result: Mapping, key: str) -> str:
+def metric_cell(result: Mapping, key: str, seeds: int = 1) -> str:
     """``"0.123"``, or ``"0.123 ± 0.004"`` (mean ± std over seeds) for a variant trained with
     several seeds (``result["seed_std"]``, written by the evaluate stage)."""
     std = (result.get("seed_std") or {}).get(key)
-    return fmt(result.get(key)) if std is None else f"{fmt(result.get(key))} ± {fmt(std)}"
+    return fmt(result.get(key)) if std is None or seeds < 2 else f"{fmt(result.get(key))} ± {fmt(std)}"
+
+
+def _seeds(data: Mapping) -> int:
+    return len(data.get("seeds") or [])
 
 
 def metrics_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: Sequence[str] = ()) -> str:
@@ -118,8 +122,8 @@ def metrics_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: 
     for m in order_methods(list(metrics), order):
         r = result_of(metrics[m], split, gt_kind)
         if r is not None:
-            seeds = len(metrics[m].get("seeds") or []) or "-"
-            rows.append([m] + [metric_cell(r, k) for k in METRIC_NAMES] + [r["protocol"]["n_images"], seeds])
+            rows.append([m] + [metric_cell(r, k, _seeds(metrics[m])) for k in METRIC_NAMES]
+                        + [r["protocol"]["n_images"], _seeds(metrics[m]) or "-"])
     if not rows:
         return f"_No results for {split} / {gt_kind} GT._\n"
     return markdown_table(["Method"] + [METRIC_HEADERS[k] for k in METRIC_NAMES] + ["images", "seeds"], rows)
@@ -139,10 +143,10 @@ def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor:
     rows = []
     for m in order_methods(list(metrics), order):
         r = result_of(metrics[m], split, gt_kind)
-        if r is None or metrics[m].get("kind") != "method" or m in (ceiling,):
-            continue
+        if r is None or metrics[m].get("kind") != "method" or not _seeds(metrics[m]):
+            continue  # night runs only (the day prior and the references have no seeds)
         share = gap_closed(r[key], lo[key], hi[key])
-        rows.append([m, metric_cell(r, key), "-" if share is None else f"{share * 100:.0f}%"])
+        rows.append([m, metric_cell(r, key, _seeds(metrics[m])), "-" if share is None else f"{share * 100:.0f}%"])
     return lines[0] + markdown_table(["Method", METRIC_HEADERS[key], f"share of the {floor} to {ceiling} gap closed"], rows)
 
 
@@ -158,7 +162,7 @@ def ablation_table(metrics: Mapping[str, dict], per_image: Mapping[str, Mapping]
             continue
         found = compare_methods(runs, [(variant, previous)]) if previous is not None else []
         change = found[0][2].format() if found else "-"
-        rows.append([label, variant, metric_cell(r, key), change])
+        rows.append([label, variant, metric_cell(r, key, _seeds(metrics[variant])), change])
         previous = variant
     if not rows:
         return f"_None of the ablation variants was scored on {split} / {gt_kind} GT._\n"
