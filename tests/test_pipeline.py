@@ -77,7 +77,8 @@ def test_trained_checkpoints_follow_night_methods_and_seeds(tmp_path):
     path.write_text(yaml.safe_dump(params))
     ckpts = pipeline.trained_checkpoints(path, "artifacts")
     assert list(ckpts) == [(m, s) for m in params["night_methods"] for s in params["seeds"]]
-    assert ckpts[("steps", 1)] == "artifacts/train_night/steps/seed1/checkpoints/best.pt"
+    seed = params["seeds"][0]
+    assert ckpts[("steps", seed)] == f"artifacts/train_night/steps/seed{seed}/checkpoints/best.pt"
     params["night_methods"] = ["nope"]
     path.write_text(yaml.safe_dump(params))
     with pytest.raises(ConfigError, match=r"night_methods \['nope'\] have no section"):
