@@ -11,7 +11,10 @@
 # Real-dataset preparation lives in prepare/dvc.yaml, which a plain `dvc repro` / `dvc exp run`
 # never reaches (they read this file): `dvc repro prepare/dvc.yaml:prepare_nuscenes`, see
 # docs/datasets.md. The deps of each stage cover every stages/ module it imports, transitively
-# (tests/test_dvc_pipeline.py checks it).
+# (tests/test_dvc_pipeline.py checks it). Every plain output is cached: one `cache: false` out
+# turns DVC's run-cache off for its stage, and a queued experiment (which starts from a clean
+# copy) then re-runs that stage and everything after it instead of restoring them. Only the
+# git-tracked metrics and curves are `cache: false`.
 stages:
   generate:
     cmd: >-
@@ -34,21 +37,23 @@ stages:
     outs:
       - data/synthnight
       - artifacts/generate
-      - artifacts/notebooks/generate.ipynb:
-          cache: false
+      - artifacts/notebooks/generate.ipynb
 
   baselines:
     cmd: >-
       bin/run-notebook notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/baselines/${data.name}
+      -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
     deps:
       - bin/run-notebook
       - notebooks/baselines.ipynb
+      - artifacts/pretrain_sie/checkpoints/best.pt
       - stages/baselines.py
       - stages/config.py
+      - stages/datasets/realism.py
       - stages/datasets/schema.py
-      - stages/enhance/classical.py
-      - stages/enhance/masks.py
+      - stages/depth
+      - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -56,17 +61,19 @@ stages:
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
+      - stages/methods
       - stages/pipeline.py
+      - stages/training
       - ${data.dir}
     params:
       - baselines
     outs:
       - artifacts/baselines/${data.name}/enhancement.png
-      - artifacts/baselines/${data.name}/enhancement.md:
-          cache: false
+      - artifacts/baselines/${data.name}/sie.png
+      - artifacts/baselines/${data.name}/illumination.png
+      - artifacts/baselines/${data.name}/enhancement.md
       - artifacts/baselines/${data.name}/enhancement.json
-      - artifacts/notebooks/baselines.ipynb:
-          cache: false
+      - artifacts/notebooks/baselines.ipynb
 
   train_day:
     cmd: >-
@@ -95,10 +102,8 @@ stages:
       - train_day
     outs:
       - artifacts/train_day/checkpoints
-      - artifacts/train_day/summary.json:
-          cache: false
-      - artifacts/notebooks/train_day.ipynb:
-          cache: false
+      - artifacts/train_day/summary.json
+      - artifacts/notebooks/train_day.ipynb
     plots:
       - artifacts/train_day/dvclive/plots/metrics:
           x: step
@@ -131,10 +136,8 @@ stages:
       - pretrain_sie
     outs:
       - artifacts/pretrain_sie/checkpoints
-      - artifacts/pretrain_sie/summary.json:
-          cache: false
-      - artifacts/notebooks/pretrain_sie.ipynb:
-          cache: false
+      - artifacts/pretrain_sie/summary.json
+      - artifacts/notebooks/pretrain_sie.ipynb
     plots:
       - artifacts/pretrain_sie/dvclive/plots/metrics:
           x: step
@@ -177,10 +180,8 @@ stages:
       - train_night.${item.variant}
     outs:
       - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints
-      - artifacts/train_night/${item.variant}/seed${item.seed}/summary.json:
-          cache: false
-      - artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb:
-          cache: false
+      - artifacts/train_night/${item.variant}/seed${item.seed}/summary.json
+      - artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb
     plots:
       - artifacts/train_night/${item.variant}/seed${item.seed}/dvclive/plots/metrics:
           x: step
@@ -213,10 +214,8 @@ stages:
       - train_denoiser
     outs:
       - artifacts/train_denoiser/checkpoints
-      - artifacts/train_denoiser/summary.json:
-          cache: false
-      - artifacts/notebooks/train_denoiser.ipynb:
-          cache: false
+      - artifacts/train_denoiser/summary.json
+      - artifacts/notebooks/train_denoiser.ipynb
     plots:
       - artifacts/train_denoiser/dvclive/plots/metrics:
           x: step
@@ -261,10 +260,8 @@ stages:
       - train_night.${item.variant}
     outs:
       - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints
-      - artifacts/train_night/${item.variant}/seed${item.seed}/summary.json:
-          cache: false
-      - artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb:
-          cache: false
+      - artifacts/train_night/${item.variant}/seed${item.seed}/summary.json
+      - artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb
     plots:
       - artifacts/train_night/${item.variant}/seed${item.seed}/dvclive/plots/metrics:
           x: step
@@ -304,8 +301,7 @@ stages:
       - evaluate
     outs:
       - artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
-      - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb:
-          cache: false
+      - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb
 
   score_denoised:
     matrix:
@@ -340,8 +336,7 @@ stages:
       - evaluate
     outs:
       - artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
-      - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb:
-          cache: false
+      - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb
 
   # The day prior and the sanity rows, then every variant's runs gathered (mean over seeds);
   # metrics/<dataset>.json is the small headline file git tracks (dvc exp show compares it).
@@ -382,8 +377,7 @@ stages:
     outs:
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
-      - artifacts/notebooks/evaluate.ipynb:
-          cache: false
+      - artifacts/notebooks/evaluate.ipynb
     metrics:
       - metrics/${data.name}.json:
           cache: false
@@ -415,5 +409,4 @@ stages:
       - report
     outs:
       - artifacts/report
-      - artifacts/notebooks/report.ipynb:
-          cache: false
+      - artifacts/notebooks/report.ipynb

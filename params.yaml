@@ -4,7 +4,7 @@ data: {name: synthnight, dir: data/synthnight}
 raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
 night_methods: [md2, he, rnw, steps]
 denoised_night_methods: []
-seeds: [1024]
+seeds: [1024, 1, 2]
 generate:
   seed: 0
   height: 96

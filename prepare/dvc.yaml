@@ -34,8 +34,7 @@ stages:
           - raw.nuscenes
     outs:
       - data/nuscenes
-      - artifacts/notebooks/prepare_nuscenes.ipynb:
-          cache: false
+      - artifacts/notebooks/prepare_nuscenes.ipynb
 
   prepare_robotcar:
     wdir: ..
@@ -59,8 +58,7 @@ stages:
           - raw.robotcar
     outs:
       - data/robotcar
-      - artifacts/notebooks/prepare_robotcar.ipynb:
-          cache: false
+      - artifacts/notebooks/prepare_robotcar.ipynb
 
   prepare_carla_epe:
     wdir: ..
@@ -84,5 +82,4 @@ stages:
           - raw.carla_epe
     outs:
       - data/carla_epe
-      - artifacts/notebooks/prepare_carla_epe.ipynb:
-          cache: false
+      - artifacts/notebooks/prepare_carla_epe.ipynb

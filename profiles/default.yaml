@@ -7,7 +7,7 @@ night_methods: [md2, he, rnw, steps]
 denoised_night_methods: []
 # every night variant is trained once per seed (dvc.yaml's matrix: train_night@<variant>-<seed>);
 # the report averages over them
-seeds: [1024]  # one seed fits the 2-core budget with the whole DAG; dvc exp run -S "seeds=[1024,1,2]" adds more
+seeds: [1024, 1, 2]  # three seeds per night method (make repro then takes about an hour on 2 cores); -S "seeds=[1024]" for one
 generate:
   seed: 0
   height: 96

@@ -9,7 +9,10 @@ For each frame of ``split`` (night_test) and each method in ``methods``:
 * ``mcie``: RNW's clipped per-channel HE (``mcie_clip``); on single test frames the LUT is
   the frame's own (the "same LUT for -1, +1" part only matters in training);
 * ``nlm``: OpenCV non-local-means denoising (``nlm_strength``);
-* ``nlm+clahe``: denoise, then CLAHE (denoising first keeps CLAHE from amplifying noise).
+* ``nlm+clahe``: denoise, then CLAHE (denoising first keeps CLAHE from amplifying noise);
+* ``sie``: the pretrained SIE of stage pretrain_sie (when ``sie_checkpoint`` is given): its
+  stage-1 illumination x is estimated at the resolution the SIE trained at, upsampled
+  (bilinear) to the frame, and the frame divided by it, I' = clamp(I / x, 0, 1).
 
 Figures per method (means over the frames):
 
@@ -20,10 +23,16 @@ Figures per method (means over the frames):
   (luma > ``over_min``), the thresholds of :mod:`stages.imaging`; the ``none``
   row is "before";
 * the share of pixels the hard band mask M_h (``mh_low`` <= gray <= ``mh_high`` on the
-  8-bit grayscale) keeps on the enhanced frame.
+  8-bit grayscale) keeps on the enhanced frame;
+* ``dark_lift``: how many times brighter the dark regions get, the mean luma of the enhanced
+  frame over the input's under-exposed pixels (input luma < ``under_max``) divided by the
+  input's mean luma there (None for a frame without such pixels).
 
 Outputs in ``out_dir``: ``enhancement.json``, ``enhancement.md`` (a table) and
-``enhancement.png`` (``figure_frames`` frames under each method, with the day view).
+``enhancement.png`` (``figure_frames`` frames under each method, with the day view); with the
+SIE also ``sie.png`` (input, illumination x, enhanced frame, day view) and
+``illumination.png`` (does x track the input? the mean x per input-luma bin beside the
+identity, and the luma histograms of input and enhanced frames).
 """
 from __future__ import annotations
 
@@ -44,10 +53,14 @@ from stages.datasets.schema import DatasetReader
 from stages.enhance import classical
 from stages.enhance.masks import hard_band_mask
 from stages.evaluation.protocol import split_entries
-from stages.imaging import RegionThresholds, exposure_shares
+from stages.imaging import RegionThresholds, exposure_shares, luminance
 from stages.evaluation.report import enhancement_table, image_grid
 
 METHODS = ("none", "he", "clahe", "mcie", "nlm", "nlm+clahe")
+#: the learned enhancer's row, scored when the stage is given the pretrain_sie checkpoint
+SIE_ROW = "sie"
+#: input-luma bins of the illumination figure
+LUMA_BINS = np.linspace(0.0, 1.0, 41)
 
 
 @dataclass(frozen=True)
@@ -97,6 +110,87 @@ def enhance_image(rgb: np.ndarray, method: str, cfg: BaselinesConfig) -> np.ndar
     raise ValueError(f"baselines: unknown method {method!r}; known: {list(METHODS)}")
 
 
+class SIEEnhancer:
+    """The pretrained SIE as a NumPy enhancer of full-size frames.
+
+    Args:
+        checkpoint: the pretrain_sie checkpoint (file or stage folder); the SIE and the
+            resolution it trained at come from the config the checkpoint stores.
+
+    Calling it on an (H, W, 3) uint8 RGB frame returns (enhanced (H, W, 3) uint8,
+    illumination x (H, W) float32 in [1e-4, 1]): x is estimated on the frame resized (area)
+    to the training resolution and upsampled back (bilinear), so the SIE sees the noise and
+    scale it learned on; I' = clamp(I / x, 0, 1) at full size.
+    """
+
+    def __init__(self, checkpoint: str | os.PathLike):
+        from stages.methods.checkpoints import load_pretrained_sie
+
+        self.sie, cfg = load_pretrained_sie(checkpoint)
+        self.sie.eval()
+        self.size = (cfg.data.height, cfg.data.width)
+
+    @torch.no_grad()
+    def __call__(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import torch.nn.functional as F
+
+        from stages.enhance.sie import enhance
+        from stages.imaging import to_gray
+
+        frame = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
+        small = F.interpolate(frame, size=self.size, mode="area")
+        x = self.sie.estimate_illumination(to_gray(small))
+        x = F.interpolate(x, size=frame.shape[-2:], mode="bilinear", align_corners=False).clamp(1e-4, 1.0)
+        out = enhance(frame, x)[0].permute(1, 2, 0).numpy()
+        return (out * 255.0).round().astype(np.uint8), x[0, 0].numpy().astype(np.float32)
+
+
+def dark_lift(rgb: np.ndarray, enhanced: np.ndarray, under_max: float) -> float | None:
+    """Mean luma of ``enhanced`` over the pixels where ``rgb``'s luma is below ``under_max``,
+    divided by ``rgb``'s mean luma there (both (H, W, 3) uint8); None without such pixels or
+    when they are all black."""
+    y_in = luminance(rgb)
+    dark = y_in < under_max
+    if not dark.any() or y_in[dark].mean() <= 0:
+        return None
+    return float(luminance(enhanced)[dark].mean() / y_in[dark].mean())
+
+
+def _gray_rgb(x: np.ndarray) -> np.ndarray:
+    """(H, W) float in [0, 1] -> (H, W, 3) uint8 gray, for the figure grid."""
+    g = (np.clip(x, 0.0, 1.0) * 255.0).round().astype(np.uint8)
+    return np.repeat(g[..., None], 3, axis=2)
+
+
+def illumination_figure(sums: np.ndarray, counts: np.ndarray, hist_in: np.ndarray, hist_out: np.ndarray,
+                        path: Path, title: str) -> None:
+    """``illumination.png``: left, the SIE's mean illumination x per input-luma bin (the
+    identity is what exact tracking of the input would give); right, the luma histograms of
+    the input and enhanced frames over all scored pixels (log counts). ``sums`` / ``counts``
+    are per :data:`LUMA_BINS` bin; the histograms are counts on the same bins."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    centres = (LUMA_BINS[:-1] + LUMA_BINS[1:]) / 2
+    fig = Figure(figsize=(9, 3.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax, bx = fig.subplots(1, 2)
+    seen = counts > 0
+    ax.plot(centres[seen], sums[seen] / counts[seen], "o-", ms=3, label="mean x")
+    ax.plot([0, 1], [0, 1], "k--", lw=0.8, label="x = input")
+    ax.set(xlabel="input luma", ylabel="illumination x", xlim=(0, 1), ylim=(0, 1.02), title="does x track the input?")
+    ax.legend(fontsize=8)
+    width = LUMA_BINS[1] - LUMA_BINS[0]
+    bx.bar(centres, hist_in, width=width, alpha=0.6, label="input")
+    bx.bar(centres, hist_out, width=width, alpha=0.6, label="enhanced I / x")
+    bx.set(xlabel="luma", ylabel="pixels", yscale="log", title="luma histograms")
+    bx.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with io.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+
+
 def mh_keep_share(rgb: np.ndarray, low: float, high: float) -> float:
     """Share of pixels of ``rgb`` ((H, W, 3) uint8) that M_h keeps, on its 8-bit grayscale
     (OpenCV RGB2GRAY, rounded to 0..255, so an integer bound such as 20 is met exactly)."""
@@ -108,18 +202,22 @@ def _mean(values: list) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
+def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
+        sie_checkpoint: str | os.PathLike | None = None) -> dict:
     """Enhance ``cfg.split`` with each method and write the statistics.
 
     Args:
         cfg: the validated section.
         data_dir: dataset root in the schema.
         out_dir: folder for enhancement.json / .md / .png (created).
+        sie_checkpoint: the pretrain_sie checkpoint; given (not None / ""), the SIE is scored
+            as row ``sie`` and its figures are drawn.
 
     Returns:
         {"dataset", "split", "n_images", "day_reference": bool, "message", "methods":
-        {method: {"psnr", "ssim", "under", "over", "mh_keep"}}} (also in enhancement.json,
-        with the config).
+        {method: {"psnr", "ssim", "under", "over", "mh_keep", "dark_lift"}}} (also in
+        enhancement.json, with the config); with the SIE, ``methods["sie"]`` also has
+        "illumination_mean" and "input_mean" (grayscale, [0, 1]).
     """
     reader = DatasetReader(data_dir)
     out_dir = Path(out_dir)
@@ -136,14 +234,34 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
         "(only synthetic data has a matched day view); exposure statistics only."
     )
     thresholds = cfg.thresholds()
-    stats = {m: {"psnr": [], "ssim": [], "under": [], "over": [], "mh_keep": []} for m in cfg.methods}
-    figure_rows = []
+    sie = SIEEnhancer(sie_checkpoint) if sie_checkpoint not in (None, "") else None
+    rows_of = list(cfg.methods) + ([SIE_ROW] if sie is not None else [])
+    stats = {m: {"psnr": [], "ssim": [], "under": [], "over": [], "mh_keep": [], "dark_lift": []} for m in rows_of}
+    figure_rows, sie_rows = [], []
+    n_bins = len(LUMA_BINS) - 1
+    x_sums, x_counts = np.zeros(n_bins), np.zeros(n_bins)
+    hist_in, hist_out = np.zeros(n_bins), np.zeros(n_bins)
+    x_means, in_means = [], []
     for k, (seq, frame) in enumerate(tqdm(entries, desc="baselines", disable=len(entries) < 20)):
         rgb = reader.rgb(seq, frame)
         day = reader.day_rgb(seq, frame) if day_reference else None
         row = [(f"{seq} {frame}", rgb)] if k < cfg.figure_frames else None
-        for method in cfg.methods:
-            out = enhance_image(rgb, method, cfg)
+        for method in rows_of:
+            if method == SIE_ROW:
+                out, x = sie(rgb)
+                y_in, y_out = luminance(rgb).ravel(), luminance(out).ravel()
+                bins = np.clip(np.digitize(y_in, LUMA_BINS) - 1, 0, n_bins - 1)
+                x_sums += np.bincount(bins, weights=x.ravel(), minlength=n_bins)
+                x_counts += np.bincount(bins, minlength=n_bins)
+                hist_in += np.histogram(y_in, LUMA_BINS)[0]
+                hist_out += np.histogram(y_out, LUMA_BINS)[0]
+                x_means.append(float(x.mean()))
+                in_means.append(float(y_in.mean()))
+                if k < cfg.figure_frames:
+                    sie_rows.append([(f"{seq} {frame}", rgb), ("illumination x", _gray_rgb(x)),
+                                     ("enhanced I / x", out), ("day reference", day)])
+            else:
+                out = enhance_image(rgb, method, cfg)
             s = stats[method]
             if day is not None:
                 s["psnr"].append(peak_signal_noise_ratio(day, out, data_range=255))
@@ -152,6 +270,9 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
             s["under"].append(shares["under"])
             s["over"].append(shares["over"])
             s["mh_keep"].append(mh_keep_share(out, cfg.mh_low, cfg.mh_high))
+            lift = dark_lift(rgb, out, thresholds.under_max)
+            if lift is not None:
+                s["dark_lift"].append(lift)
             if row is not None and method != "none":
                 row.append((method, out))
         if row is not None:
@@ -159,6 +280,8 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
                 row.append(("day reference", day))
             figure_rows.append(row)
     methods = {m: {k: _mean(v) for k, v in s.items()} for m, s in stats.items()}
+    if sie is not None:
+        methods[SIE_ROW].update(illumination_mean=_mean(x_means), input_mean=_mean(in_means))
     summary = {
         "dataset": reader.info.name,
         "split": cfg.split,
@@ -171,11 +294,18 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
     text = (
         f"# Classical enhancement on {reader.info.name} / {cfg.split} ({len(entries)} frames)\n\n"
         f"{message} Exposure shares: luma < {thresholds.under_max:g} (under), > {thresholds.over_min:g} "
-        f"(over); M_h keeps {cfg.mh_low:g} <= gray <= {cfg.mh_high:g} (8-bit grayscale). Row `none` is the input.\n\n"
+        f"(over); M_h keeps {cfg.mh_low:g} <= gray <= {cfg.mh_high:g} (8-bit grayscale). Row `none` is the input; dark lift = mean luma of the enhanced frame over the input's "
+        f"under-exposed pixels / the input's mean luma there.\n\n"
         + enhancement_table(summary)
     )
     io.write_text(out_dir / "enhancement.md", text)
     if figure_rows:
         image_grid(figure_rows, out_dir / "enhancement.png", title=f"{reader.info.name} {cfg.split}: input and baselines")
         summary["figure"] = str(out_dir / "enhancement.png")
+    if sie is not None:
+        if sie_rows:
+            image_grid(sie_rows, out_dir / "sie.png",
+                       title=f"{reader.info.name} {cfg.split}: the pretrained SIE (input, illumination, enhanced)")
+        illumination_figure(x_sums, x_counts, hist_in, hist_out, out_dir / "illumination.png",
+                            f"pretrained SIE on {reader.info.name} {cfg.split} ({len(entries)} frames)")
     return summary

@@ -475,7 +475,8 @@ def run(
         files[variant] = mean_over_seeds(results)
         names.append(variant)
         scored += [f"{variant} {split} {kind}" for split, kinds in jobs for kind in kinds]
-        first_predictions = seeded[0][1] / "predictions"
+        # score() saved them as <run_dir>/predictions/<variant>/ (the _Saver layout)
+        first_predictions = seeded[0][1] / "predictions" / variant
         if pred_root is not None and first_predictions.is_dir():
             target = pred_root / variant
             if target.exists():

@@ -118,16 +118,20 @@ SPECS: tuple[NotebookSpec, ...] = (
     NotebookSpec(
         stage="baselines",
         title="Classical enhancement baselines",
-        purpose="Global histogram equalisation, CLAHE (OpenCV), RNW's mapping-consistent HE (MCIE) "
-        "and non-local-means denoising on the night test frames: PSNR and SSIM against the matched "
-        "day rendering, and the share of under- and over-exposed pixels before and after.",
-        inputs="the dataset (`data.dir`), section `baselines`",
-        outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`",
+        purpose="Global histogram equalisation, CLAHE (OpenCV), RNW's mapping-consistent HE (MCIE), "
+        "non-local-means denoising and the pretrained SIE on the night test frames: PSNR and SSIM "
+        "against the matched day rendering, the share of under- and over-exposed pixels before and "
+        "after, how many times brighter the dark regions get, and the SIE's illumination.",
+        inputs="the dataset (`data.dir`), the pretrain_sie checkpoint, section `baselines`",
+        outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`, `sie.png`, `illumination.png`",
         section="baselines",
-        paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight"},
+        paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight",
+               "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt"},
         display=(
             _markdown_file_cell("Path(out_dir) / 'enhancement.md'"),
             _image_cell("Path(out_dir) / 'enhancement.png'"),
+            _image_cell("Path(out_dir) / 'sie.png'"),
+            _image_cell("Path(out_dir) / 'illumination.png'"),
         ),
     ),
     _train_spec(

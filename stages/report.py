@@ -194,15 +194,18 @@ def run(
         parts.append(rep.protocol_summary(metrics, split, cfg.gt_kind))
         parts.append(rep.metrics_table(metrics, split, cfg.gt_kind, order))
 
-    parts.append("\n## Classical enhancement (stage baselines)\n")
+    parts.append("\n## Enhancement: classical baselines and the pretrained SIE (stage baselines)\n")
     enh_path = Path(baselines_dir) / "enhancement.json" if baselines_dir is not None else None
     if enh_path is not None and enh_path.is_file():
         enh = io.read_json(enh_path)
         parts.append(f"{enh.get('message', '')} Split {enh.get('split')}, {enh.get('n_images')} frames.\n\n")
         parts.append(rep.enhancement_table(enh))
-        fig = enh_path.parent / "enhancement.png"
-        if fig.is_file():
-            parts.append(f"\n![classical enhancement]({os.path.relpath(fig, out_dir)})\n")
+        for name, caption in (("enhancement.png", "classical enhancement"),
+                              ("sie.png", "the pretrained SIE: input, illumination x, enhanced I / x"),
+                              ("illumination.png", "the pretrained SIE's illumination against the input")):
+            fig = enh_path.parent / name
+            if fig.is_file():
+                parts.append(f"\n![{caption}]({os.path.relpath(fig, out_dir)})\n")
     else:
         notes.append(f"no enhancement.json in {baselines_dir}")
         parts.append("_The baselines stage's enhancement.json was not found._\n")

@@ -126,6 +126,20 @@ def test_deps_cover_every_imported_module(pipeline_file):
     assert not missing, f"{pipeline_file}: stages import files their deps miss: {missing}"
 
 
+@pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)
+def test_plain_outputs_are_cached_so_the_run_cache_restores_stages(pipeline_file):
+    """A `cache: false` out deactivates DVC's run-cache for its stage (metrics and plots do
+    not), and queued experiments then re-run the stage instead of restoring it."""
+    uncached = []
+    for name, stage in _stages(pipeline_file).items():
+        for out in stage.get("outs", []):
+            if isinstance(out, dict):
+                path, opts = next(iter(out.items()))
+                if opts and opts.get("cache") is False:
+                    uncached.append(f"{name}: {path}")
+    assert not uncached, f"{pipeline_file}: uncached plain outputs: {uncached}"
+
+
 def test_import_coverage_names_a_removed_dep():
     definition = dict(_stages("dvc.yaml")["train_day"])
     definition["deps"] = [d for d in definition["deps"] if d != "stages/training"]
@@ -300,6 +314,13 @@ def test_smoke_dag_end_to_end(smoke_repo):
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
     assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "md2", "he", "rnw", "steps", "steps_denoise"}
     assert (repo / "artifacts/train_day/dvclive/plots/metrics").is_dir()
+    # every night method's saved predictions reach the report's figures
+    index = json.loads((repo / "artifacts/predictions/synthnight/index.json").read_text())
+    for method in ("md2", "steps", "steps_denoise"):
+        assert method in index["methods"], method
+        assert list((repo / "artifacts/predictions/synthnight" / method).glob("*.npy")), method
+        assert (repo / f"artifacts/report/figures/{method}.png").is_file(), method
+    assert "no predictions to draw" not in results
     for stage in ("generate", "baselines", "train_day", "train_night_steps_seed1024", "train_denoiser",
                   "train_night_steps_denoise_seed1024", "score_steps_seed1024", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage

@@ -83,3 +83,63 @@ def test_config_validation():
         build(BaselinesConfig, {"under_max": 0.95}, "baselines")
     with pytest.raises(ConfigError, match="baselines.clahe_clip_limit"):
         build(BaselinesConfig, {"clahe_clip_limit": 0}, "baselines")
+
+
+def _sie_checkpoint(path, offset: float):
+    """A pretrain_sie-style checkpoint whose SIE starts at illumination ~ input + ``offset``."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_methods_config import tiny_cfg
+
+    from stages.enhance.sie import SIE
+    from stages.methods.config import task_hparams
+    from stages.training import save_checkpoint
+    from stages.training.checkpoint import FORMAT
+
+    cfg = tiny_cfg(method="sie", sie={"init_offset": offset})
+    save_checkpoint(path, {"format": FORMAT, "kind": "best", "modules": {"sie": SIE(cfg.sie).state_dict()},
+                           "task": task_hparams(cfg), "config": {}})
+    return path
+
+
+def test_dark_lift_known_value():
+    from stages.baselines import dark_lift
+
+    rgb = np.full((2, 2, 3), 200, np.uint8)
+    rgb[0, 0] = 5  # the one under-exposed pixel (luma 5/255 < 0.05)
+    out = rgb.copy()
+    out[0, 0] = 20
+    assert dark_lift(rgb, out, 0.05) == pytest.approx(4.0)
+    assert dark_lift(np.full((2, 2, 3), 200, np.uint8), rgb, 0.05) is None
+
+
+def test_sie_row_and_its_figures(tiny, tmp_path):
+    from stages.baselines import SIE_ROW, SIEEnhancer
+    from stages.training import CheckpointError
+
+    ckpt = _sie_checkpoint(tmp_path / "sie.pt", offset=0.12)
+    c = build(BaselinesConfig, {"max_images": 2, "figure_frames": 1, "methods": ["none", "clahe"]}, "baselines")
+    out = run(c, tiny, tmp_path / "b", sie_checkpoint=ckpt)
+    rows = io.read_json(tmp_path / "b" / "enhancement.json")["methods"]
+    assert list(rows) == ["none", "clahe", SIE_ROW] and out["methods"] == rows
+    sie = rows[SIE_ROW]
+    # x <= 1 everywhere, so I / x never darkens: the dark regions get brighter, fewer pixels stay under-exposed
+    assert sie["dark_lift"] > 1.0 and sie["under"] < rows["none"]["under"]
+    assert 0 < sie["input_mean"] < sie["illumination_mean"] <= 1 and 0 < sie["ssim"] <= 1
+    assert rows["none"]["dark_lift"] == pytest.approx(1.0)
+    for name in ("sie.png", "illumination.png"):
+        assert io.read_png(tmp_path / "b" / name).shape[0] > 50, name
+    assert "| sie |" in (tmp_path / "b" / "enhancement.md").read_text()
+
+    reader = DatasetReader(tiny)
+    enhanced, x = SIEEnhancer(ckpt)(reader.rgb(*reader.split("night_test")[0]))
+    assert enhanced.dtype == np.uint8 and x.shape == enhanced.shape[:2] and 1e-4 <= x.min() and x.max() <= 1
+
+    # without the checkpoint: no SIE row and no SIE figures
+    run(c, tiny, tmp_path / "plain")
+    assert SIE_ROW not in io.read_json(tmp_path / "plain" / "enhancement.json")["methods"]
+    assert not (tmp_path / "plain" / "sie.png").exists()
+    with pytest.raises(CheckpointError, match="missing.pt"):
+        run(c, tiny, tmp_path / "c", sie_checkpoint=tmp_path / "missing.pt")

@@ -128,7 +128,7 @@ def test_report_run(pipeline):
                                                  ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"))
     assert row in text
     assert text.index("| good |") < text.index("| sanity_noisy_gt |")
-    for heading in ("(Table I)", "Headroom on night_test", "Are the differences real?", "(Table II)", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Classical enhancement"):
+    for heading in ("(Table I)", "Headroom on night_test", "Are the differences real?", "(Table II)", "Dense vs sparse", "Per exposure region", "Depth on day_test", "Enhancement: classical baselines and the pretrained SIE"):
         assert heading in text
     assert "| clahe |" in text and "![classical enhancement](../b/enhancement.png)" in text
     assert set(out["figures"]) == {"good", "sanity_noisy_gt", "sanity_ground_plane", "sanity_constant"}

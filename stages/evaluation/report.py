@@ -237,9 +237,10 @@ def enhancement_table(enhancement: Mapping) -> str:
     methods = enhancement.get("methods", {})
     if not methods:
         return "_No enhancement results._\n"
-    rows = [[m, v.get("psnr"), v.get("ssim"), v.get("under"), v.get("over"), v.get("mh_keep")]
+    rows = [[m, v.get("psnr"), v.get("ssim"), v.get("under"), v.get("over"), v.get("mh_keep"), v.get("dark_lift")]
             for m, v in methods.items()]
-    return markdown_table(["Method", "PSNR (dB)", "SSIM", "under share", "over share", "M_h keep share"], rows)
+    return markdown_table(["Method", "PSNR (dB)", "SSIM", "under share", "over share", "M_h keep share",
+                           "dark lift (x)"], rows)
 
 
 def protocol_summary(metrics: Mapping[str, dict], split: str, gt_kind: str) -> str:

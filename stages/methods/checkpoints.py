@@ -112,6 +112,17 @@ def load_sie(path: PathLike, cfg: TrainStageConfig) -> SIE:
     return sie
 
 
+def load_pretrained_sie(path: PathLike) -> tuple[SIE, TrainStageConfig]:
+    """A pretrain_sie checkpoint on its own: the SIE built from the config the checkpoint
+    stores (no params file needed) and that config (its ``data.height`` x ``data.width`` is
+    the resolution the SIE trained at)."""
+    file = resolve_checkpoint(path, "SIE checkpoint (stage pretrain_sie)")
+    cfg = without_weight_files(checkpoint_config(load_checkpoint(file), file))
+    if cfg.method != "sie":
+        raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not the SIE (expected stage pretrain_sie)")
+    return load_sie(file, cfg), cfg
+
+
 def load_denoiser(path: PathLike, cfg: TrainStageConfig) -> nn.Module:
     """The trained denoiser: a train_denoiser checkpoint, or a user's weight file."""
     file = resolve_checkpoint(path, "denoiser checkpoint (stage train_denoiser)")
