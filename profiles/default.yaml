@@ -1,5 +1,5 @@
-# The default profile: `make repro` on a laptop CPU (2 cores), the whole DAG in about
-# half an hour. Complete: every other profile is an overlay on this file.
+# The default profile: `make repro` on a laptop CPU (2 cores), the whole DAG with three seeds
+# per night method in about an hour. Complete: every other profile is an overlay on this file.
 data: {name: synthnight, dir: data/synthnight}
 raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
 night_methods: [md2, he, rnw, steps]
