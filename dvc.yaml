@@ -387,12 +387,13 @@ stages:
       bin/run-notebook notebooks/report.ipynb artifacts/notebooks/report.ipynb
       -p params_path params.yaml -p data_dir ${data.dir}
       -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
-      -p baselines_dir artifacts/baselines/${data.name} -p out_dir artifacts/report
+      -p baselines_dir artifacts/baselines/${data.name} -p out_dir artifacts/report -p runs_dir artifacts
     deps:
       - bin/run-notebook
       - notebooks/report.ipynb
       - stages/config.py
       - stages/datasets/schema.py
+      - stages/evaluation/curves.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -402,9 +403,14 @@ stages:
       - stages/io.py
       - stages/pipeline.py
       - stages/report.py
+      - stages/training
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
       - artifacts/baselines/${data.name}/enhancement.json
+      # the learning curves; each night run's curves come with its checkpoint, whose scores
+      # are in artifacts/metrics above
+      - artifacts/train_day/dvclive/plots/metrics
+      - artifacts/pretrain_sie/dvclive/plots/metrics
     params:
       - report
     outs:

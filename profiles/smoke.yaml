@@ -32,8 +32,10 @@ train_night:
     engine: {max_steps: 2}
   steps_denoise:
     engine: {max_steps: 2}
-# one seed keeps the smoke DAG short (the experiment tests add a second)
+# one seed and three night methods keep the smoke DAG short (he is md2 on HE inputs: its
+# preprocessing is unit-tested, and the DAG adds nothing for it)
 seeds: [1024]
+night_methods: [md2, rnw, steps]
 # the smoke DAG runs the denoised branch too (train_denoiser, train_night_denoised)
 denoised_night_methods: [steps_denoise]
 baselines: {figure_frames: 1}

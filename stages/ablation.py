@@ -24,9 +24,8 @@ import numpy as np
 
 from stages import io
 from stages.config import ConfigError, read_params
+from stages.evaluation.curves import draw_curves
 from stages.pipeline import DAY_CHECKPOINT, check_top_level, load_stage_config, run_stage
-
-CURVE_METRICS = ("val/abs_rel", "train/loss")  # the first one a run has logged is drawn
 
 
 def run(
@@ -111,36 +110,3 @@ def ablation_table(runs: Mapping[str, Mapping[int, Mapping[str, Any]]], metrics:
             out.append(f"| {variant} | {len(by_seed)} | " + " | ".join(cells) + " |\n")
         out.append("\n")
     return "".join(out)
-
-
-def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.PathLike):
-    """One panel: the first of :data:`CURVE_METRICS` each run logged, against the step, one
-    colour per variant and one line per seed. Returns the figure (also saved to ``path``)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from stages.training.tracking import read_history
-
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    drawn = set()
-    for i, (variant, by_seed) in enumerate(live_dirs.items()):
-        for j, (seed, live) in enumerate(by_seed.items()):
-            for metric in CURVE_METRICS:
-                try:
-                    history = read_history(live, metric)
-                except FileNotFoundError:
-                    continue
-                steps, values = zip(*history)
-                ax.plot(steps, values, color=f"C{i}", alpha=0.9 if j == 0 else 0.5,
-                        label=f"{variant} ({metric})" if j == 0 else None)
-                drawn.add(metric)
-                break
-    ax.set_xlabel("step")
-    ax.set_ylabel(" / ".join(sorted(drawn)) or "nothing logged")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    with io.atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    return fig

@@ -205,12 +205,12 @@ SPECS: tuple[NotebookSpec, ...] = (
         title="Report",
         purpose="The comparison table in the shape of the paper's Table I, dense vs sparse GT, "
         "per-region errors, the enhancement table, and a figure grid per method.",
-        inputs="metrics, saved predictions, baselines, section `report`",
+        inputs="metrics, saved predictions, baselines, the training runs' curves, section `report`",
         outputs="`artifacts/report/results.md`, `artifacts/report/figures/`",
         section="report",
         paths={"metrics_dir": "artifacts/metrics/synthnight", "baselines_dir": "artifacts/baselines/synthnight",
                "data_dir": "data/synthnight", "out_dir": "artifacts/report",
-               "predictions_dir": "artifacts/predictions/synthnight"},
+               "predictions_dir": "artifacts/predictions/synthnight", "runs_dir": "artifacts"},
         display=(
             _markdown_file_cell("Path(out_dir) / 'results.md'"),
             "from IPython.display import Image, display\nfrom pathlib import Path\n"

@@ -25,6 +25,7 @@ import torch
 
 from stages import io
 from stages.datasets.schema import DatasetReader
+from stages.evaluation import curves
 from stages.evaluation import report as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
 from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
@@ -126,6 +127,33 @@ def method_figure(cfg: ReportConfig, method: str, data: Mapping, frames, reader:
     return True
 
 
+def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) -> str:
+    """The "Learning curves" section: validation curves of the day prior and the SIE
+    (``runs_dir/{train_day,pretrain_sie}/dvclive``) and of every seeded night run of
+    ``metrics`` (``runs_dir/train_night/<variant>/seed<seed>/dvclive``), drawn to
+    ``fig_dir/curves_{day,sie,night}.png``, and the flattening table of all of them."""
+    # the day prior and the SIE are single runs (no seed matrix): seed None
+    prior = {name: {None: runs_dir / stage / "dvclive"} for name, stage in (("day", "train_day"), ("sie", "pretrain_sie"))
+             if (runs_dir / stage / "dvclive").is_dir()}
+    night = {name: {int(s): runs_dir / "train_night" / name / f"seed{s}" / "dvclive" for s in data["seeds"]}
+             for name, data in metrics.items() if data.get("seeds")}
+    out = ["\n## Learning curves\n",
+           "Validation after every `val_every` steps (AbsRel on the run's validation split for depth runs, "
+           f"the SIE loss for the SIE); a run has flattened when its last two validations differ by at most "
+           f"{100 * curves.FLAT_TOLERANCE:g}%. The day prior is selected on its validation split, every night "
+           "run on night_val.\n\n"]
+    figures = [(name, {name: runs}, title) for name, runs, title in
+               (("day", prior.get("day"), "day prior (train_day)"), ("sie", prior.get("sie"), "SIE pretraining"))]
+    figures.append(("night", night, "night runs, one line per seed"))
+    for name, runs, title in figures:
+        if runs and all(runs.values()):
+            path = fig_dir / f"curves_{name}.png"
+            curves.draw_curves(runs, path, title=title)
+            out.append(f"![learning curves: {title}](figures/{path.name})\n\n")
+    out.append(curves.flattening_table({**prior, **night}))
+    return "".join(out)
+
+
 def run(
     cfg: ReportConfig,
     metrics_dir: str | os.PathLike,
@@ -134,6 +162,7 @@ def run(
     out_dir: str | os.PathLike,
     predictions: Mapping[str, Callable] | None = None,
     predictions_dir: str | os.PathLike | None = None,
+    runs_dir: str | os.PathLike | None = None,
 ) -> dict:
     """Write ``results.md`` and ``figures/<method>.png`` in ``out_dir``.
 
@@ -145,6 +174,9 @@ def run(
         out_dir: output folder (created).
         predictions: method -> predict_fn used for the figures (overrides saved files).
         predictions_dir: the evaluate stage's saved predictions, or None.
+        runs_dir: the training stages' root (artifacts/): with it, the learning curves of
+            the day prior, the SIE and every night run of the metrics files (their seeds) go
+            to ``figures/curves_*.png`` with the table of which have flattened.
 
     Returns:
         {"results": path of results.md, "methods": [names], "figures": {method: path},
@@ -209,6 +241,9 @@ def run(
     else:
         notes.append(f"no enhancement.json in {baselines_dir}")
         parts.append("_The baselines stage's enhancement.json was not found._\n")
+
+    if runs_dir is not None:
+        parts.append(learning_curves(metrics, Path(runs_dir), out_dir / "figures"))
 
     parts.append(f"\n## Figures ({cfg.split})\n")
     frames = _figure_frames(cfg, reader, pred_dir)

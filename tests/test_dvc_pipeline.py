@@ -312,7 +312,7 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert per_image["seed"] == 1024 and {"seq", "frame", "abs_rel"} <= set(rows[0])
     assert len(rows) == metrics["night_test"]["dense"]["protocol"]["n_images"]
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
-    assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "md2", "he", "rnw", "steps", "steps_denoise"}
+    assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "md2", "rnw", "steps", "steps_denoise"}
     assert (repo / "artifacts/train_day/dvclive/plots/metrics").is_dir()
     # every night method's saved predictions reach the report's figures
     index = json.loads((repo / "artifacts/predictions/synthnight/index.json").read_text())
@@ -321,6 +321,10 @@ def test_smoke_dag_end_to_end(smoke_repo):
         assert list((repo / "artifacts/predictions/synthnight" / method).glob("*.npy")), method
         assert (repo / f"artifacts/report/figures/{method}.png").is_file(), method
     assert "no predictions to draw" not in results
+    # the learning curves of the day prior, the SIE and every night run, with the flattening table
+    assert "## Learning curves" in results and "| steps | 1024 | val/abs_rel |" in results and "| day | - |" in results
+    for name in ("day", "sie", "night"):
+        assert (repo / f"artifacts/report/figures/curves_{name}.png").is_file(), name
     for stage in ("generate", "baselines", "train_day", "train_night_steps_seed1024", "train_denoiser",
                   "train_night_steps_denoise_seed1024", "score_steps_seed1024", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage
@@ -339,13 +343,15 @@ def test_smoke_dag_end_to_end(smoke_repo):
 
 @pytest.mark.slow
 def test_documented_sweep_commands(smoke_repo):
-    """README's sweep, verbatim (but for the venv path): queue two values, run the queue,
-    compare the experiments in a table and their curves."""
+    """README's sweep (but for the venv path, and one value where README queues two, which
+    only doubles the time): queue, run the queue, compare the experiments in a table and
+    their curves. Thanks to the run-cache, the queued experiment re-runs only train_night
+    steps and what follows it."""
     repo, _, _ = smoke_repo
     _git(repo, "add", "-A")
     _git(repo, "commit", "-qm", "baseline run")
     dvc = str(BIN / "dvc")
-    _run([dvc, "exp", "run", "--queue", "-S", "train_night.steps.mask=mh,none"], repo)
+    _run([dvc, "exp", "run", "--queue", "-S", "train_night.steps.mask=mh"], repo)
     # DVC's queue worker runs `dvc` from PATH (README says so): the one command that needs it
     subprocess.run([dvc, "queue", "start", "--jobs", "1"], cwd=repo, check=True, capture_output=True,
                    env={**_env(), "PATH": f"{BIN}{os.pathsep}{_env()['PATH']}"})
@@ -360,10 +366,12 @@ def test_documented_sweep_commands(smoke_repo):
     assert "train_night.steps.mask" in header and "steps.abs_rel" in header and "/" not in header, table
     column = header.split("|").index(next(c for c in header.split("|") if "train_night.steps.mask" in c))
     values = {ln.split("|")[column].strip() for ln in body}
-    assert {"mh", "none", "muc"} <= values, table
+    assert {"mh", "muc"} <= values, table
     exps = _run([dvc, "exp", "ls", "--name-only"], repo).split()
-    assert len(exps) >= 2, exps
-    plots = _run([dvc, "plots", "diff", *exps[:2], "--json"], repo)
+    assert len(exps) == 1, exps
+    log = _run([dvc, "queue", "logs", exps[0]], repo, check=False)
+    assert "Running stage 'train_night@steps-1024'" in log and "Running stage 'train_day'" not in log, log[-3000:]
+    plots = _run([dvc, "plots", "diff", "HEAD", exps[0], "--json"], repo)
     assert "train_night/steps/seed1024/dvclive/plots/metrics" in plots, plots[:2000]
 
 

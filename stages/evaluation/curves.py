@@ -1,0 +1,103 @@
+"""Learning curves of training runs, read from their DVCLive histories: the figure, and the
+table that says whether each run's validation curve has flattened.
+
+A run is a DVCLive folder (``<run>/dvclive``, as :mod:`stages.train` writes it); runs are
+given as ``{variant: {seed: live_dir}}`` so that the seeds of one variant share a colour (seed
+None for a run outside the seed matrix, such as the day prior).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping
+
+from stages import io
+from stages.training.tracking import read_history
+
+#: the first of these a run has logged is drawn (validation AbsRel for depth runs)
+CURVE_METRICS = ("val/abs_rel", "val/loss", "train/loss")
+#: a curve has flattened when its last two validations differ by at most this share
+FLAT_TOLERANCE = 0.02
+
+
+def first_history(live_dir: str | os.PathLike, metrics: tuple[str, ...] = CURVE_METRICS
+                  ) -> tuple[str, list[tuple[int, float]]] | None:
+    """(metric, [(step, value), ...]) of the first of ``metrics`` the run logged, else None."""
+    for metric in metrics:
+        try:
+            return metric, read_history(live_dir, metric)
+        except FileNotFoundError:
+            continue
+    return None
+
+
+def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.PathLike, title: str = "",
+                metrics: tuple[str, ...] = CURVE_METRICS):
+    """One panel: each run's first logged metric of ``metrics`` against the step, one colour
+    per variant and one line per seed (the first seed solid). Saves ``path`` (PNG,
+    atomically) and returns the figure."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    drawn = set()
+    for i, (variant, by_seed) in enumerate(live_dirs.items()):
+        for j, (seed, live) in enumerate(by_seed.items()):
+            found = first_history(live, metrics)
+            if found is None:
+                continue
+            metric, history = found
+            steps, values = zip(*history)
+            ax.plot(steps, values, color=f"C{i % 10}", alpha=0.9 if j == 0 else 0.45, marker="o", ms=2.5,
+                    label=f"{variant} ({metric})" if j == 0 else None)
+            drawn.add(metric)
+    ax.set_xlabel("step")
+    ax.set_ylabel(" / ".join(sorted(drawn)) or "nothing logged")
+    if title:
+        ax.set_title(title, fontsize=10)
+    if drawn:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    with io.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return fig
+
+
+def flattening(history: list[tuple[int, float]], tolerance: float = FLAT_TOLERANCE) -> dict | None:
+    """The last two points of a validation curve and whether they agree within
+    ``tolerance`` (relative to the earlier one); None with fewer than two points.
+
+    Returns:
+        {"steps": (s_prev, s_last), "values": (v_prev, v_last), "change": (v_last - v_prev) /
+        |v_prev|, "flat": bool}.
+    """
+    if len(history) < 2:
+        return None
+    (s0, v0), (s1, v1) = history[-2], history[-1]
+    change = (v1 - v0) / abs(v0) if v0 else float("inf")
+    return {"steps": (s0, s1), "values": (v0, v1), "change": change, "flat": abs(change) <= tolerance}
+
+
+def flattening_table(live_dirs: Mapping[str, Mapping[int, Path]], metrics: tuple[str, ...] = CURVE_METRICS,
+                     tolerance: float = FLAT_TOLERANCE) -> str:
+    """Markdown: per run, the metric, its last two validations, their relative change and
+    "yes" when it is within ``tolerance``."""
+    from stages.evaluation.report import fmt, markdown_table
+
+    rows = []
+    for variant, by_seed in live_dirs.items():
+        for seed, live in by_seed.items():
+            found = first_history(live, metrics)
+            flat = flattening(found[1], tolerance) if found else None
+            if flat is None:
+                rows.append([variant, "-" if seed is None else seed, found[0] if found else "-", "-", "-", "-", "fewer than 2 points"])
+                continue
+            (s0, s1), (v0, v1) = flat["steps"], flat["values"]
+            rows.append([variant, "-" if seed is None else seed, found[0], f"{fmt(v0)} (step {s0})", f"{fmt(v1)} (step {s1})",
+                         f"{100 * flat['change']:+.1f}%", "yes" if flat["flat"] else "no"])
+    if not rows:
+        return "_No training curves found._\n"
+    return markdown_table(["Run", "seed", "metric", "second-last", "last", "change",
+                           f"flattened (within {100 * tolerance:g}%)"], rows)

@@ -1,0 +1,55 @@
+"""Learning curves from DVCLive histories (stages/evaluation/curves.py) and the report's
+"Learning curves" section."""
+import pytest
+
+from stages import io
+from stages.evaluation import curves
+
+
+def write_history(live, metric: str, points):
+    """A DVCLive-style TSV: <live>/plots/metrics/<metric>.tsv with columns step, <name>."""
+    name = metric.rsplit("/", 1)[-1]
+    rows = "".join(f"{s}\t{v}\n" for s, v in points)
+    io.write_text(live / "plots" / "metrics" / f"{metric}.tsv", f"step\t{name}\n{rows}")
+    return live
+
+
+def test_flattening_is_the_relative_change_of_the_last_two_points():
+    flat = curves.flattening([(40, 0.40), (80, 0.300), (120, 0.297)])
+    assert flat["steps"] == (80, 120) and flat["change"] == pytest.approx(-0.01) and flat["flat"]
+    rising = curves.flattening([(40, 0.30), (80, 0.315)])
+    assert rising["change"] == pytest.approx(0.05) and not rising["flat"]
+    assert curves.flattening([(40, 0.3)]) is None
+    assert curves.flattening([(1, 1.0), (2, 1.03)], tolerance=0.05)["flat"]
+
+
+def test_table_and_figure_over_variants_and_seeds(tmp_path):
+    a = write_history(tmp_path / "a1", "val/abs_rel", [(40, 0.32), (80, 0.30), (120, 0.299)])
+    b = write_history(tmp_path / "a2", "val/abs_rel", [(40, 0.32), (80, 0.30), (120, 0.28)])
+    sie = write_history(tmp_path / "sie", "val/loss", [(50, 0.5), (100, 0.45)])
+    one = write_history(tmp_path / "one", "val/abs_rel", [(40, 0.3)])
+    runs = {"md2": {1024: a, 1: b}, "sie": {None: sie}, "rnw": {2: one}, "none": {3: tmp_path / "missing"}}
+    table = curves.flattening_table(runs)
+    assert "| md2 | 1024 | val/abs_rel | 0.300 (step 80) | 0.299 (step 120) | -0.3% | yes |" in table
+    assert "| md2 | 1 | val/abs_rel | 0.300 (step 80) | 0.280 (step 120) | -6.7% | no |" in table
+    assert "| sie | - | val/loss | 0.500 (step 50) | 0.450 (step 100) | -10.0% | no |" in table
+    assert "| rnw | 2 | val/abs_rel | - | - | - | fewer than 2 points |" in table
+    assert "| none | 3 | - |" in table
+    curves.draw_curves(runs, tmp_path / "c.png", title="t")
+    assert io.read_png(tmp_path / "c.png").shape[0] > 100
+
+
+def test_report_section_reads_the_runs_of_the_metrics_files(tmp_path):
+    from stages.report import learning_curves
+
+    runs = tmp_path / "artifacts"
+    write_history(runs / "train_day" / "dvclive", "val/abs_rel", [(100, 0.33), (200, 0.30)])
+    for seed in (1024, 1):
+        write_history(runs / "train_night" / "steps" / f"seed{seed}" / "dvclive", "val/abs_rel",
+                      [(40, 0.31), (80, 0.30)])
+    metrics = {"steps": {"seeds": [1024, 1]}, "day": {"kind": "method"}, "sanity_constant": {"kind": "sanity"}}
+    text = learning_curves(metrics, runs, tmp_path / "figures")
+    assert "figures/curves_day.png" in text and "figures/curves_night.png" in text
+    assert "curves_sie" not in text  # no SIE run under runs_dir
+    assert "| steps | 1024 |" in text and "| steps | 1 |" in text and "| day | - |" in text
+    assert (tmp_path / "figures" / "curves_night.png").is_file()
