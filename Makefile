@@ -42,12 +42,15 @@ repro: $(STAMP)
 # + M_uc, + M_uc + denoise) beside MD2 and RNW, each with every seed of `seeds`, as one DVC
 # experiment in the workspace; artifacts/report/results.md then holds the ablation table with
 # paired intervals (`dvc exp show --md` compares it with other experiments).
+# ABLATION_SEEDS (e.g. '[1024,1]') replaces `seeds` for this experiment; empty keeps params.yaml's.
 ABLATION_METHODS ?= [md2,he,rnw,steps_separate,steps_nomask,steps_mh,steps]
 ABLATION_DENOISED ?= [steps_denoise]
+ABLATION_SEEDS ?=
 ablations: $(STAMP)
 	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
 	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
-	$(VENV)/bin/dvc exp run -S 'night_methods=$(ABLATION_METHODS)' -S 'denoised_night_methods=$(ABLATION_DENOISED)'
+	$(VENV)/bin/dvc exp run -S 'night_methods=$(ABLATION_METHODS)' -S 'denoised_night_methods=$(ABLATION_DENOISED)' \
+	  $(if $(ABLATION_SEEDS),-S 'seeds=$(ABLATION_SEEDS)')
 
 test: $(STAMP)
 	$(PY) -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
