@@ -118,7 +118,15 @@ baselines:
   max_images: 0
   figure_frames: 3
 train_common:
+  # every key a trained stage reads is set here or in the stage's own section (tests/test_config.py
+  # checks it), so no dataclass default decides a DAG run unseen; the sections below override
+  method: md2
   init: day
+  input_enhancement: none
+  mask: none
+  joint: true
+  sie_init: pretrained
+  denoise: false
   model:
     encoder_layers: 18
     encoder_width: 0.5
@@ -128,6 +136,8 @@ train_common:
     min_depth: 0.1
     max_depth: 100.0
     pose_init_translation: [0.0, 0.0, -0.1]
+    imagenet_weights: ''
+    pose_imagenet_weights: ''
     # the untrained depth net's prediction, consistent with that initial motion: SynthNight's
     # median depth is ~13 m for ~0.85 m of motion per frame (ratio ~15), so 0.1 m <-> 1.5 m. The
     # released sigmoid(0) start (0.2 m) collapses to the far end of the range (docs/diagnostics.md)
@@ -135,22 +145,34 @@ train_common:
     disc_width: 0.5
     pool_size: 50
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9, mask_p: 5.0,
-    mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98}
+    mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, mask_lb_floor: 0.92, mh_low: 20.0,
+    mh_high: 200.0, static_mask: false}
   data:
     height: 64
     width: 192
     frame_ids: [0, -1, 1]
     augment: false
     max_val_images: 24
+    train_split: night_train
+    val_split: night_val
+    day_split: day_train
+    val_gt: auto
+    val_views: frames
+  enhancement: {he_mode: luma, clahe_clip_limit: 2.0, clahe_grid: 8, mcie_clip_ratio: 0.004}
   # train_frames target: stages 2-3 and the SIE loss on frame 0 only. init_offset and
   # smooth_value_scale: the SIE starts near its input and its smoothness follows the image's edges,
   # so that its illumination tracks the input instead of saturating at 1 (docs/diagnostics.md;
   # the paper profiles keep the released 0.5 and 1)
-  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target, init_offset: 0.12, smooth_value_scale: 255.0}
-  denoiser: {width: 16, num_blocks: 2}
+  sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target, init_offset: 0.12, smooth_value_scale: 255.0,
+    illumination_channels: 1, calibration_channels: 16, calibration_blocks: 3, fidelity_weight: 0.5, smooth_weight: 1.0,
+    smooth_sigma: 10.0, crop_size: 0}
+  denoiser: {width: 16, num_blocks: 2, channels: 3, train_stride: 5, test_stride: 2, refine_steps: 0, refine_prob: 0.16,
+    crop_size: 0, lr: 0.001, weight_decay: 0.0, init_weights: '', init_weights_key: ''}
   unit: steps
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 120, device: auto,
-    deterministic: true, ckpt_every: 40, val_every: 40, log_every: 10}
+    deterministic: true, ckpt_every: 40, val_every: 40, log_every: 10, optimizer: adam, weight_decay: 0.0,
+    betas: [0.9, 0.999], step_at: [], gamma: 0.5, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
+    amp: false, max_bad_steps: 5}
 train_day:
   method: md2
   init: scratch
@@ -242,3 +264,7 @@ report:
   figure_frames: 3
   colormap: magma
   error_max: 0.5
+  comparisons: [[steps, rnw], [rnw, md2], [steps, md2], [he, md2]]
+  ablation: [[RNW, rnw], [separate SIE, steps_separate], [joint SIE, steps_nomask], [joint + M_h, steps_mh],
+    [joint + M_uc, steps], [joint + M_uc + denoise, steps_denoise]]
+  night_floor: md2

@@ -245,6 +245,23 @@ def to_dict(cfg: Any) -> dict:
     return plain(cfg)
 
 
+def unset_keys(cls: type, data: Mapping[str, Any] | None) -> list[str]:
+    """Dotted names of the leaf fields of config dataclass ``cls`` (nested dataclasses
+    recursed into, e.g. ``engine.lr``) that ``data`` does not set, in field order: the keys a
+    build would take from the dataclass defaults."""
+    hints = typing.get_type_hints(cls)
+    missing: list[str] = []
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        present = isinstance(data, Mapping) and f.name in data
+        if dataclasses.is_dataclass(tp):
+            sub = data[f.name] if present else None
+            missing += [f"{f.name}.{k}" for k in unset_keys(tp, sub)]
+        elif not present:
+            missing.append(f.name)
+    return missing
+
+
 def describe(cls: type) -> str:
     """One line per field: name, type, default, constraints, help."""
     lines = []

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from stages.config import ConfigError, InputError, build, deep_merge, read_params
+from stages.config import ConfigError, InputError, build, deep_merge, read_params, unset_keys
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,35 @@ def spec(stage: str) -> StageSpec:
     return STAGES[stage]
 
 
+def config_class(stage: str) -> type:
+    """The stage's config dataclass."""
+    s = spec(stage)
+    return getattr(importlib.import_module(s.module), s.config_class)
+
+
+def merged_sections(stage: str, params: Mapping[str, Any], params_path: str | os.PathLike = "<params>",
+                    variant: str | None = None) -> tuple[list[str], dict]:
+    """(the section names, their merge in order) that configure ``stage``; ConfigError for
+    an unknown top-level section, a missing section or a missing variant."""
+    check_top_level(params, params_path)
+    merged: dict = {}
+    names = []
+    for section in spec(stage).sections:
+        if "{variant}" in section:
+            if not variant:
+                raise ConfigError(f"stage {stage!r} needs a variant (one of {sorted(params.get('train_night', {}))})")
+            section = section.format(variant=variant)
+        names.append(section)
+        merged = deep_merge(merged, _section(params, section, params_path))
+    return names, merged
+
+
+def unset_stage_keys(stage: str, params: Mapping[str, Any], variant: str | None = None) -> list[str]:
+    """The keys of ``stage``'s config that ``params`` leaves to the dataclass defaults
+    (:func:`stages.config.unset_keys`); none for profiles/default.yaml, which is complete."""
+    return unset_keys(config_class(stage), merged_sections(stage, params, variant=variant)[1])
+
+
 def load_stage_config(
     stage: str,
     params_path: str | os.PathLike | Mapping[str, Any] = "params.yaml",
@@ -113,18 +142,9 @@ def load_stage_config(
         params, params_path = params_path, "<params>"
     else:
         params = read_params(params_path)
-    check_top_level(params, params_path)
-    merged: dict = {}
-    names = []
-    for section in s.sections:
-        if "{variant}" in section:
-            if not variant:
-                raise ConfigError(f"stage {stage!r} needs a variant (one of {sorted(params.get('train_night', {}))})")
-            section = section.format(variant=variant)
-        names.append(section)
-        merged = deep_merge(merged, _section(params, section, params_path))
+    names, merged = merged_sections(stage, params, params_path, variant)
     merged = deep_merge(merged, overrides)
-    cls = getattr(importlib.import_module(s.module), s.config_class)
+    cls = config_class(stage)
     if seed is not None:
         import dataclasses
 

@@ -55,6 +55,25 @@ def test_every_profile_validates_every_stage(name):
             assert cfg is not None
 
 
+def test_default_profile_sets_every_key_every_stage_reads():
+    # profiles/default.yaml calls itself complete: no DAG run may take a value from a dataclass
+    # default that the profile does not show (the engine's lr 1e-4 against the profile's 2e-4)
+    params = profiles.render("default")
+    for stage in pipeline.STAGES:
+        variants = list(params["train_night"]) if stage == "train_night" else [None]
+        for variant in variants:
+            assert pipeline.unset_stage_keys(stage, params, variant) == [], (stage, variant)
+
+
+def test_unset_keys_names_nested_fields():
+    params = profiles.render("default")
+    del params["train_common"]["engine"]["lr"]
+    del params["train_common"]["sie"]
+    missing = pipeline.unset_stage_keys("train_night", params, "steps")
+    assert "engine.lr" in missing and "sie.lr" in missing and "sie.init_offset" in missing
+    assert "engine.max_steps" not in missing
+
+
 def test_profile_errors_are_clear(tmp_path):
     with pytest.raises(ConfigError, match="unknown profile 'nope'"):
         profiles.render("nope")

@@ -8,7 +8,10 @@ like the day prior), dropout (training RNG), a pool of past fakes drawn at rando
 from __future__ import annotations
 
 import hashlib
+import subprocess
+import sys
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -465,3 +468,21 @@ def test_deterministic_mode_is_switched_on_for_the_run_and_restored(tmp_path):
     # deterministic kernels, but no NaN-fill of every new tensor (a debugging aid that costs ~8%)
     assert seen == {"deterministic": True, "fill": False}
     assert (torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory) == before
+
+
+def test_deterministic_mode_does_not_import_the_compiler(tmp_path):
+    # torch.use_deterministic_algorithms imports torch._inductor (2.5-4 s per stage process)
+    # only to set the compiler's flag; the engine sets the eager flag alone (same kernels)
+    code = (
+        "import sys, torch\n"
+        "from stages.training.engine import set_deterministic_algorithms\n"
+        "set_deterministic_algorithms(True, warn_only=True)\n"
+        "assert torch.are_deterministic_algorithms_enabled()\n"
+        "assert torch.is_deterministic_algorithms_warn_only_enabled()\n"
+        "set_deterministic_algorithms(False, warn_only=False)\n"
+        "assert not torch.are_deterministic_algorithms_enabled()\n"
+        "print('inductor' if 'torch._inductor' in sys.modules else 'eager only')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parent.parent, check=True)
+    assert out.stdout.strip() == "eager only"

@@ -58,6 +58,7 @@ import logging
 import math
 import os
 import random
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Mapping
@@ -77,6 +78,21 @@ from stages.training.task import Task
 from stages.training.tracking import DvcLiveLogger, MetricLogger, NullLogger
 
 log = logging.getLogger(__name__)
+
+
+def set_deterministic_algorithms(mode: bool, warn_only: bool) -> None:
+    """``torch.use_deterministic_algorithms(mode, warn_only=warn_only)`` for eager code.
+
+    The public call also imports ``torch._inductor.config``, only to set the compiler's own
+    flag: 2.5-4 s per process on a 2-core host, a large share of a short training stage
+    (docs/performance.md). This project never compiles, so unless inductor is already loaded
+    (someone compiled in this process) only the eager flag is set; the kernels chosen are the
+    same either way.
+    """
+    if "torch._inductor.config" in sys.modules:
+        torch.use_deterministic_algorithms(mode, warn_only=warn_only)
+    else:
+        torch._C._set_deterministic_algorithms(mode, warn_only=warn_only)
 
 
 @dataclass(frozen=True)
@@ -509,7 +525,7 @@ class Trainer:
             if self.cfg.deterministic:
                 if info.device.type == "cuda":
                     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-                torch.use_deterministic_algorithms(True, warn_only=True)
+                set_deterministic_algorithms(True, warn_only=True)
                 torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
                 # Deterministic mode also NaN-fills every new tensor (a debugging aid against
                 # reads of uninitialised memory): about 6,000 fills and 8% of a STEPS step on
@@ -517,7 +533,7 @@ class Trainer:
                 torch.utils.deterministic.fill_uninitialized_memory = False
             return self._fit(info)
         finally:
-            torch.use_deterministic_algorithms(det_prev[0], warn_only=det_prev[1])
+            set_deterministic_algorithms(det_prev[0], warn_only=det_prev[1])
             torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = det_prev[2:4]
             torch.utils.deterministic.fill_uninitialized_memory = det_prev[4]
             dist_utils.shutdown(info)
