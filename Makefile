@@ -60,11 +60,11 @@ bench: $(STAMP)
 
 # Rewrite params.yaml from a profile (smoke | default | paper_nuscenes | paper_robotcar | paper_carla_epe).
 profile: $(STAMP)
-	$(PY) -m stages.profiles $(NAME)
+	$(PY) -m stages.tooling.profiles $(NAME)
 
-# Regenerate the stage notebooks from stages/notebooks.py (they are committed without outputs).
+# Regenerate the stage notebooks from stages/tooling/notebooks.py (they are committed without outputs).
 notebooks: $(STAMP)
-	$(PY) -m stages.notebooks
+	$(PY) -m stages.tooling.notebooks
 
 # A queued sweep of DVC experiments, e.g.
 #   make sweep SET='train_night.steps.mask=mh,none'

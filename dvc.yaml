@@ -28,10 +28,10 @@ stages:
       - stages/datasets/schema.py
       - stages/datasets/synthnight
       - stages/evaluation/regions.py
-      - stages/generate.py
+      - stages/dag/generate.py
       - stages/imaging.py
       - stages/io.py
-      - stages/pipeline.py
+      - stages/tooling/pipeline.py
     params:
       - generate
     outs:
@@ -48,7 +48,7 @@ stages:
       - bin/run-notebook
       - notebooks/baselines.ipynb
       - artifacts/pretrain_sie/checkpoints/best.pt
-      - stages/baselines.py
+      - stages/dag/baselines.py
       - stages/config.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
@@ -62,7 +62,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
+      - stages/tooling/pipeline.py
       - stages/training
       - ${data.dir}
     params:
@@ -93,8 +93,8 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
-      - stages/train.py
+      - stages/tooling/pipeline.py
+      - stages/dag/train.py
       - stages/training
       - ${data.dir}
     params:
@@ -127,8 +127,8 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
-      - stages/train.py
+      - stages/tooling/pipeline.py
+      - stages/dag/train.py
       - stages/training
       - ${data.dir}
     params:
@@ -169,8 +169,8 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
-      - stages/train.py
+      - stages/tooling/pipeline.py
+      - stages/dag/train.py
       - stages/training
       - ${data.dir}
       - artifacts/train_day/checkpoints/best.pt
@@ -205,8 +205,8 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
-      - stages/train.py
+      - stages/tooling/pipeline.py
+      - stages/dag/train.py
       - stages/training
       - ${data.dir}
     params:
@@ -248,8 +248,8 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
-      - stages/train.py
+      - stages/tooling/pipeline.py
+      - stages/dag/train.py
       - stages/training
       - ${data.dir}
       - artifacts/train_day/checkpoints/best.pt
@@ -285,7 +285,7 @@ stages:
       - stages/datasets/schema.py
       - stages/depth
       - stages/enhance
-      - stages/evaluate.py
+      - stages/dag/evaluate.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -293,7 +293,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
+      - stages/tooling/pipeline.py
       - stages/training
       - ${data.dir}
       - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
@@ -320,7 +320,7 @@ stages:
       - stages/datasets/schema.py
       - stages/depth
       - stages/enhance
-      - stages/evaluate.py
+      - stages/dag/evaluate.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -328,7 +328,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
+      - stages/tooling/pipeline.py
       - stages/training
       - ${data.dir}
       - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
@@ -356,7 +356,7 @@ stages:
       - stages/datasets/schema.py
       - stages/depth
       - stages/enhance
-      - stages/evaluate.py
+      - stages/dag/evaluate.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -364,7 +364,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
-      - stages/pipeline.py
+      - stages/tooling/pipeline.py
       - stages/training
       - ${data.dir}
       - artifacts/train_day/checkpoints/best.pt
@@ -401,8 +401,8 @@ stages:
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
-      - stages/pipeline.py
-      - stages/report.py
+      - stages/tooling/pipeline.py
+      - stages/dag/report.py
       - stages/training
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}

@@ -2,7 +2,7 @@
 
 Prints frames rendered per second (day, night, night + matched day, each with LiDAR; median
 time per frame) at the profile's resolution on one core, and the wall time and total CPU time
-of ``stages.generate.run`` on the profile, next to a baseline measured in the same run: the
+of ``stages.dag.generate.run`` on the profile, next to a baseline measured in the same run: the
 time to draw one frame's Gaussian noise (H x W x 3 float32) with numpy, so figures from noisy,
 shared machines can be compared as ratios.
 
@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from stages.config import build  # noqa: E402
 from stages.datasets.synthnight import looks  # noqa: E402
 from stages.datasets.synthnight.sequence import build_renderer  # noqa: E402
-from stages.generate import SMOKE, GenerateConfig, plan, run  # noqa: E402
+from stages.dag.generate import SMOKE, GenerateConfig, plan, run  # noqa: E402
 
 
 def baseline_seconds(height: int, width: int, repeats: int = 50) -> float:

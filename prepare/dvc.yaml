@@ -26,8 +26,8 @@ stages:
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py
-      - stages/pipeline.py
-      - stages/prepare_nuscenes.py
+      - stages/tooling/pipeline.py
+      - stages/dag/prepare_nuscenes.py
     params:
       - params.yaml:
           - prepare_nuscenes
@@ -50,8 +50,8 @@ stages:
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py
-      - stages/pipeline.py
-      - stages/prepare_robotcar.py
+      - stages/tooling/pipeline.py
+      - stages/dag/prepare_robotcar.py
     params:
       - params.yaml:
           - prepare_robotcar
@@ -74,8 +74,8 @@ stages:
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py
-      - stages/pipeline.py
-      - stages/prepare_carla_epe.py
+      - stages/tooling/pipeline.py
+      - stages/dag/prepare_carla_epe.py
     params:
       - params.yaml:
           - prepare_carla_epe

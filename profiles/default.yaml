@@ -268,3 +268,5 @@ report:
   ablation: [[RNW, rnw], [separate SIE, steps_separate], [joint SIE, steps_nomask], [joint + M_h, steps_mh],
     [joint + M_uc, steps], [joint + M_uc + denoise, steps_denoise]]
   night_floor: md2
+  # per-region intervals (the paper's Fig. 5): RNW, joint SIE, joint + M_uc
+  region_comparisons: [[rnw, md2], [steps_nomask, rnw], [steps, steps_nomask], [steps, rnw]]

@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     from fixtures_tiny import make_tiny_dataset
     from stages.config import build, deep_merge
     from stages.methods.config import TrainStageConfig
-    from stages.train import run
+    from stages.dag.train import run
 
     print(f"stages from {Path(stages.__file__).parent}")
 

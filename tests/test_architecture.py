@@ -1,11 +1,11 @@
-"""The package's layering (stages/architecture.py): no import goes up a layer, and the command
+"""The package's layering (stages/tooling/architecture.py): no import goes up a layer, and the command
 prints the layers, the upward edges (none), the stage table and the method table."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from stages import architecture
-from stages.architecture import Edge, layer_of, upward_edges
+from stages.tooling import architecture
+from stages.tooling.architecture import Edge, layer_of, upward_edges
 
 
 def test_no_package_imports_one_above_it():
@@ -18,7 +18,7 @@ def test_an_upward_edge_is_caught():
     fake = Edge("stages.datasets.triplets", "stages.evaluation.regions", Path("stages/datasets/triplets.py"), 40)
     down = Edge("stages.methods.steps", "stages.enhance.sie", Path("stages/methods/steps.py"), 1)
     assert upward_edges([fake, down]) == [fake]
-    assert layer_of("stages.imaging") == 0 and layer_of("stages.train") == architecture.TOP
+    assert layer_of("stages.imaging") == 0 and layer_of("stages.dag.train") == architecture.TOP
 
 
 def test_the_command_prints_no_upward_edge_and_the_tables(capsys):

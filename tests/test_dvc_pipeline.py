@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from stages import notebooks, pipeline, profiles
+from stages.tooling import notebooks, pipeline, profiles
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent

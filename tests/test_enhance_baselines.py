@@ -4,10 +4,10 @@ from skimage.metrics import peak_signal_noise_ratio
 
 from fixtures_tiny import make_tiny_dataset
 from stages import io
-from stages.baselines import METHODS, BaselinesConfig, enhance_image, mh_keep_share, run
+from stages.dag.baselines import METHODS, BaselinesConfig, enhance_image, mh_keep_share, run
 from stages.config import ConfigError, build
 from stages.datasets.schema import DatasetReader
-from stages.imaging import exposure_shares
+from stages.imaging import exposure_shares, luminance
 
 
 @pytest.fixture(scope="module")
@@ -105,18 +105,18 @@ def _sie_checkpoint(path, offset: float):
 
 
 def test_dark_lift_known_value():
-    from stages.baselines import dark_lift
+    from stages.dag.baselines import dark_lift
 
     rgb = np.full((2, 2, 3), 200, np.uint8)
     rgb[0, 0] = 5  # the one under-exposed pixel (luma 5/255 < 0.05)
     out = rgb.copy()
     out[0, 0] = 20
-    assert dark_lift(rgb, out, 0.05) == pytest.approx(4.0)
-    assert dark_lift(np.full((2, 2, 3), 200, np.uint8), rgb, 0.05) is None
+    assert dark_lift(luminance(rgb), out, 0.05) == pytest.approx(4.0)
+    assert dark_lift(luminance(np.full((2, 2, 3), 200, np.uint8)), rgb, 0.05) is None
 
 
 def test_sie_row_and_its_figures(tiny, tmp_path):
-    from stages.baselines import SIE_ROW, SIEEnhancer
+    from stages.dag.baselines import SIE_ROW, SIEEnhancer
     from stages.training import CheckpointError
 
     ckpt = _sie_checkpoint(tmp_path / "sie.pt", offset=0.12)

@@ -40,7 +40,7 @@ def test_table_and_figure_over_variants_and_seeds(tmp_path):
 
 
 def test_report_section_reads_the_runs_of_the_metrics_files(tmp_path):
-    from stages.report import learning_curves
+    from stages.dag.report import learning_curves
 
     runs = tmp_path / "artifacts"
     write_history(runs / "train_day" / "dvclive", "val/abs_rel", [(100, 0.33), (200, 0.30)])

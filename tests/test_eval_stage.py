@@ -4,7 +4,7 @@ import pytest
 from fixtures_tiny import make_tiny_dataset
 from stages import io
 from stages.config import ConfigError, build
-from stages.evaluate import EvaluateConfig, run
+from stages.dag.evaluate import EvaluateConfig, run
 from stages.evaluation.metrics import METRIC_NAMES
 
 SANITY = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
@@ -116,7 +116,7 @@ def test_empty_split_is_an_error_naming_the_file(tmp_path):
 
 
 def test_per_image_rows_pair_and_seeds_average(tmp_path):
-    from stages.evaluate import headline, mean_over_seeds
+    from stages.dag.evaluate import headline, mean_over_seeds
 
     root = make_tiny_dataset(tmp_path / "tiny")
     cfg = build(EvaluateConfig, {"max_images": 3, "save_predictions": 0}, "evaluate")
@@ -141,7 +141,7 @@ def test_per_image_rows_pair_and_seeds_average(tmp_path):
 
 def test_day_prior_is_also_scored_on_the_matched_day_views(tmp_path):
     from stages.datasets.schema import DatasetReader
-    from stages.evaluate import ORACLE_DAY_VIEWS
+    from stages.dag.evaluate import ORACLE_DAY_VIEWS
     from stages.evaluation.protocol import frame_batch
 
     root = make_tiny_dataset(tmp_path / "tiny", depth_cap_m=30.0)
@@ -170,7 +170,7 @@ def test_day_prior_is_also_scored_on_the_matched_day_views(tmp_path):
 def test_on_matched_day_views_swaps_the_frame_only_where_there_is_one():
     import torch
 
-    from stages.evaluate import on_matched_day_views
+    from stages.dag.evaluate import on_matched_day_views
 
     fn = on_matched_day_views(lambda batch: batch["color"])
     night, day = torch.zeros(1, 1, 3, 2, 2), torch.ones(1, 1, 3, 2, 2)

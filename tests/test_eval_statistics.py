@@ -78,3 +78,14 @@ def test_compare_methods_pairs_on_common_images_and_skips_absent_methods():
     assert d.difference == pytest.approx(0.02, abs=1e-6)
     with pytest.raises(KeyError, match="abs_rel"):
         per_image_values([{"seq": "s", "frame": "1"}])
+
+
+def test_per_image_values_of_a_region_leave_out_images_without_it():
+    from stages.evaluation.statistics import per_image_values
+
+    rows = [{"seq": "s", "frame": "0", "abs_rel": 0.3, "regions": {"under": {"abs_rel": 0.2}, "normal": {"abs_rel": 0.4}}},
+            {"seq": "s", "frame": "1", "abs_rel": 0.5, "regions": {"normal": {"abs_rel": 0.5}}}]
+    assert per_image_values(rows, "regions.under.abs_rel") == {"s/0": 0.2}
+    assert per_image_values(rows, "regions.normal.abs_rel") == {"s/0": 0.4, "s/1": 0.5}
+    with pytest.raises(KeyError, match="regions.under.rmse"):
+        per_image_values(rows, "regions.under.rmse")

@@ -13,8 +13,8 @@ from stages.methods import load_predictor
 from stages.methods.factory import build_task
 from stages.methods.registry import method_class
 from stages.methods.sie_md2 import SIEMonodepth2Task
-from stages.profiles import render
-from stages.pipeline import load_stage_config
+from stages.tooling.profiles import render
+from stages.tooling.pipeline import load_stage_config
 from stages.training import CheckpointError, Trainer, save_checkpoint
 from stages.training.checkpoint import FORMAT
 from test_methods_config import TinyTriplets, batch, tiny_cfg

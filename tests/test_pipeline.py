@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from stages import notebooks, pipeline, profiles
+from stages.tooling import notebooks, pipeline, profiles
 from stages.config import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -12,11 +12,12 @@ import pytest
 import torch
 
 from fixtures_tiny import make_tiny_dataset
-from stages import io, train
+from stages import io
+from stages.dag import train
 from stages.config import ConfigError, build, deep_merge
 from stages.methods.config import TrainStageConfig
 from stages.methods.predictor import load_predictor
-from stages.predict import PredictError, collect_inputs, colorize_depth, main, predict
+from stages.apps.predict import PredictError, collect_inputs, colorize_depth, main, predict
 from stages.training import CheckpointError
 from stages.training.checkpoint import FORMAT
 

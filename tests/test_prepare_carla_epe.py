@@ -11,7 +11,7 @@ from fixtures_native import carla_depth, encode_carla_depth, make_carla_epe
 from stages.config import ConfigError, build
 from stages.datasets import carla_epe as ce
 from stages.datasets.schema import DatasetReader
-from stages.prepare_carla_epe import PrepareCarlaEpeConfig, output_intrinsics, run
+from stages.dag.prepare_carla_epe import PrepareCarlaEpeConfig, output_intrinsics, run
 
 # native 192x108 -> 96x54 -> centre crop 64x32 at (16, 11)
 SMALL = {"resize_width": 96, "resize_height": 54, "width": 64, "height": 32}

@@ -24,7 +24,7 @@ from fixtures_native import (  # noqa: E402
 from stages.config import ConfigError, build  # noqa: E402
 from stages.datasets import nuscenes as nk  # noqa: E402
 from stages.datasets.schema import DatasetReader, SchemaError  # noqa: E402
-from stages.prepare_nuscenes import PrepareNuScenesConfig, run  # noqa: E402
+from stages.dag.prepare_nuscenes import PrepareNuScenesConfig, run  # noqa: E402
 
 DAY_TEST = "n015-2018-07-24-11-13-19+0800__CAM_FRONT__1532402328112460"
 NIGHT_TEST = "n015-2018-11-14-19-09-14+0800__CAM_FRONT__1542194195912460"

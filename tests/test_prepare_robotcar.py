@@ -9,7 +9,7 @@ from stages.config import ConfigError, build
 from stages.datasets import robotcar as rc
 from stages.datasets import splits
 from stages.datasets.schema import DatasetReader
-from stages.prepare_robotcar import PrepareRobotCarConfig, run
+from stages.dag.prepare_robotcar import PrepareRobotCarConfig, run
 
 DAY, NIGHT = splits.ROBOTCAR_SESSIONS
 LIMITS = {"max_chunks": 2, "max_frames_per_chunk": 4, "max_test_images": 3, "night_val_count": 1}

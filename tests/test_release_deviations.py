@@ -10,8 +10,8 @@ import torch
 
 from stages.enhance.masks import bridge_bounds, bridge_mask
 from stages.enhance.sie import SIE, SIEConfig, sie_loss, smoothness_loss
-from stages.pipeline import load_stage_config
-from stages.profiles import render
+from stages.tooling.pipeline import load_stage_config
+from stages.tooling.profiles import render
 
 
 # ----------------------------------------------------------------------------- M_uc

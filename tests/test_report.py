@@ -2,11 +2,12 @@ import numpy as np
 import pytest
 
 from fixtures_tiny import make_tiny_dataset
-from stages import baselines, evaluate, io
+from stages.dag import baselines, evaluate
+from stages import io
 from stages.config import ConfigError, build
 from stages.evaluation import report as rep
 from stages.evaluation.metrics import DepthProtocol
-from stages.report import ReportConfig, run
+from stages.dag.report import ReportConfig, run
 
 
 def fake_result(abs_rel, cap=40.0, kind="dense"):
@@ -105,6 +106,24 @@ def test_seed_spread_headroom_and_significance_tables():
                              [("MD2", "md2"), ("missing", "steps_mh"), ("STEPS", "steps")]).splitlines()
     assert abl[2] == "| MD2 | md2 | 0.300 | - |"
     assert abl[3] == "| STEPS | steps | 0.200 ± 0.010 | -0.050 [-0.050, -0.050] |"
+
+
+def test_region_significance_table_pairs_each_region_on_its_images():
+    def runs(under_shift, seeds):
+        rows = []
+        for i in range(40):
+            regions = {"normal": {"abs_rel": 0.3 + 0.01 * (i % 3)}}
+            if i % 2 == 0:  # the under-exposed region has GT in half of the images
+                regions["under"] = {"abs_rel": 0.2 + 0.02 * (i % 5) + under_shift}
+            rows.append({"seq": "s", "frame": f"{i:03d}", "abs_rel": 0.3, "regions": regions})
+        return {"seeds": {str(k): {"night_test": {"dense": rows}} for k in seeds}}
+
+    per_image = {"rnw": runs(0.04, [1, 2]), "steps": runs(0.0, [1, 2])}
+    table = rep.region_significance_table(per_image, "night_test", "dense", [("steps", "rnw"), ("steps", "steps_nomask")])
+    assert "| steps - rnw | under | -0.040 [-0.040, -0.040] | 20 |" in table
+    assert "| steps - rnw | normal | +0.000 [+0.000, +0.000] not significant | 40 |" in table
+    assert "over" not in table and "steps_nomask" not in table
+    assert "No per-image region" in rep.region_significance_table(per_image, "night_test", "dense", [("rnw", "md2")])
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages import generate
+from stages.dag import generate
 from stages.config import ConfigError, build, load
 from stages.datasets import schema
-from stages.generate import GenerateConfig, plan, smoke_config
+from stages.dag.generate import GenerateConfig, plan, smoke_config
 
 TINY = dict(day_train_sequences=1, night_train_sequences=1, night_val_sequences=1, night_test_sequences=1,
             day_test_sequences=1, train_frames=4, eval_frames=3, height=32, width=96)

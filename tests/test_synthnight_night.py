@@ -11,7 +11,7 @@ from stages.datasets import realism
 from stages.datasets.synthnight import camera, looks
 from stages.datasets.synthnight.sequence import build_renderer
 from stages.imaging import luminance
-from stages.generate import GenerateConfig, plan, smoke_config
+from stages.dag.generate import GenerateConfig, plan, smoke_config
 
 
 def _night_jobs(cfg):

@@ -10,10 +10,10 @@ import torch
 from stages.config import build, deep_merge
 from stages.datasets.schema import SchemaError
 from stages.datasets.triplets import TripletDataset
-from stages.generate import run as generate, smoke_config
+from stages.dag.generate import run as generate, smoke_config
 from stages.methods.config import TrainStageConfig
 from stages.methods.monodepth2 import Monodepth2Task
-from stages.train import engine_config, run, val_indices
+from stages.dag.train import engine_config, run, val_indices
 from stages.training import CheckpointError, load_checkpoint
 
 SMOKE = {
@@ -168,7 +168,7 @@ def test_md2_steps_reduce_the_loss_on_a_smoke_triplet(data):
 
 
 def test_training_draws_change_per_visit_and_are_reproducible(data):
-    from stages.train import build_datasets
+    from stages.dag.train import build_datasets
     train, val = build_datasets(cfg({"method": "rnw", "data": {"augment": True}}), data)
     assert val is not None and len(val) == 2
 
@@ -185,15 +185,15 @@ def test_training_draws_change_per_visit_and_are_reproducible(data):
 
 def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
     """The smoke profile: every train section validates, and the day -> SIE -> STEPS chain
-    runs through stages.pipeline in seconds; the paper profile has the release's numbers."""
+    runs through stages.tooling.pipeline in seconds; the paper profile has the release's numbers."""
     from pathlib import Path
 
     import yaml
 
     from stages.config import read_params
-    from stages.pipeline import load_stage_config, run_stage
+    from stages.tooling.pipeline import load_stage_config, run_stage
 
-    from stages import profiles
+    from stages.tooling import profiles
 
     params = profiles.render("smoke")
     path = tmp_path / "params.yaml"
@@ -217,7 +217,7 @@ def test_matched_day_views_feed_the_day_rendering_and_name_a_split_without_it():
     import torch
 
     from stages.datasets.schema import SchemaError
-    from stages.train import MatchedDayViews
+    from stages.dag.train import MatchedDayViews
 
     night, day = torch.zeros(1, 3, 4, 6), torch.ones(3, 4, 6)
     views = MatchedDayViews([{"color": night, "day_matched": day, "depth_gt": torch.ones(1, 4, 6)}], "night_val")

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from stages import generate
+from stages.dag import generate
 from stages.config import build
 from stages.datasets import schema
 from stages.datasets.triplets import TripletDataset

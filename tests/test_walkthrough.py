@@ -1,5 +1,5 @@
 """notebooks/walkthrough.ipynb (committed clean; runs end to end on a smoke dataset) and its
-helpers in stages/walkthrough.py (known values, shapes, errors)."""
+helpers in stages/apps/walkthrough.py (known values, shapes, errors)."""
 from __future__ import annotations
 
 import ast
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from stages import walkthrough as wt
+from stages.apps import walkthrough as wt
 from stages.datasets import realism, schema
 from stages.depth.losses import ROBUST_L1_EPS2
 from fixtures_tiny import make_tiny_dataset
@@ -104,7 +104,7 @@ def test_resolve_keeps_absolute_and_anchors_relative_paths(tmp_path):
     assert wt.resolve(tmp_path / "a") == tmp_path / "a"
     assert wt.resolve("data/x", root=tmp_path) == tmp_path / "data" / "x"
     assert wt.resolve("data/x") == wt.REPO_ROOT / "data" / "x"
-    assert (wt.REPO_ROOT / "stages" / "walkthrough.py").is_file()
+    assert (wt.REPO_ROOT / "stages" / "apps" / "walkthrough.py").is_file()
 
 
 def test_ensure_dataset_uses_an_existing_dataset_and_refuses_a_missing_one(tmp_path):

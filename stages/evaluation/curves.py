@@ -1,7 +1,7 @@
 """Learning curves of training runs, read from their DVCLive histories: the figure, and the
 table that says whether each run's validation curve has flattened.
 
-A run is a DVCLive folder (``<run>/dvclive``, as :mod:`stages.train` writes it); runs are
+A run is a DVCLive folder (``<run>/dvclive``, as :mod:`stages.dag.train` writes it); runs are
 given as ``{variant: {seed: live_dir}}`` so that the seeds of one variant share a colour (seed
 None for a run outside the seed matrix, such as the day prior).
 """

@@ -3,13 +3,13 @@ baselines stage's enhancement statistics.
 
 Inputs it reads:
 
-* metrics files ``<metrics_dir>/<method>.json`` written by :mod:`stages.evaluate`:
+* metrics files ``<metrics_dir>/<method>.json`` written by :mod:`stages.dag.evaluate`:
   ``{"method", "dataset", "kind": "method"|"sanity", "<split>": {"<gt_kind>": result}}``
   with ``result`` as returned by :func:`stages.evaluation.protocol.evaluate_predictions`;
 * saved predictions ``<predictions_dir>/<method>/<seq>__<frame>.npy`` ((h, w) float32
   depth, metres) and optionally ``<seq>__<frame>.enhanced.png`` (the method's enhanced
   input), with ``<predictions_dir>/index.json`` = ``{"split", "frames": [[seq, frame], ...]}``;
-* ``<baselines_dir>/enhancement.json`` from :mod:`stages.baselines`.
+* ``<baselines_dir>/enhancement.json`` from :mod:`stages.dag.baselines`.
 
 Numbers are printed with 3 decimals; a missing value prints as "-".
 
@@ -180,9 +180,9 @@ def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key:
             continue
         vals = {}
         for seed, run in seeds.items():
-            rows = (run.get(split) or {}).get(gt_kind)
-            if rows:
-                vals[seed] = per_image_values(rows, key)
+            values = per_image_values((run.get(split) or {}).get(gt_kind) or [], key)
+            if values:  # empty: no image of the split (or, for a region's key, none with that region)
+                vals[seed] = values
         if vals:
             runs[name] = vals
     return runs
@@ -230,6 +230,23 @@ def region_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: S
         return f"_No per-region results for {split} / {gt_kind} GT._\n"
     headers = ["Method"] + [f"{h} {name}" for name in REGIONS for h in ("RMSE", "AbsRel", "n")]
     return markdown_table(headers, rows)
+
+
+def region_significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,
+                              pairs: Sequence[Sequence[str]], key: str = "abs_rel") -> str:
+    """Where a method's gain sits (the paper's Fig. 5 as intervals): for each pair (A, B)
+    present and each exposure region, the mean per-image difference of the region's ``key``,
+    A - B, with its paired bootstrap 95% interval over the images in which the region has GT
+    and over seeds."""
+    by_region = {region: seeded_runs(per_image, split, gt_kind, f"regions.{region}.{key}") for region in REGIONS}
+    rows = []
+    for a, b in (tuple(p) for p in pairs):
+        for region in REGIONS:
+            for _, _, d in compare_methods(by_region[region], [(a, b)]):
+                rows.append([f"{a} - {b}", region, d.format(), str(d.images)])
+    if not rows:
+        return f"_No per-image region results of the compared variants on {split} / {gt_kind} GT._\n"
+    return markdown_table([f"{METRIC_HEADERS[key]} difference", "region", "mean [95% interval]", "images"], rows)
 
 
 def enhancement_table(enhancement: Mapping) -> str:

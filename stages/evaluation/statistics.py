@@ -182,12 +182,21 @@ def gap_closed(method: float, floor: float, ceiling: float) -> float | None:
 
 def per_image_values(rows: Sequence[Mapping], metric: str = "abs_rel") -> dict[str, float]:
     """``{"<seq>/<frame>": value}`` from the per-image rows of one run (the ``per_image.json``
-    lists written by the score stage: dicts with "seq", "frame" and the metrics)."""
+    lists written by the score stage: dicts with "seq", "frame" and the metrics).
+
+    ``metric`` may name a region's metric, ``"regions.<region>.<metric>"`` (region: normal,
+    under or over, the exposure regions of stages/imaging.py); an image in which that region
+    has no valid GT pixel has no entry for it and is left out."""
+    parts = metric.split(".")
+    region, key = (parts[1], parts[2]) if len(parts) == 3 and parts[0] == "regions" else (None, metric)
     out = {}
     for row in rows:
-        if metric not in row:
+        if region is not None and region not in row.get("regions", {}):
+            continue
+        values = row["regions"][region] if region is not None else row
+        if key not in values:
             raise KeyError(f"per-image row of {row.get('seq')}/{row.get('frame')} has no {metric!r}")
-        out[f"{row['seq']}/{row['frame']}"] = float(row[metric])
+        out[f"{row['seq']}/{row['frame']}"] = float(values[key])
     return out
 
 

@@ -2,7 +2,7 @@
 
 A method declares what it needs with ``checkpoint_needs(cfg)`` ({kind: why}); the kinds are
 the keys of :data:`CHECKPOINT_STAGES`, each written by one stage and passed to
-:func:`stages.train.run` as ``<kind>_checkpoint``. Arguments are files or training-stage
+:func:`stages.dag.train.run` as ``<kind>_checkpoint``. Arguments are files or training-stage
 output folders (see :func:`resolve_checkpoint`).
 """
 from __future__ import annotations
@@ -76,11 +76,11 @@ def require(files: Mapping[str, PathLike], needs: Mapping[str, str]) -> None:
 
 
 def checkpoint_config(state: Mapping[str, Any], path: Path) -> TrainStageConfig:
-    """The stage config stored in a checkpoint written by :mod:`stages.train`."""
+    """The stage config stored in a checkpoint written by :mod:`stages.dag.train`."""
     hp = state.get("task")
     if not hp or "method" not in hp:
         raise CheckpointError(f"{path}: the checkpoint stores no stage config (task hparams); "
-                              "was it written by stages.train?")
+                              "was it written by stages.dag.train?")
     return config_from_hparams(hp, state.get("config"), where=str(path))
 
 

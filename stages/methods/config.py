@@ -2,8 +2,8 @@
 
 :class:`TrainStageConfig` is what the ``train_day``, ``pretrain_sie``, ``train_denoiser`` and
 ``train_night.<variant>`` stages read (params sections ``train_common`` merged with the
-stage's own section, see :mod:`stages.pipeline`). It is defined here, beside the methods that
-read it, and re-exported by :mod:`stages.train` (the stage module), so that the method
+stage's own section, see :mod:`stages.tooling.pipeline`). It is defined here, beside the methods that
+read it, and re-exported by :mod:`stages.dag.train` (the stage module), so that the method
 modules can import it without importing the stage.
 
 Sections (each a nested mapping in params.yaml)::

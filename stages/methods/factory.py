@@ -3,7 +3,7 @@
 The method's task class (:func:`~stages.methods.registry.method_class`) declares what it needs
 (``checkpoint_needs``) and builds itself (``build``); this module only checks that every
 needed checkpoint was given, so that a missing one fails before anything is built (each
-method's ``checkpoint_needs`` says what it needs and why; ``python -m stages.architecture``
+method's ``checkpoint_needs`` says what it needs and why; ``python -m stages.tooling.architecture``
 lists the registered methods).
 
 Checkpoint arguments are files or training-stage output folders (see

@@ -1,7 +1,7 @@
 """Checkpoint -> predictor: rebuild a trained depth method from its checkpoint file alone
 and run exactly the preprocessing it trained with.
 
-Every checkpoint written by :mod:`stages.train` stores the resolved stage config (as the
+Every checkpoint written by :mod:`stages.dag.train` stores the resolved stage config (as the
 task's hparams, see :func:`~stages.methods.config.task_hparams`), so the networks, the
 input resolution, the classical enhancement, the denoiser and the SIE are all rebuilt from
 it; no params file is needed. The method's task class says which modules its inference
@@ -110,7 +110,7 @@ def load_predictor(checkpoint_path: str | os.PathLike, device: str | torch.devic
     """Rebuild a trained depth method (md2 / he / rnw / steps ...) from one checkpoint.
 
     Args:
-        checkpoint_path: a ``best.pt`` / ``last.pt`` written by :mod:`stages.train`, or the
+        checkpoint_path: a ``best.pt`` / ``last.pt`` written by :mod:`stages.dag.train`, or the
             stage's output folder (then ``checkpoints/best.pt``, else ``last.pt``).
         device: "cpu", "cuda", ...
         fast: see :class:`Predictor`.

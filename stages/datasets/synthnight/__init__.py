@@ -21,7 +21,7 @@ Modules:
 * :mod:`.render` - one frame: G-buffer, shading, splatted point emitters, sensor, GT.
 * :mod:`.sequence` - one sequence written to disk in the dataset schema.
 
-Ground-truth conventions (as written by ``stages.generate``):
+Ground-truth conventions (as written by ``stages.dag.generate``):
 
 * ``depth``: camera-frame z in metres, float32; **0 where unknown**: sky pixels (rays that
   meet nothing) and surfaces beyond ``max_depth_m`` (250 m by default). Evaluation treats 0

@@ -1,6 +1,6 @@
 """The package's layers, its import graph, the stage table and the method table, printed::
 
-    .venv/bin/python -m stages.architecture
+    .venv/bin/python -m stages.tooling.architecture
 
 Layers, lowest first (a module may import its own layer's packages and any below, never one
 above; tests/test_architecture.py fails on an upward edge, naming the file and the import):
@@ -11,8 +11,9 @@ above; tests/test_architecture.py fails on an upward edge, naming the file and t
 2      image operators         stages.enhance (SIE, denoiser, classical, masks)
 3      evaluation              stages.evaluation
 4      methods                 stages.methods (one module per method, registry, predictor)
-5      stages and tools        every other top-level module (stage modules, predict,
-                               walkthrough, pipeline, notebooks, profiles, this one)
+5      stages, tools, apps     stages.dag (one module per DVC stage), stages.tooling
+                               (pipeline, notebooks, profiles, this one), stages.apps
+                               (predict, walkthrough helpers)
 =====  ======================  ==========================================================
 
 Imports are read from the source with :mod:`ast` (imports inside functions included), so the
@@ -26,7 +27,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-PACKAGE_DIR = Path(__file__).resolve().parent
+PACKAGE_DIR = Path(__file__).resolve().parents[1]  # stages/
 
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("ground", ("stages.io", "stages.config", "stages.imaging")),
@@ -103,8 +104,8 @@ def upward_edges(edges: list[Edge] | None = None) -> list[Edge]:
 
 
 def stage_table() -> list[tuple[str, dict]]:
-    """(stage, its spec as a dict) for every stage of :data:`stages.pipeline.STAGES`."""
-    from stages.pipeline import STAGES
+    """(stage, its spec as a dict) for every stage of :data:`stages.tooling.pipeline.STAGES`."""
+    from stages.tooling.pipeline import STAGES
 
     return [(name, dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(vars(s)))
             for name, s in STAGES.items()]
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     print("layers (lowest first):")
     for level, (name, units) in enumerate(LAYERS):
         print(f"  {level} {name}: {', '.join(units)}")
-    print(f"  {TOP} stages and tools: every other top-level module")
+    print(f"  {TOP} stages, tools, apps: stages.dag, stages.tooling, stages.apps")
     edges = import_edges()
     up = upward_edges(edges)
     units = {(unit_of(e.importer), unit_of(e.imported)) for e in edges if unit_of(e.importer) != unit_of(e.imported)}
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     for e in up:
         print(f"  {e.file.relative_to(PACKAGE_DIR.parent)}:{e.line}: {e.importer} (layer {layer_of(e.importer)}) "
               f"imports {e.imported} (layer {layer_of(e.imported)})")
-    print("\nstages (stages.pipeline.STAGES):")
+    print("\nstages (stages.tooling.pipeline.STAGES):")
     for name, fields in stage_table():
         print(f"  {name:18s} " + "  ".join(f"{k}={v}" for k, v in fields.items()))
     print("\nmethods (stages.methods.registry):")

@@ -3,8 +3,8 @@ shape: a markdown header (purpose, inputs, outputs, params section), a papermill
 ``parameters`` cell of plain values, ``cfg = load_stage_config(...)``, ``result =
 run_stage(...)``, then display-only cells.
 
-``python -m stages.notebooks`` rewrites ``notebooks/<stage>.ipynb`` (committed without
-outputs); ``python -m stages.notebooks --check`` fails if a committed notebook differs from
+``python -m stages.tooling.notebooks`` rewrites ``notebooks/<stage>.ipynb`` (committed without
+outputs); ``python -m stages.tooling.notebooks --check`` fails if a committed notebook differs from
 what this file would write. dvc.yaml runs them with papermill, e.g.::
 
     papermill notebooks/generate.ipynb artifacts/notebooks/generate.ipynb \
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import nbformat
 
-NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOK_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 
 
 @dataclass(frozen=True)
@@ -251,7 +251,7 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
     variant_arg = (", variant=variant" if spec.variant is not None else "") + (", seed=seed" if spec.seeded else "")
     load_cell = (
         "from stages.config import to_dict\n"
-        "from stages.pipeline import load_stage_config, run_stage\n\n"
+        "from stages.tooling.pipeline import load_stage_config, run_stage\n\n"
         f'cfg = load_stage_config("{spec.stage}", params_path, overrides{variant_arg})\n'
         "to_dict(cfg)"
     )
@@ -273,7 +273,7 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
 
 def build_ablation_notebook() -> nbformat.NotebookNode:
     """notebooks/ablation.ipynb: papermill parameters name the variants and seeds; the cells
-    call :func:`stages.ablation.run` and show its table and curves."""
+    call :func:`stages.dag.ablation.run` and show its table and curves."""
     nb = nbformat.v4.new_notebook()
     nb.metadata = {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
                    "language_info": {"name": "python"}}
@@ -298,7 +298,7 @@ def build_ablation_notebook() -> nbformat.NotebookNode:
             "comparison is a queued sweep (README, Profiles and experiments)."),
         params,
         nbformat.v4.new_code_cell(
-            "from stages.ablation import run\n\n"
+            "from stages.dag.ablation import run\n\n"
             "result = run(variants, seeds, params_path, data_dir, out_dir, artifacts_dir, overrides, progress=True)\nresult"),
         nbformat.v4.new_code_cell(_markdown_file_cell("result['table']")),
         nbformat.v4.new_code_cell(_image_cell("result['curves']")),

@@ -25,7 +25,7 @@ import numpy as np
 from stages import io
 from stages.config import ConfigError, read_params
 from stages.evaluation.curves import draw_curves
-from stages.pipeline import DAY_CHECKPOINT, check_top_level, load_stage_config, run_stage
+from stages.tooling.pipeline import DAY_CHECKPOINT, check_top_level, load_stage_config, run_stage
 
 
 def run(

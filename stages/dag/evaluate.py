@@ -300,7 +300,7 @@ def score(
     Args:
         cfg: the validated ``evaluate`` section (the same protocol as ``evaluate``).
         data_dir: dataset root in the schema.
-        checkpoint: the run's ``best.pt`` (stages.train output).
+        checkpoint: the run's ``best.pt`` (stages.dag.train output).
         out_dir: this run's folder, e.g. artifacts/scores/<ds>/<variant>/seed<seed>.
         method: the variant's name; seed: the run's engine seed (from the DAG's seeds matrix).
 
@@ -407,7 +407,7 @@ def run(
             (letters, digits, ``_ . + -``) and must not start with "sanity_".
         predictions_dir: where to save a few raw predictions for the report; None = don't.
         progress: tqdm bars.
-        checkpoints: more methods as name -> checkpoint file (stages.train output), rebuilt
+        checkpoints: more methods as name -> checkpoint file (stages.dag.train output), rebuilt
             with :func:`stages.methods.predictor.load_predictor`.
         day_checkpoint: the day prior's checkpoint, scored as method ``day``.
         scores_dir: the ``score`` stages' root (artifacts/scores/<ds>); with ``params_path``,
@@ -430,7 +430,7 @@ def run(
     if scores_dir is not None or params_path is not None:
         if scores_dir is None or params_path is None:
             raise ValueError("evaluate: scores_dir and params_path go together (the runs to gather)")
-        from stages.pipeline import trained_checkpoints
+        from stages.tooling.pipeline import trained_checkpoints
 
         for variant, seed in trained_checkpoints(params_path):
             runs.setdefault(variant, []).append((seed, Path(scores_dir) / variant / f"seed{seed}"))

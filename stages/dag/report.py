@@ -51,6 +51,10 @@ class ReportConfig:
                  ("joint + M_h", "steps_mh"), ("joint + M_uc", "steps"), ("joint + M_uc + denoise", "steps_denoise")),
         metadata={"help": "(label, variant) rows of the ablation table (Table II), in order; absent variants are skipped"})
     night_floor: str = field(default="md2", metadata={"help": "the night method whose gap to the oracle is the headroom"})
+    region_comparisons: tuple[tuple[str, str], ...] = field(
+        default=(("rnw", "md2"), ("steps_nomask", "rnw"), ("steps", "steps_nomask"), ("steps", "rnw")),
+        metadata={"help": "variant pairs (A, B) whose per-region AbsRel difference A - B gets a paired interval "
+                          "(the paper's Fig. 5: RNW, joint SIE, joint + M_uc); absent variants are skipped"})
 
 
 def _protocol_from(result: Mapping) -> DepthProtocol:
@@ -142,14 +146,15 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
            f"the SIE loss for the SIE); a run has flattened when its last two validations differ by at most "
            f"{100 * curves.FLAT_TOLERANCE:g}%. The day prior is selected on its validation split, every night "
            "run on night_val.\n\n"]
-    figures = [(name, {name: runs}, title) for name, runs, title in
-               (("day", prior.get("day"), "day prior (train_day)"), ("sie", prior.get("sie"), "SIE pretraining"))]
-    figures.append(("night", night, "night runs, one line per seed"))
+    # (figure name, {run name: {seed: dvclive dir}}, title); a missing day prior / SIE draws nothing
+    figures = [(name, {name: prior[name]}, title) for name, title in
+               (("day", "day prior (train_day)"), ("sie", "SIE pretraining")) if name in prior]
+    if night:
+        figures.append(("night", night, "night runs, one line per seed"))
     for name, runs, title in figures:
-        if runs and all(runs.values()):
-            path = fig_dir / f"curves_{name}.png"
-            curves.draw_curves(runs, path, title=title)
-            out.append(f"![learning curves: {title}](figures/{path.name})\n\n")
+        path = fig_dir / f"curves_{name}.png"
+        curves.draw_curves(runs, path, title=title)
+        out.append(f"![learning curves: {title}](figures/{path.name})\n\n")
     out.append(curves.flattening_table({**prior, **night}))
     return "".join(out)
 
@@ -209,8 +214,8 @@ def run(
     parts.append("Paired bootstrap over the test images (the same images for both methods) and over each "
                  "method's training seeds (drawn independently): 2000 replicates, 95% percentile interval. "
                  "A difference whose interval contains 0 is marked not significant. Negative = A better.\n\n")
-    parts.append(rep.significance_table(rep.load_per_image(metrics_dir), cfg.split, cfg.gt_kind, cfg.comparisons))
     per_image = rep.load_per_image(metrics_dir)
+    parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons))
     parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")
     parts.append("Each step against the one above it, paired over images and seeds (`make ablations` trains "
                  "every variant of this table).\n\n")
@@ -221,6 +226,9 @@ def run(
     parts.append("RMSE (m) and AbsRel within the normal, under- and over-exposed pixels; n = images "
                  "in which the region has valid GT. Same median scale as the whole image.\n\n")
     parts.append(rep.region_table(metrics, cfg.split, cfg.gt_kind, order))
+    parts.append("\nWhere the differences sit: per region, paired over the images in which the region has GT and "
+                 "over seeds (negative = A better there).\n\n")
+    parts.append(rep.region_significance_table(per_image, cfg.split, cfg.gt_kind, cfg.region_comparisons))
     for split in cfg.extra_splits:
         parts.append(f"\n## Depth on {split}, {cfg.gt_kind} GT\n")
         parts.append(rep.protocol_summary(metrics, split, cfg.gt_kind))

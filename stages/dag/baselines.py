@@ -118,7 +118,7 @@ class SIEEnhancer:
             resolution it trained at come from the config the checkpoint stores.
 
     Calling it on an (H, W, 3) uint8 RGB frame returns (enhanced (H, W, 3) uint8,
-    illumination x (H, W) float32 in [1e-4, 1]): x is estimated on the frame resized (area)
+    illumination x (H, W) float32 in [ILLUMINATION_MIN, 1]): x is estimated on the frame resized (area)
     to the training resolution and upsampled back (bilinear), so the SIE sees the noise and
     scale it learned on; I' = clamp(I / x, 0, 1) at full size.
     """
@@ -134,22 +134,22 @@ class SIEEnhancer:
     def __call__(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import torch.nn.functional as F
 
-        from stages.enhance.sie import enhance
+        from stages.enhance.sie import ILLUMINATION_MIN, enhance
         from stages.imaging import to_gray
 
         frame = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
         small = F.interpolate(frame, size=self.size, mode="area")
         x = self.sie.estimate_illumination(to_gray(small))
-        x = F.interpolate(x, size=frame.shape[-2:], mode="bilinear", align_corners=False).clamp(1e-4, 1.0)
+        x = F.interpolate(x, size=frame.shape[-2:], mode="bilinear", align_corners=False).clamp(ILLUMINATION_MIN, 1.0)
         out = enhance(frame, x)[0].permute(1, 2, 0).numpy()
         return (out * 255.0).round().astype(np.uint8), x[0, 0].numpy().astype(np.float32)
 
 
-def dark_lift(rgb: np.ndarray, enhanced: np.ndarray, under_max: float) -> float | None:
-    """Mean luma of ``enhanced`` over the pixels where ``rgb``'s luma is below ``under_max``,
-    divided by ``rgb``'s mean luma there (both (H, W, 3) uint8); None without such pixels or
-    when they are all black."""
-    y_in = luminance(rgb)
+def dark_lift(y_in: np.ndarray, enhanced: np.ndarray, under_max: float) -> float | None:
+    """Mean luma of ``enhanced`` ((H, W, 3) uint8) over the pixels where the input's luma
+    ``y_in`` ((H, W) in [0, 1], :func:`stages.imaging.luminance` of the input frame) is below
+    ``under_max``, divided by the input's mean luma there; None without such pixels or when
+    they are all black."""
     dark = y_in < under_max
     if not dark.any() or y_in[dark].mean() <= 0:
         return None
@@ -244,12 +244,13 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
     x_means, in_means = [], []
     for k, (seq, frame) in enumerate(tqdm(entries, desc="baselines", disable=len(entries) < 20)):
         rgb = reader.rgb(seq, frame)
+        y_rgb = luminance(rgb)  # the input's luma, shared by every row of this frame
         day = reader.day_rgb(seq, frame) if day_reference else None
         row = [(f"{seq} {frame}", rgb)] if k < cfg.figure_frames else None
         for method in rows_of:
             if method == SIE_ROW:
                 out, x = sie(rgb)
-                y_in, y_out = luminance(rgb).ravel(), luminance(out).ravel()
+                y_in, y_out = y_rgb.ravel(), luminance(out).ravel()
                 bins = np.clip(np.digitize(y_in, LUMA_BINS) - 1, 0, n_bins - 1)
                 x_sums += np.bincount(bins, weights=x.ravel(), minlength=n_bins)
                 x_counts += np.bincount(bins, minlength=n_bins)
@@ -270,7 +271,7 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
             s["under"].append(shares["under"])
             s["over"].append(shares["over"])
             s["mh_keep"].append(mh_keep_share(out, cfg.mh_low, cfg.mh_high))
-            lift = dark_lift(rgb, out, thresholds.under_max)
+            lift = dark_lift(y_rgb, out, thresholds.under_max)
             if lift is not None:
                 s["dark_lift"].append(lift)
             if row is not None and method != "none":

@@ -1,7 +1,7 @@
 """The ``predict`` command: a trained checkpoint + images, folders or videos -> depth maps,
 depth arrays, the enhanced image and the bridge mask M_uc, one set of files per frame.
 
-Command line (``nightsteps-predict`` is installed by the package; ``python -m stages.predict``
+Command line (``nightsteps-predict`` is installed by the package; ``python -m stages.apps.predict``
 is the same)::
 
     nightsteps-predict artifacts/train_night/steps/seed1024/checkpoints/best.pt night.png clips/ drive.mp4 \\
@@ -9,7 +9,7 @@ is the same)::
 
 Python::
 
-    from stages.predict import predict
+    from stages.apps.predict import predict
     frames = predict("artifacts/train_night/steps/seed1024", ["night.png"], "predictions/")
 
 Inputs, in the order given:
@@ -311,7 +311,7 @@ def _diagnose_checkpoint(file: Path) -> str | None:
         state = torch.load(file, map_location="cpu", weights_only=True)
     except Exception:  # unreadable: the loader's own message says so
         return None
-    hint = "expected a best.pt / last.pt written by stages.train (or a training stage's output folder)"
+    hint = "expected a best.pt / last.pt written by stages.dag.train (or a training stage's output folder)"
     if not isinstance(state, dict):
         return f"{file} is not a nightsteps checkpoint: it holds a {type(state).__name__}, not a dict; {hint}"
     for key in ("format", "task", "modules"):
@@ -359,7 +359,7 @@ def run(cfg: PredictConfig, checkpoint: str | os.PathLike, inputs: Sequence[str 
     Args:
         cfg: the validated options.
         checkpoint: a ``best.pt`` / ``last.pt`` of a depth method (md2, he, rnw, steps, ...)
-            written by :mod:`stages.train`, or a training stage's output folder.
+            written by :mod:`stages.dag.train`, or a training stage's output folder.
         inputs: image files, folders of images, videos.
         out_dir: output folder (created).
         progress: tqdm bar over frames (stderr).

@@ -37,8 +37,8 @@ from stages.depth.losses import photometric_error
 from stages.imaging import REGION_NORMAL, REGION_OVER, REGION_UNDER, luminance, regions_from_intensity
 
 #: the repository root: the folder holding ``dvc.yaml`` above this package, else the cwd
-REPO_ROOT = (Path(__file__).resolve().parent.parent
-             if (Path(__file__).resolve().parent.parent / "dvc.yaml").is_file() else Path.cwd())
+REPO_ROOT = (Path(__file__).resolve().parents[2]
+             if (Path(__file__).resolve().parents[2] / "dvc.yaml").is_file() else Path.cwd())
 
 #: region rows of :func:`mean_by_region`, in display order
 REGION_ROWS = ("normal", "under", "over", "over halo", "moving")
@@ -64,7 +64,7 @@ def ensure_dataset(data_dir: str | os.PathLike, workdir: str | os.PathLike, rend
         data_dir: dataset root in the schema (e.g. data/synthnight, made by ``dvc repro generate``).
         workdir: the notebook's work folder.
         render_if_missing: render the smoke dataset when ``data_dir`` has none; False raises.
-        **smoke_overrides: changes to :data:`stages.generate.SMOKE`.
+        **smoke_overrides: changes to :data:`stages.dag.generate.SMOKE`.
 
     Raises:
         FileNotFoundError: no dataset at ``data_dir`` and ``render_if_missing`` is False.
@@ -76,7 +76,7 @@ def ensure_dataset(data_dir: str | os.PathLike, workdir: str | os.PathLike, rend
         raise FileNotFoundError(
             f"no dataset at {data_dir} (no {data_dir / 'dataset.json'}): run `dvc repro generate` "
             "(or `make repro`), point data_dir at a prepared dataset, or set render_if_missing = True")
-    from stages import generate
+    from stages.dag import generate
 
     out = workdir / "synthnight"
     if not (out / "dataset.json").is_file():

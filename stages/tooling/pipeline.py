@@ -32,18 +32,18 @@ class StageSpec:
 
 
 STAGES: dict[str, StageSpec] = {
-    "generate": StageSpec("stages.generate", "GenerateConfig", ("generate",)),
-    "prepare_nuscenes": StageSpec("stages.prepare_nuscenes", "PrepareNuScenesConfig", ("prepare_nuscenes",)),
-    "prepare_robotcar": StageSpec("stages.prepare_robotcar", "PrepareRobotCarConfig", ("prepare_robotcar",)),
-    "prepare_carla_epe": StageSpec("stages.prepare_carla_epe", "PrepareCarlaEpeConfig", ("prepare_carla_epe",)),
-    "baselines": StageSpec("stages.baselines", "BaselinesConfig", ("baselines",)),
-    "train_day": StageSpec("stages.train", "TrainStageConfig", ("train_common", "train_day")),
-    "pretrain_sie": StageSpec("stages.train", "TrainStageConfig", ("train_common", "pretrain_sie")),
-    "train_denoiser": StageSpec("stages.train", "TrainStageConfig", ("train_common", "train_denoiser")),
-    "train_night": StageSpec("stages.train", "TrainStageConfig", ("train_common", "train_night.{variant}")),
-    "score": StageSpec("stages.evaluate", "EvaluateConfig", ("evaluate",), function="score"),
-    "evaluate": StageSpec("stages.evaluate", "EvaluateConfig", ("evaluate",)),
-    "report": StageSpec("stages.report", "ReportConfig", ("report",)),
+    "generate": StageSpec("stages.dag.generate", "GenerateConfig", ("generate",)),
+    "prepare_nuscenes": StageSpec("stages.dag.prepare_nuscenes", "PrepareNuScenesConfig", ("prepare_nuscenes",)),
+    "prepare_robotcar": StageSpec("stages.dag.prepare_robotcar", "PrepareRobotCarConfig", ("prepare_robotcar",)),
+    "prepare_carla_epe": StageSpec("stages.dag.prepare_carla_epe", "PrepareCarlaEpeConfig", ("prepare_carla_epe",)),
+    "baselines": StageSpec("stages.dag.baselines", "BaselinesConfig", ("baselines",)),
+    "train_day": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "train_day")),
+    "pretrain_sie": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "pretrain_sie")),
+    "train_denoiser": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "train_denoiser")),
+    "train_night": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "train_night.{variant}")),
+    "score": StageSpec("stages.dag.evaluate", "EvaluateConfig", ("evaluate",), function="score"),
+    "evaluate": StageSpec("stages.dag.evaluate", "EvaluateConfig", ("evaluate",)),
+    "report": StageSpec("stages.dag.report", "ReportConfig", ("report",)),
 }
 
 
@@ -240,7 +240,7 @@ def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "pa
 def main(argv: list[str] | None = None) -> int:
     """Run one stage without a notebook, e.g. under torchrun on several GPUs::
 
-        torchrun --standalone --nproc_per_node 8 -m stages.pipeline train_night --variant steps \\
+        torchrun --standalone --nproc_per_node 8 -m stages.tooling.pipeline train_night --variant steps \\
             --seed 1024 --path data_dir=data/nuscenes --path out_dir=artifacts/train_night/steps/seed1024 \\
             --path day_checkpoint=artifacts/train_day/checkpoints/best.pt \\
             --path sie_checkpoint=artifacts/pretrain_sie/checkpoints/best.pt
@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import yaml
 
-    parser = argparse.ArgumentParser(prog="python -m stages.pipeline", description=main.__doc__,
+    parser = argparse.ArgumentParser(prog="python -m stages.tooling.pipeline", description=main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("stage", choices=sorted(STAGES))
     parser.add_argument("--variant", default=None, help="train_night variant (md2, he, rnw, steps, ...)")

@@ -318,7 +318,7 @@ def run(cfg: GenerateConfig, out_dir: str | os.PathLike, figures_dir: str | os.P
     results = _render_all(jobs, root, cfg.workers)
     _write_splits(root, jobs)
     schema.write_dataset_info(root, schema.DatasetInfo(
-        name="synthnight", source="stages/generate.py (procedural renderer, stages/datasets/synthnight)",
+        name="synthnight", source="stages/dag/generate.py (procedural renderer, stages/datasets/synthnight)",
         height=cfg.height, width=cfg.width, depth_cap_m=cfg.depth_cap_m,
         notes=("depth: camera z in metres, 0 = sky or beyond max_depth_m; lidar: 32-beam scan, 0 = no return; "
                "regions from the noise-free image (luma < 0.05 under, > 0.90 over); moving: independently "
