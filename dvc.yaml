@@ -44,6 +44,7 @@ stages:
       bin/run-notebook notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/baselines/${data.name}
       -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+      -p headline_path metrics/enhancement_${data.name}.json
     deps:
       - bin/run-notebook
       - notebooks/baselines.ipynb
@@ -74,6 +75,10 @@ stages:
       - artifacts/baselines/${data.name}/enhancement.md
       - artifacts/baselines/${data.name}/enhancement.json
       - artifacts/notebooks/baselines.ipynb
+    metrics:
+      # PSNR / SSIM against the day views, dark lift, under-exposed share per enhancer
+      - metrics/enhancement_${data.name}.json:
+          cache: false
 
   train_day:
     cmd: >-

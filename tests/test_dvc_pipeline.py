@@ -331,10 +331,11 @@ def test_smoke_dag_end_to_end(smoke_repo):
     # git tracks the headline metrics and the curves, not the rest of artifacts/
     status = _git(repo, "status", "--porcelain", "--untracked-files=all")
     assert "metrics/synthnight.json" in status and "dvclive/plots/metrics" in status
+    assert "metrics/enhancement_synthnight.json" in status
     assert "checkpoints" not in status and "summary.json" not in status
 
     shown = _run([str(BIN / "dvc"), "metrics", "show", "--json"], repo)
-    assert "abs_rel" in shown
+    assert "abs_rel" in shown and "dark_lift" in shown
 
     again = _run([str(BIN / "dvc"), "repro", "report"], repo)
     assert "Running stage" not in again

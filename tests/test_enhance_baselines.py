@@ -36,8 +36,12 @@ def test_mh_keep_share_known_value():
 
 def test_run_writes_statistics(tiny, tmp_path):
     cfg = build(BaselinesConfig, {"max_images": 2, "figure_frames": 1}, "baselines")
-    out = run(cfg, tiny, tmp_path / "b")
+    out = run(cfg, tiny, tmp_path / "b", headline_path=tmp_path / "metrics" / "enhancement_tiny.json")
     data = io.read_json(tmp_path / "b" / "enhancement.json")
+    # the small git-tracked file dvc exp show compares: four statistics per enhancer, rounded
+    head = io.read_json(tmp_path / "metrics" / "enhancement_tiny.json")["night_test"]
+    assert list(head) == list(METHODS)
+    assert head["clahe"] == {k: round(data["methods"]["clahe"][k], 4) for k in ("psnr", "ssim", "dark_lift", "under")}
     assert data["n_images"] == 2 and data["day_reference"] is True
     assert list(data["methods"]) == list(METHODS)
     assert data["config"]["max_images"] == 2
@@ -66,8 +70,9 @@ def test_run_without_day_reference(tmp_path):
     meta["layers"] = [layer for layer in meta["layers"] if layer != "day_rgb"]
     io.write_json(root / "sequences" / "night_000" / "meta.json", meta)
     cfg = build(BaselinesConfig, {"methods": ["none", "clahe"], "max_images": 1, "figure_frames": 0}, "baselines")
-    out = run(cfg, root, tmp_path / "b")
+    out = run(cfg, root, tmp_path / "b", headline_path=tmp_path / "head.json")
     assert out["day_reference"] is False
+    assert "psnr" not in io.read_json(tmp_path / "head.json")["night_test"]["clahe"]  # not measured: left out
     assert "has no day_rgb layer for sequences ['night_000']" in out["message"]
     assert out["methods"]["clahe"]["psnr"] is None and out["methods"]["clahe"]["under"] is not None
     assert "| clahe | - | - |" in (tmp_path / "b" / "enhancement.md").read_text()

@@ -39,7 +39,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, Mapping
 
 import cv2
 import numpy as np
@@ -202,8 +202,22 @@ def _mean(values: list) -> float | None:
     return float(np.mean(values)) if values else None
 
 
+#: the enhancement statistics of the git-tracked headline file (what ``dvc exp show`` compares)
+HEADLINE_STATS = ("psnr", "ssim", "dark_lift", "under")
+
+
+def headline(summary: Mapping[str, Any]) -> dict:
+    """The small git-tracked metrics file: ``{split: {method: {psnr, ssim, dark_lift, under}}}``
+    (rounded to 4 decimals; a statistic the run could not measure, e.g. PSNR without a matched
+    day view, is left out)."""
+    rows = {}
+    for method, stats in summary["methods"].items():
+        rows[method] = {k: round(float(stats[k]), 4) for k in HEADLINE_STATS if stats.get(k) is not None}
+    return {summary["split"]: rows}
+
+
 def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
-        sie_checkpoint: str | os.PathLike | None = None) -> dict:
+        sie_checkpoint: str | os.PathLike | None = None, headline_path: str | os.PathLike | None = None) -> dict:
     """Enhance ``cfg.split`` with each method and write the statistics.
 
     Args:
@@ -212,6 +226,8 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
         out_dir: folder for enhancement.json / .md / .png (created).
         sie_checkpoint: the pretrain_sie checkpoint; given (not None / ""), the SIE is scored
             as row ``sie`` and its figures are drawn.
+        headline_path: the small git-tracked metrics file (metrics/enhancement_<ds>.json,
+            :func:`headline`); None or "" = don't write it.
 
     Returns:
         {"dataset", "split", "n_images", "day_reference": bool, "message", "methods":
@@ -300,6 +316,8 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
         + enhancement_table(summary)
     )
     io.write_text(out_dir / "enhancement.md", text)
+    if headline_path not in (None, ""):
+        io.write_json(headline_path, headline(summary))
     if figure_rows:
         image_grid(figure_rows, out_dir / "enhancement.png", title=f"{reader.info.name} {cfg.split}: input and baselines")
         summary["figure"] = str(out_dir / "enhancement.png")

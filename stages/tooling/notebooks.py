@@ -123,10 +123,12 @@ SPECS: tuple[NotebookSpec, ...] = (
         "against the matched day rendering, the share of under- and over-exposed pixels before and "
         "after, how many times brighter the dark regions get, and the SIE's illumination.",
         inputs="the dataset (`data.dir`), the pretrain_sie checkpoint, section `baselines`",
-        outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`, `sie.png`, `illumination.png`",
+        outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`, `sie.png`, `illumination.png`, "
+        "the git-tracked `metrics/enhancement_<dataset>.json`",
         section="baselines",
         paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight",
-               "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt"},
+               "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
+               "headline_path": "metrics/enhancement_synthnight.json"},
         display=(
             _markdown_file_cell("Path(out_dir) / 'enhancement.md'"),
             _image_cell("Path(out_dir) / 'enhancement.png'"),
