@@ -1,0 +1,149 @@
+"""Where a trained depth net's error sits, and what the photometric loss says there
+(docs/diagnostics.md section 7).
+
+    .venv/bin/python scripts/diagnose_depth.py errors artifacts/train_day data/synthnight
+    .venv/bin/python scripts/diagnose_depth.py landscape artifacts/train_day data/synthnight
+
+``errors``: AbsRel of the checkpoint on a split (dense GT, 40 m cap, median scaling, the
+evaluate stage's protocol), broken down by GT depth bin, by image-row quarter (top first) and
+into static / independently moving pixels (SynthNight's ``moving`` layer), with the mean
+scaled prediction / GT per depth bin (> 1: predicted too far).
+
+``landscape``: on the frames where the checkpoint fails on near static surfaces (GT < 5 m,
+AbsRel > 0.5; "near_bad") and on the pixels it gets right (AbsRel < 0.3; "good"), the
+per-pixel minimum photometric error over the two neighbouring frames (GT pose; SSIM + L1 as
+in training) when the target is warped with depth = s x GT, for a range of s, at full
+resolution and on images downsampled 2x, 4x and 8x. A minimum at s = 1 says the loss
+prefers the true depth there; the slope between the prediction's s (about 2 for near_bad)
+and 1 is the pull the loss exerts on a wrong estimate.
+
+Both need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
+line) and, for ``errors``, the ``moving`` layer: SynthNight has all three.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
+from stages.depth.geometry import warp  # noqa: E402
+from stages.depth.losses import photometric_error  # noqa: E402
+from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
+from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
+from stages.methods.predictor import load_predictor  # noqa: E402
+
+DEPTH_BINS_M = (0.0, 5.0, 10.0, 20.0, 40.0)
+SCALES = (0.5, 0.7, 0.85, 1.0, 1.2, 1.4, 1.7, 2.0, 2.5, 3.0, 4.0)
+NEAR_M, BAD, GOOD = 5.0, 0.5, 0.3
+
+
+def scaled_prediction(predictor, reader: DatasetReader, seq: str, frame: str, cap_m: float):
+    """(batch, GT (H, W) metres, median-scaled prediction (H, W), valid mask, per-pixel AbsRel)."""
+    batch = frame_batch(reader, seq, frame)
+    gt = batch["depth_gt"][0, 0].numpy()
+    pred, valid, _ = align_prediction(predictor(batch)["depth"][0, 0].numpy(), gt, DepthProtocol(cap_m=cap_m))
+    rel = np.abs(pred - gt) / np.maximum(gt, 1e-6)
+    return batch, gt, pred, valid, rel
+
+
+def errors(args: argparse.Namespace) -> None:
+    predictor, reader = load_predictor(args.checkpoint), DatasetReader(args.data_dir)
+    entries = split_entries(reader, args.split)[:: args.stride]
+    sums: dict[str, list[float]] = {}  # name -> [sum of AbsRel, pixels, sum of pred / GT]
+
+    def add(name: str, sel: np.ndarray, rel: np.ndarray, ratio: np.ndarray) -> None:
+        acc = sums.setdefault(name, [0.0, 0, 0.0])
+        acc[0] += float(rel[sel].sum())
+        acc[1] += int(sel.sum())
+        acc[2] += float(ratio[sel].sum())
+
+    per_image = []
+    for seq, frame in entries:
+        _, gt, pred, valid, rel = scaled_prediction(predictor, reader, seq, frame, args.cap_m)
+        ratio = pred / np.maximum(gt, 1e-6)
+        per_image.append(float(rel[valid].mean()))
+        for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:]):
+            add(f"GT {lo:g}-{hi:g} m", valid & (gt >= lo) & (gt < hi), rel, ratio)
+        rows = np.arange(gt.shape[0])[:, None] * 4 // gt.shape[0]
+        for q in range(4):
+            add(f"row quarter {q} (0 = top)", valid & (rows == q), rel, ratio)
+        moving = reader.moving(seq, frame).astype(bool)
+        for name, sel in (("static", ~moving), ("moving", moving)):
+            add(name, valid & sel, rel, ratio)
+            add(f"{name}, GT < {NEAR_M:g} m", valid & sel & (gt < NEAR_M), rel, ratio)
+    total = sum(sums[f"GT {lo:g}-{hi:g} m"][1] for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:]))
+    print(f"{args.checkpoint}: {len(entries)} frames of {args.split}, AbsRel {np.mean(per_image):.3f} "
+          f"(mean over images; {args.cap_m:g} m cap, median scaling)")
+    print(f"{'pixels':<28} {'share':>6} {'AbsRel':>7} {'pred/GT':>8}")
+    for name, (s, n, r) in sums.items():
+        print(f"{name:<28} {n / total:6.3f} {s / max(n, 1):7.3f} {r / max(n, 1):8.2f}")
+
+
+def landscape(args: argparse.Namespace) -> None:
+    predictor, reader = load_predictor(args.checkpoint), DatasetReader(args.data_dir)
+    root = Path(args.data_dir)
+    curves: dict[tuple[int, str], list[list[float]]] = {}
+    for seq in sorted({s for s, _ in split_entries(reader, args.split)}):
+        c2w = np.loadtxt(root / "sequences" / seq / "poses.txt").reshape(-1, 3, 4)
+        c2w = np.concatenate([c2w, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (len(c2w), 1, 1))], axis=1)
+        K_full = reader.meta(seq).K_array
+        frames = reader.meta(seq).frames
+        for t in range(1, len(frames) - 1, args.stride):
+            batch, gt, _, _, rel = scaled_prediction(predictor, reader, seq, frames[t], 1e9)
+            moving = reader.moving(seq, frames[t]).astype(bool)
+            known = (gt > 0) & ~moving
+            masks = {"near_bad": known & (gt < NEAR_M) & (rel > BAD), "good": known & (gt < 40.0) & (rel < GOOD)}
+            if masks["near_bad"].sum() < 50:
+                continue
+            target = batch["color"][:, 0]
+            sources = [(frame_batch(reader, seq, frames[s])["color"][:, 0],
+                        torch.from_numpy(np.linalg.inv(c2w[s]) @ c2w[t]).float()[None]) for s in (t - 1, t + 1)]
+            depth = torch.from_numpy(np.where(gt > 0, gt, 1000.0)).float()[None, None]
+            H, W = gt.shape
+            for f in (1, 2, 4, 8):
+                h, w = H // f, W // f
+                K = torch.tensor(scale_intrinsics(K_full, w / W, h / H), dtype=torch.float32)
+                tgt = F.interpolate(target, size=(h, w), mode="area")
+                d = F.interpolate(depth, size=(h, w), mode="nearest")
+                small = {k: F.interpolate(torch.from_numpy(m).float()[None, None], size=(h, w),
+                                          mode="nearest")[0, 0].bool().numpy() for k, m in masks.items()}
+                row = {k: [] for k in small}
+                for s in SCALES:
+                    err = torch.cat([photometric_error(warp(F.interpolate(src, size=(h, w), mode="area"), d * s, T, K)[0], tgt)
+                                     for src, T in sources], dim=1).min(dim=1).values[0].numpy()
+                    for k, m in small.items():
+                        row[k].append(float(err[m].mean()) if m.any() else float("nan"))
+                for k, values in row.items():
+                    curves.setdefault((f, k), []).append(values)
+    print("photometric error (min over 2 sources, GT pose) at depth = s x GT; rows: resolution, pixels")
+    print(f"{'':<22}" + " ".join(f"{s:>6g}" for s in SCALES))
+    for (f, k), rows in curves.items():
+        print(f"{'1/' + str(f) + ' ' + k + f' (n={len(rows)})':<22}"
+              + " ".join(f"{v:6.3f}" for v in np.nanmean(np.array(rows), axis=0)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("what", choices=("errors", "landscape"))
+    parser.add_argument("checkpoint", help="best.pt of a depth stage, or its output folder")
+    parser.add_argument("data_dir")
+    parser.add_argument("--split", default="day_test")
+    parser.add_argument("--stride", type=int, default=0, help="every n-th frame (default: errors 1, landscape 8)")
+    parser.add_argument("--cap-m", type=float, default=40.0)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    args.stride = args.stride or (1 if args.what == "errors" else 8)
+    torch.set_num_threads(args.threads)
+    (errors if args.what == "errors" else landscape)(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
