@@ -17,7 +17,14 @@ resolution and on images downsampled 2x, 4x and 8x. A minimum at s = 1 says the 
 prefers the true depth there; the slope between the prediction's s (about 2 for near_bad)
 and 1 is the pull the loss exerts on a wrong estimate.
 
-Both need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
+``masks``: for a STEPS checkpoint, a figure (``--out``) of a few night frames with the SIE's
+illumination x, the enhanced frame the depth net sees, the bridge mask M_uc (white = weight 1)
+and the AbsRel error map, and the mean M_uc weight per exposure region over the split.
+
+    .venv/bin/python scripts/diagnose_depth.py masks artifacts/train_night/steps/seed1024 \
+        data/synthnight --split night_test --out docs/figures/steps_masks.png
+
+``errors`` and ``landscape`` need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
 line) and, for ``errors``, the ``moving`` layer: SynthNight has all three.
 """
 from __future__ import annotations
@@ -33,6 +40,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
+from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
 from stages.depth.losses import photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
@@ -129,19 +137,58 @@ def landscape(args: argparse.Namespace) -> None:
               + " ".join(f"{v:6.3f}" for v in np.nanmean(np.array(rows), axis=0)))
 
 
+def masks(args: argparse.Namespace) -> None:
+    predictor, reader = load_predictor(args.checkpoint), DatasetReader(args.data_dir)
+    if "bridge_mask" not in predictor(frame_batch(reader, *split_entries(reader, args.split)[0])):
+        raise SystemExit(f"{args.checkpoint}: method {predictor.method!r} has no bridge mask (a STEPS checkpoint is needed)")
+    entries = split_entries(reader, args.split)
+    protocol = DepthProtocol(cap_m=args.cap_m)
+    names = ("normal", "under", "over")  # the regions layer's codes 0, 1, 2 (stages/imaging.py)
+    weight_sum, pixels = np.zeros(3), np.zeros(3)
+    rows = []
+    shown = set(np.linspace(0, len(entries) - 1, 3).round().astype(int).tolist())
+    for k, (seq, frame) in enumerate(entries[:: args.stride or 1]):
+        batch = frame_batch(reader, seq, frame)
+        out = predictor(batch)
+        size = batch["color"].shape[-2:]
+        mask = F.interpolate(out["bridge_mask"], size=size, mode="bilinear", align_corners=False)[0, 0].numpy()
+        regions = reader.regions(seq, frame)
+        for code in range(3):
+            weight_sum[code] += float(mask[regions == code].sum())
+            pixels[code] += int((regions == code).sum())
+        if k in shown:
+            x = F.interpolate(out["illumination"], size=size, mode="bilinear", align_corners=False)[0, 0].numpy()
+            enhanced = (F.interpolate(out["enhanced"], size=size, mode="bilinear", align_corners=False)[0]
+                        .permute(1, 2, 0).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+            pred = out["depth"][0, 0].numpy()
+            gt = batch["depth_gt"][0, 0].numpy()
+            rows.append([(f"{seq} {frame}", reader.rgb(seq, frame)), ("illumination x", colorize(x, 0, 1, "gray")),
+                         ("enhanced I / x", enhanced), ("M_uc (white = 1)", colorize(mask, 0, 1, "gray")),
+                         ("AbsRel 0-0.5", error_to_rgb(pred, gt, protocol, f"{seq} {frame}"))])
+    for code, name in enumerate(names):
+        if pixels[code]:
+            print(f"mean M_uc weight, {name}-exposed pixels ({pixels[code] / pixels.sum():.1%} of all): "
+                  f"{weight_sum[code] / pixels[code]:.3f}")
+    print(f"mean M_uc weight, all pixels: {weight_sum.sum() / pixels.sum():.3f}")
+    if args.out:
+        image_grid(rows, args.out, title=f"{args.checkpoint}: SIE and bridge mask on {args.split}")
+        print(f"wrote {args.out}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("errors", "landscape"))
+    parser.add_argument("what", choices=("errors", "landscape", "masks"))
     parser.add_argument("checkpoint", help="best.pt of a depth stage, or its output folder")
     parser.add_argument("data_dir")
     parser.add_argument("--split", default="day_test")
-    parser.add_argument("--stride", type=int, default=0, help="every n-th frame (default: errors 1, landscape 8)")
+    parser.add_argument("--stride", type=int, default=0, help="every n-th frame (default: landscape 8, else 1)")
     parser.add_argument("--cap-m", type=float, default=40.0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="", help="masks: the figure to write (PNG)")
     args = parser.parse_args(argv)
-    args.stride = args.stride or (1 if args.what == "errors" else 8)
+    args.stride = args.stride or (8 if args.what == "landscape" else 1)
     torch.set_num_threads(args.threads)
-    (errors if args.what == "errors" else landscape)(args)
+    {"errors": errors, "landscape": landscape, "masks": masks}[args.what](args)
     return 0
 
 
