@@ -139,15 +139,15 @@ def landscape(args: argparse.Namespace) -> None:
 
 def masks(args: argparse.Namespace) -> None:
     predictor, reader = load_predictor(args.checkpoint), DatasetReader(args.data_dir)
-    if "bridge_mask" not in predictor(frame_batch(reader, *split_entries(reader, args.split)[0])):
+    if not predictor.with_mask:
         raise SystemExit(f"{args.checkpoint}: method {predictor.method!r} has no bridge mask (a STEPS checkpoint is needed)")
-    entries = split_entries(reader, args.split)
+    entries = split_entries(reader, args.split)[:: args.stride]
     protocol = DepthProtocol(cap_m=args.cap_m)
     names = ("normal", "under", "over")  # the regions layer's codes 0, 1, 2 (stages/imaging.py)
     weight_sum, pixels = np.zeros(3), np.zeros(3)
     rows = []
     shown = set(np.linspace(0, len(entries) - 1, 3).round().astype(int).tolist())
-    for k, (seq, frame) in enumerate(entries[:: args.stride or 1]):
+    for k, (seq, frame) in enumerate(entries):
         batch = frame_batch(reader, seq, frame)
         out = predictor(batch)
         size = batch["color"].shape[-2:]
