@@ -31,6 +31,7 @@ stages:
       - stages/dag/generate.py
       - stages/imaging.py
       - stages/io.py
+      - stages/tooling/display.py
       - stages/tooling/pipeline.py
     params:
       - generate
@@ -63,6 +64,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/display.py
       - stages/tooling/pipeline.py
       - stages/training
       - ${data.dir}
@@ -406,6 +408,7 @@ stages:
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
+      - stages/tooling/display.py
       - stages/tooling/pipeline.py
       - stages/dag/report.py
       - stages/training

@@ -1,7 +1,8 @@
 """The stage notebooks, written from one specification so that every notebook has the same
 shape: a markdown header (purpose, inputs, outputs, params section), a papermill
 ``parameters`` cell of plain values, ``cfg = load_stage_config(...)``, ``result =
-run_stage(...)``, then display-only cells.
+run_stage(...)``, then display-only cells, each one call of a
+:mod:`stages.tooling.display` function.
 
 ``python -m stages.tooling.notebooks`` rewrites ``notebooks/<stage>.ipynb`` (committed without
 outputs); ``python -m stages.tooling.notebooks --check`` fails if a committed notebook differs from
@@ -17,6 +18,7 @@ passed with ``-y``) is validated like params.yaml itself.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from dataclasses import dataclass, field
@@ -36,7 +38,7 @@ class NotebookSpec:
     outputs: str
     section: str
     paths: dict[str, str]  # parameter name -> default path (dvc.yaml passes the real ones)
-    display: tuple[str, ...] = ()  # display-only code cells
+    display: tuple[Show, ...] = ()  # display-only cells, one function call each
     variant: str | None = None  # default variant for parameterised stages (train_night)
     extra_markdown: str = ""
     extra_params: tuple[str, ...] = ()  # further lines of the parameters cell
@@ -45,18 +47,24 @@ class NotebookSpec:
     seeded: bool = False  # a `seed` parameter that replaces engine.seed (dvc.yaml's seeds matrix)
 
 
-def _image_cell(path_expr: str) -> str:
-    return (
-        "from pathlib import Path\nfrom IPython.display import Image, display\n"
-        f"display(Image(filename=str({path_expr})))"
-    )
+@dataclass(frozen=True)
+class Show:
+    """One display cell: a call of ``module.function`` on ``target`` (a notebook variable: a
+    path parameter, or an item of ``result``) and the file-name ``parts`` joined onto it, e.g.
+    ``Show("show_image", "figures_dir", ("contact_sheet.png",))`` becomes
+    ``show_image(figures_dir, "contact_sheet.png")``. ``module`` is :mod:`stages.tooling.display`
+    for files, :mod:`stages.training.tracking` for a training run."""
 
+    function: str
+    target: str
+    parts: tuple[str, ...] = ()
+    module: str = "stages.tooling.display"
 
-def _markdown_file_cell(path_expr: str) -> str:
-    return (
-        "from pathlib import Path\nfrom IPython.display import Markdown, display\n"
-        f"display(Markdown(Path({path_expr}).read_text()))"
-    )
+    def source(self) -> str:
+        if not callable(getattr(importlib.import_module(self.module), self.function, None)):
+            raise ValueError(f"Show: {self.function!r} is not a function of {self.module}")
+        args = ", ".join([self.target] + [json.dumps(part) for part in self.parts])
+        return f"from {self.module} import {self.function}\n\n{self.function}({args})"
 
 
 def _prepare_spec(stage: str, dataset: str, module: str) -> NotebookSpec:
@@ -86,13 +94,7 @@ def _train_spec(stage: str, title: str, purpose: str, section: str, paths: dict[
         paths=paths,
         variant=variant,
         seeded=seeded,
-        display=(
-            "import json\nfrom pathlib import Path\nprint(json.dumps(json.loads((Path(out_dir) / 'summary.json').read_text()), indent=1))",
-            "from pathlib import Path\nfrom IPython.display import display\nfrom stages.training.tracking import plot_history\n"
-            "for group in ('train', 'val'):\n"
-            "    fig = plot_history(Path(out_dir) / 'dvclive', group)\n"
-            "    if fig is not None:\n        display(fig)",
-        ),
+        display=(Show("show_run", "out_dir", module="stages.training.tracking"),),
     )
 
 
@@ -108,8 +110,8 @@ SPECS: tuple[NotebookSpec, ...] = (
         section="generate",
         paths={"out_dir": "data/synthnight", "figures_dir": "artifacts/generate"},
         display=(
-            _image_cell("Path(figures_dir) / 'contact_sheet.png'"),
-            _markdown_file_cell("Path(figures_dir) / 'realism.md'"),
+            Show("show_image", "figures_dir", ("contact_sheet.png",)),
+            Show("show_markdown", "figures_dir", ("realism.md",)),
         ),
     ),
     _prepare_spec("prepare_nuscenes", "nuScenes (night and day, CAM_FRONT, LiDAR GT)", "nuscenes"),
@@ -130,10 +132,10 @@ SPECS: tuple[NotebookSpec, ...] = (
                "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
                "headline_path": "metrics/enhancement_synthnight.json"},
         display=(
-            _markdown_file_cell("Path(out_dir) / 'enhancement.md'"),
-            _image_cell("Path(out_dir) / 'enhancement.png'"),
-            _image_cell("Path(out_dir) / 'sie.png'"),
-            _image_cell("Path(out_dir) / 'illumination.png'"),
+            Show("show_markdown", "out_dir", ("enhancement.md",)),
+            Show("show_image", "out_dir", ("enhancement.png",)),
+            Show("show_image", "out_dir", ("sie.png",)),
+            Show("show_image", "out_dir", ("illumination.png",)),
         ),
     ),
     _train_spec(
@@ -214,10 +216,8 @@ SPECS: tuple[NotebookSpec, ...] = (
                "data_dir": "data/synthnight", "out_dir": "artifacts/report",
                "predictions_dir": "artifacts/predictions/synthnight", "runs_dir": "artifacts"},
         display=(
-            _markdown_file_cell("Path(out_dir) / 'results.md'"),
-            "from IPython.display import Image, display\nfrom pathlib import Path\n"
-            "for path in sorted((Path(out_dir) / 'figures').glob('*.png')):\n"
-            "    print(path.stem)\n    display(Image(filename=str(path)))",
+            Show("show_markdown", "out_dir", ("results.md",)),
+            Show("show_images_in", "out_dir", ("figures",)),
         ),
     ),
 )
@@ -265,7 +265,7 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
         nbformat.v4.new_code_cell(load_cell),
         nbformat.v4.new_code_cell(run_cell),
     ]
-    cells += [nbformat.v4.new_code_cell(code) for code in spec.display]
+    cells += [nbformat.v4.new_code_cell(show.source()) for show in spec.display]
     nb.cells = cells
     # cell ids are random by default; fixed ids keep the committed files stable
     for i, cell in enumerate(nb.cells):
@@ -302,8 +302,8 @@ def build_ablation_notebook() -> nbformat.NotebookNode:
         nbformat.v4.new_code_cell(
             "from stages.dag.ablation import run\n\n"
             "result = run(variants, seeds, params_path, data_dir, out_dir, artifacts_dir, overrides, progress=True)\nresult"),
-        nbformat.v4.new_code_cell(_markdown_file_cell("result['table']")),
-        nbformat.v4.new_code_cell(_image_cell("result['curves']")),
+        nbformat.v4.new_code_cell(Show("show_markdown", 'result["table"]').source()),
+        nbformat.v4.new_code_cell(Show("show_image", 'result["curves"]').source()),
     ]
     for i, cell in enumerate(nb.cells):
         cell["id"] = f"ablation-{i}"

@@ -140,3 +140,27 @@ def plot_history(live_dir: str | os.PathLike, group: str = "train", max_panels: 
         ax.set_xlabel("step")
     fig.tight_layout()
     return fig
+
+
+#: The metric groups :func:`show_run` draws, one figure each: losses under ``train``,
+#: validation metrics under ``val`` (the learning rates under ``lr`` are in ``dvc plots``).
+CURVE_GROUPS = ("train", "val")
+
+
+def show_run(out_dir: str | os.PathLike) -> None:
+    """The display cell of the training notebooks: a run's ``summary.json`` pretty-printed and
+    its learning curves (one :func:`plot_history` figure per group of :data:`CURVE_GROUPS` that
+    ``out_dir/dvclive`` holds), shown with IPython's rich display. Returns None (no ``Out[]``
+    line); a missing summary raises FileNotFoundError naming it."""
+    import json
+
+    from IPython.display import display
+
+    summary = Path(out_dir) / "summary.json"
+    if not summary.is_file():
+        raise FileNotFoundError(f"nothing to show: {summary} does not exist")
+    print(json.dumps(json.loads(summary.read_text()), indent=1))
+    for group in CURVE_GROUPS:
+        figure = plot_history(Path(out_dir) / "dvclive", group)
+        if figure is not None:
+            display(figure)
