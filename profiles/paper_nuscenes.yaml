@@ -9,7 +9,8 @@ train_common:
   model: {encoder_layers: 50, encoder_width: 1.0, pose_layers: 18, pose_width: 1.0, num_scales: 5, min_depth: 0.1,
     max_depth: 100.0, disc_width: 1.0, pool_size: 50, imagenet_weights: '', pose_imagenet_weights: '',
     pose_init_translation: [0.0, 0.0, 0.0], init_depth: null}
-  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1,
+  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, photometric_resolution: full,
+    gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1,
     mask_b: 0.9, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92, static_quantile: 0.2, static_momentum: 0.98}
   data:
     height: 384

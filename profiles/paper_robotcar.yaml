@@ -9,7 +9,8 @@ train_common:
     pose_init_translation: [0.0, 0.0, 0.0], init_depth: null}
   # S_weight 0.1; M_uc band as the release lists it (illu_min 0.05, illu_max 0.1); static mask
   # quantile 0.1 as listed (the mask itself is off: use_static_mask False)
-  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, gan_weight: 0.0004, sie_weight: 0.1, mask_a: 0.05,
+  loss: {ssim_alpha: 0.85, smoothness: 0.001, automask: true, photometric_resolution: full,
+    gan_weight: 0.0004, sie_weight: 0.1, mask_a: 0.05,
     mask_b: 0.1, mask_p: 5.0, mask_q: 5.0, mask_lb_floor: 0.92, static_mask: false, static_quantile: 0.1,
     static_momentum: 0.98}
   data:

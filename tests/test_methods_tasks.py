@@ -2,8 +2,10 @@
 MD2 / HE / RNW / STEPS tasks (finite losses, where gradients go, frozen modules, errors)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from stages.depth.geometry import pose_from_axis_angle
 from stages.depth.nets import DepthNet, PoseNet
@@ -119,6 +121,69 @@ def test_photometric_loss_gradcheck():
         return multiscale_photometric_loss(target, [source], [d], [T], K, automask=False)["loss"]
 
     assert torch.autograd.gradcheck(fn, (disp,), eps=1e-6, atol=1e-4)
+
+
+def _per_scale_setup():
+    from stages.datasets.schema import scale_intrinsics
+
+    torch.manual_seed(3)
+    target, sources = torch.rand(2, 3, 32, 48), [torch.rand(2, 3, 32, 48), torch.rand(2, 3, 32, 48)]
+    K0 = np.array([[30.0, 0, 23.5], [0, 30.0, 15.5], [0, 0, 1]])
+    K = torch.tensor(np.stack([scale_intrinsics(K0, 0.5 ** s, 0.5 ** s) for s in range(3)]),
+                     dtype=torch.float32)[None].expand(2, 3, 3, 3)
+    disps = [0.1 + 0.4 * torch.rand(2, 1, 32 >> s, 48 >> s) for s in range(3)]
+    poses = [pose_from_axis_angle(torch.tensor([[0.0, 0.02, 0.0]] * 2), torch.tensor([[0.05, 0.0, 0.1]] * 2)),
+             pose_from_axis_angle(torch.tensor([[0.01, -0.02, 0.0]] * 2), torch.tensor([[-0.05, 0.0, -0.1]] * 2))]
+    weight = torch.rand(2, 1, 32, 48)
+    static = (torch.rand(2, 2, 32, 48) > 0.3).float()
+    return target, sources, disps, poses, K, weight, static
+
+
+def test_per_scale_resolution_is_the_full_loss_of_each_downsampled_scale():
+    # per_scale at scale s is the full-resolution objective of the frames area-downsampled to
+    # disps[s], with that scale's K, the weight area- and the static mask nearest-downsampled
+    target, sources, disps, poses, K, weight, static = _per_scale_setup()
+    out = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
+                                      identity_mask=static, resolution="per_scale")
+    photo, smooth = [], []
+    for s, disp in enumerate(disps):
+        size = disp.shape[-2:]
+
+        def down(x, mode="area"):
+            return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode=mode)
+
+        one = multiscale_photometric_loss(down(target), [down(x) for x in sources], [disp], poses, K[:, s],
+                                          smoothness=1e-3 / 2 ** s, pixel_weight=down(weight),
+                                          identity_mask=down(static, "nearest"))
+        photo.append(float(one["photometric"]))
+        smooth.append(float(one["smoothness"]))
+        if s == 0:
+            assert float(out["automask"]) == pytest.approx(float(one["automask"]), abs=1e-6)
+    assert float(out["photometric"]) == pytest.approx(np.mean(photo), rel=1e-5)
+    assert float(out["smoothness"]) == pytest.approx(np.mean(smooth), rel=1e-5)
+    full = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight, identity_mask=static)
+    assert float(full["photometric"]) != pytest.approx(float(out["photometric"]), rel=1e-3)
+    # one scale at full size: the two resolutions are the same computation
+    same = [multiscale_photometric_loss(target, sources, disps[:1], poses, K, resolution=r)["loss"]
+            for r in ("full", "per_scale")]
+    assert float(same[0]) == pytest.approx(float(same[1]), rel=1e-6)
+
+
+def test_full_resolution_reads_scale_0_of_a_per_scale_K():
+    target, sources, disps, poses, K, _, _ = _per_scale_setup()
+    a = multiscale_photometric_loss(target, sources, disps, poses, K)["loss"]
+    b = multiscale_photometric_loss(target, sources, disps, poses, K[:, 0])["loss"]
+    assert torch.equal(a, b)
+
+
+def test_per_scale_resolution_refuses_a_single_K_and_unknown_names():
+    target, sources, disps, poses, K, _, _ = _per_scale_setup()
+    with pytest.raises(ValueError, match=r"per_scale needs K per scale"):
+        multiscale_photometric_loss(target, sources, disps, poses, K[:, 0], resolution="per_scale")
+    with pytest.raises(ValueError, match="K has 2 scales for 3 disparities"):
+        multiscale_photometric_loss(target, sources, disps, poses, K[:, :2], resolution="per_scale")
+    with pytest.raises(ValueError, match="'half'"):
+        multiscale_photometric_loss(target, sources, disps, poses, K, resolution="half")
 
 
 # ----------------------------------------------------------------------------- tasks

@@ -4,6 +4,7 @@ change cannot drift silently: each failure names the line of docs/release_config
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -12,6 +13,8 @@ from stages.enhance.masks import bridge_bounds, bridge_mask
 from stages.enhance.sie import SIE, SIEConfig, sie_loss, smoothness_loss
 from stages.tooling.pipeline import load_stage_config
 from stages.tooling.profiles import render
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 # ----------------------------------------------------------------------------- M_uc
@@ -88,6 +91,7 @@ def test_paper_robotcar_is_the_release_robotcar_config():
     assert steps.loss.sie_weight == 0.1 and steps.loss.gan_weight == 4e-4 and steps.loss.smoothness == 1e-3
     assert (steps.loss.mask_a, steps.loss.mask_b, steps.loss.mask_p, steps.loss.mask_q) == (0.05, 0.1, 5.0, 5.0)
     assert steps.loss.mask_lb_floor == 0.92 and steps.loss.static_quantile == 0.1
+    assert steps.loss.photometric_resolution == "full"  # every scale upsampled, as released
     assert steps.sie.lr == 1e-4 and steps.sie.weight_decay == 3e-4 and steps.sie.train_frames == "target"
     # the paper's choice: M_uc on (the release's use_illu_mask False is mask: none)
     assert steps.mask == "muc"
@@ -106,8 +110,18 @@ def test_paper_nuscenes_is_the_release_nuscenes_config():
     assert steps.mask == "muc" and steps.loss.static_mask and steps.loss.static_quantile == 0.2
     assert steps.input_enhancement == "none"  # choice: no MCIE after the SIE (trained and tested on I')
     assert steps.sie.train_frames == "target"
+    for variant in ("md2", "rnw", "steps", "steps_separate"):
+        assert _cfg("paper_nuscenes", variant).loss.photometric_resolution == "full", variant
     rnw = _cfg("paper_nuscenes", "rnw")
     assert rnw.input_enhancement == "mcie" and rnw.enhancement.mcie_clip_ratio == 0.004 and rnw.loss.static_mask
     carla = render("paper_carla_epe")
     assert carla["evaluate"]["cap_m"] == 40.0
     assert _cfg("paper_carla_epe", "steps") == steps  # the nuScenes values
+
+
+def test_default_profile_deviates_to_a_per_scale_photometric_loss_and_says_so():
+    """docs/method.md section 4: the default profile (not the paper profiles) computes scale s
+    on frames downsampled to the disparity's size."""
+    for variant in ("md2", "rnw", "steps"):
+        assert _cfg("default", variant).loss.photometric_resolution == "per_scale", variant
+    assert "photometric_resolution" in (ROOT / "docs" / "method.md").read_text()

@@ -88,6 +88,10 @@ class LossConfig:
     ssim_alpha: float = field(default=0.85, metadata={"min": 0, "max": 1, "help": "SSIM share of the photometric error"})
     smoothness: float = field(default=1e-3, metadata={"min": 0, "help": "edge-aware smoothness weight (divided by 2^s)"})
     automask: bool = field(default=True, metadata={"help": "Monodepth2 identity automasking"})
+    photometric_resolution: str = field(default="full", metadata={
+        "choices": ("full", "per_scale"),
+        "help": "photometric terms of scale s at full size (Monodepth2, the release) or at the "
+                "disparity's size (Monodepth; docs/method.md, deviations)"})
     gan_weight: float = field(default=4e-4, metadata={"min": 0, "help": "RNW/STEPS GAN weight for G and D (0 = no prior)"})
     sie_weight: float = field(default=0.15, metadata={"min": 0, "help": "STEPS: S_weight of the SIE loss (0.15 nuScenes, 0.1 RobotCar)"})
     mask_a: float = field(default=0.1, metadata={"min": 0, "max": 1, "help": "M_uc: la = min + a (median - min)"})

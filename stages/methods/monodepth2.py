@@ -67,6 +67,42 @@ def poses_from_output(axisangle: torch.Tensor, translation: torch.Tensor,
     return [pose_from_axis_angle(a, t, invert_pose=i < 0) for a, t, i in zip(aa, tr, frame_ids)]
 
 
+#: ``loss.photometric_resolution``: where the photometric terms of scale s are computed.
+PHOTOMETRIC_RESOLUTIONS = ("full", "per_scale")
+
+
+def _photometric_terms(target: torch.Tensor, src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor,
+                       K: torch.Tensor, n: int, alpha: float, automask: bool
+                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The per-pixel errors of G depth maps at the target's size, in one warp and one
+    :func:`photometric_error` call: on a CPU the step is bound by per-op overhead on small
+    tensors, not by FLOPs (docs/performance.md), and G x N calls of a dozen ops each were its
+    largest cost.
+
+    Args:
+        target: (B, 3, h, w) frame 0; src: (N*B, 3, h, w) the N sources, source-major.
+        depth: (G*B, 1, h, w) metres, G maps stacked scale-major.
+        T: (N*B, 4, 4) ``T_target_to_source``; K: (B, 3, 3) intrinsics at (h, w), pixels.
+
+    Returns:
+        reprojection (G*B, N, h, w) and identity (G*B, N, h, w), the latter None without
+        automasking (the identity terms are computed once and shared by the G maps).
+    """
+    b, h, w = target.shape[0], *target.shape[-2:]
+    g = depth.shape[0] // b
+    inv_K = torch.linalg.inv(K.float()).to(target.dtype)
+    # stacking order on the batch dim: map (scale), then source, then batch item
+    depth = depth.view(g, 1, b, 1, h, w).expand(g, n, b, 1, h, w).reshape(g * n * b, 1, h, w)
+    warped, _ = warp(src.repeat(g, 1, 1, 1), depth, T.repeat(g, 1, 1), K.repeat(n * g, 1, 1),
+                     padding="border", inv_K=inv_K.repeat(n * g, 1, 1))
+    pred = torch.cat([warped, src]) if automask else warped  # identity terms last, once
+    groups = g + 1 if automask else g
+    pe = photometric_error(pred, target, alpha).view(groups, n, b, h, w).transpose(1, 2)  # (groups, B, N, h, w)
+    reprojection = pe[:g].reshape(g * b, n, h, w)
+    identity = pe[g:].expand(g, b, n, h, w).reshape(g * b, n, h, w) if automask else None
+    return reprojection, identity
+
+
 def multiscale_photometric_loss(
     target: torch.Tensor,
     sources: Sequence[torch.Tensor],
@@ -81,6 +117,7 @@ def multiscale_photometric_loss(
     max_depth: float = 100.0,
     pixel_weight: torch.Tensor | None = None,
     identity_mask: torch.Tensor | None = None,
+    resolution: str = "full",
 ) -> dict[str, torch.Tensor]:
     """Monodepth2's self-supervised objective over all scales (see the module docstring).
 
@@ -89,7 +126,9 @@ def multiscale_photometric_loss(
         sources: N source frames (B, 3, H, W) in [0, 1].
         disps: S disparities, disps[s] (B, 1, H/2^s, W/2^s) in [0, 1].
         poses: N poses (B, 4, 4) ``T_target_to_source``.
-        K: (B, 3, 3) intrinsics at full resolution (H, W), pixels.
+        K: intrinsics in pixels: (B, 3, 3) at full resolution (H, W), or (B, S', 3, 3) per
+            scale (scale s at the size of disps[s], the triplet dataset's "K"), S' >= S;
+            ``per_scale`` needs the latter.
         alpha: SSIM weight of the photometric error (0.85).
         smoothness: smoothness weight at scale 0 (1e-3), divided by 2^s at scale s.
         automask: include the identity (un-warped) errors in the per-pixel minimum.
@@ -97,6 +136,11 @@ def multiscale_photometric_loss(
         pixel_weight: (B, 1, H, W) in [0, 1] multiplying every photometric term (warped and
             identity) before the minimum (STEPS's M_uc or M_h), or None.
         identity_mask: (B, N or 1, H, W) in {0, 1}, RNW's static mask on the identity terms.
+        resolution: ``full`` (Monodepth2 and the release: every scale's disparity upsampled
+            to (H, W), the frames at full size) or ``per_scale`` (Monodepth and SfMLearner:
+            scale s on the frames area-downsampled to the disparity's size, with that scale's
+            K, the pixel weight area-downsampled and the static mask nearest-downsampled).
+            docs/diagnostics.md section 7 says why per_scale learns near surfaces better.
 
     Returns:
         "loss" (scalar, the mean over scales of photometric + weighted smoothness),
@@ -109,41 +153,53 @@ def multiscale_photometric_loss(
         raise ValueError("multiscale_photometric_loss: no disparities")
     if not automask and identity_mask is not None:
         raise ValueError("multiscale_photometric_loss: identity_mask (static mask) needs automask=True")
+    if resolution not in PHOTOMETRIC_RESOLUTIONS:
+        raise ValueError(f"multiscale_photometric_loss: resolution {resolution!r} is not one of {PHOTOMETRIC_RESOLUTIONS}")
     b, h, w = target.shape[0], *target.shape[-2:]
     n, n_scales = len(sources), len(disps)
-    # Every photometric term of every scale goes through one warp and one photometric_error
-    # call: on a CPU this step is bound by per-op overhead on small tensors, not by FLOPs
-    # (docs/performance.md), and S x N calls of a dozen ops each were its largest cost.
-    # Stacking order on the batch dim: scale-major, then source, then batch item.
-    K = batched_matrix(K, b, (3, 3), "K")
-    inv_K = torch.linalg.inv(K.float()).to(target.dtype)
+    if K.dim() == 4 and K.shape[1] < n_scales:
+        raise ValueError(f"multiscale_photometric_loss: K has {K.shape[1]} scales for {n_scales} disparities")
+    if resolution == "per_scale" and K.dim() != 4:
+        raise ValueError("multiscale_photometric_loss: resolution per_scale needs K per scale, (B, S, 3, 3)")
     T = torch.cat([batched_matrix(p, b, (4, 4), f"poses[{i}]") for i, p in enumerate(poses)])  # (N*B, 4, 4)
     src = torch.cat(list(sources))  # (N*B, 3, H, W)
-    depth = torch.cat([disp_to_depth(d if d.shape[-2:] == (h, w) else
-                                     F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
-                                     min_depth, max_depth) for d in disps])  # (S*B, 1, H, W)
-    sb = n_scales * b
-    depth = depth.view(n_scales, 1, b, 1, h, w).expand(n_scales, n, b, 1, h, w).reshape(sb * n, 1, h, w)
-    warped, _ = warp(src.repeat(n_scales, 1, 1, 1), depth, T.repeat(n_scales, 1, 1), K.repeat(n * n_scales, 1, 1),
-                     padding="border", inv_K=inv_K.repeat(n * n_scales, 1, 1))
-    pred = torch.cat([warped, src]) if automask else warped  # identity terms last, once
-    groups = n_scales + 1 if automask else n_scales
-    pe = photometric_error(pred, target, alpha).view(groups, n, b, h, w).transpose(1, 2)  # (groups, B, N, H, W)
-    reprojection = pe[:n_scales].reshape(sb, n, h, w)
-    identity = pe[n_scales:].expand(n_scales, b, n, h, w).reshape(sb, n, h, w) if automask else None
+    if resolution == "full":
+        K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")
+        depth = torch.cat([disp_to_depth(d if d.shape[-2:] == (h, w) else
+                                         F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
+                                         min_depth, max_depth) for d in disps])  # (S*B, 1, H, W)
+        reprojection, identity = _photometric_terms(target, src, depth, T, K0, n, alpha, automask)
 
-    def per_scale(m: torch.Tensor | None) -> torch.Tensor | None:
-        return None if m is None else m.repeat(n_scales, 1, 1, 1)
+        def stacked(m: torch.Tensor | None) -> torch.Tensor | None:
+            return None if m is None else m.repeat(n_scales, 1, 1, 1)
 
-    # All scales are at full resolution, so the mean over the stacked scales is the mean of
-    # the per-scale means.
-    photo, auto = min_reprojection_loss(reprojection, identity, per_scale(pixel_weight), per_scale(identity_mask))
-    smooth_sum = target.new_zeros(())
+        # All scales are at full resolution, so the mean over the stacked scales is the mean
+        # of the per-scale means.
+        photo, auto = min_reprojection_loss(reprojection, identity, stacked(pixel_weight), stacked(identity_mask))
+        auto = auto[:b]
+    smooth_sum, photo_sum = target.new_zeros(()), target.new_zeros(())
     for s, disp in enumerate(disps):
-        scaled_target = target if disp.shape[-2:] == (h, w) else F.interpolate(target, size=disp.shape[-2:], mode="area")
+        size = disp.shape[-2:]
+
+        def down(x: torch.Tensor, mode: str = "area") -> torch.Tensor:
+            return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode=mode)
+
+        scaled_target = down(target)
         smooth_sum = smooth_sum + smoothness / (2 ** s) * edge_aware_smoothness(disp, scaled_target)
+        if resolution == "per_scale":
+            Ks = batched_matrix(K[:, s], b, (3, 3), f"K[:, {s}]")
+            rep, ident = _photometric_terms(scaled_target, down(src), disp_to_depth(disp, min_depth, max_depth),
+                                            T, Ks, n, alpha, automask)
+            photo_s, auto_s = min_reprojection_loss(
+                rep, ident, None if pixel_weight is None else down(pixel_weight),
+                None if identity_mask is None else down(identity_mask, "nearest"))
+            photo_sum = photo_sum + photo_s
+            if s == 0:
+                auto = auto_s
+    if resolution == "per_scale":
+        photo = photo_sum / n_scales
     return {"loss": photo + smooth_sum / n_scales, "photometric": photo.detach(),
-            "smoothness": smooth_sum.detach() / n_scales, "automask": auto[:b].mean().detach()}
+            "smoothness": smooth_sum.detach() / n_scales, "automask": auto.mean().detach()}
 
 
 @register("md2")
@@ -343,10 +399,11 @@ class Monodepth2Task(TaskBase):
             identity_mask = torch.cat([self.static(s, target) for s in sources], dim=1)
         loss = self.cfg.loss
         out = multiscale_photometric_loss(
-            target, sources, disps, poses, batch["K"][:, 0],
+            target, sources, disps, poses, batch["K"],
             alpha=loss.ssim_alpha, smoothness=loss.smoothness, automask=loss.automask,
             min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth,
-            pixel_weight=self.pixel_weight(prep), identity_mask=identity_mask)
+            pixel_weight=self.pixel_weight(prep), identity_mask=identity_mask,
+            resolution=loss.photometric_resolution)
         out["disps"] = disps  # type: ignore[assignment]
         if identity_mask is not None:
             out["static_share"] = identity_mask.mean().detach()
