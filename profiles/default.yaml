@@ -144,13 +144,14 @@ train_common:
     init_depth: 1.5
     disc_width: 0.5
     pool_size: 50
-  # photometric_resolution per_scale: each scale's loss on the frames downsampled to its disparity
-  # (Monodepth), not Monodepth2's full-size upsampling; 0.8x the step time. Adopted on an experiment
-  # whose coarse-scale intrinsics lacked the half-pixel term (day_test 0.322 -> 0.266 over 3 seeds);
-  # with the pixel-centre intrinsics used here it measured 0.318, not significantly different from
-  # `full` (docs/diagnostics.md section 7, an open question). The paper profiles keep `full`.
+  # photometric_resolution per_scale_sfm: each scale's loss on the frames area-downsampled to its
+  # disparity, K divided by 2^s (SfMLearner's and Monodepth's convention), not Monodepth2's
+  # full-size upsampling; 0.8x the step time. Three seeds of train_day against `full`: day_test
+  # AbsRel 0.322 -> 0.266 [-0.081, -0.033], the day views of night_test and night_val not
+  # significantly changed; the pixel-centre K (per_scale) and the stride-grid frames
+  # (per_scale_grid) did not pass (docs/diagnostics.md section 7). The paper profiles keep `full`.
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9, mask_p: 5.0,
-    mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, photometric_resolution: per_scale,
+    mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, photometric_resolution: per_scale_sfm,
     mask_lb_floor: 0.92, mh_low: 20.0, mh_high: 200.0, static_mask: false}
   data:
     height: 64

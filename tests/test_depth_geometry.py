@@ -13,6 +13,9 @@ from stages.depth.geometry import (
     pixels_to_grid,
     pose_from_axis_angle,
     project,
+    stride_grid_downsample,
+    stride_grid_factor,
+    stride_grid_intrinsics,
     warp,
 )
 from stages.depth.losses import photometric_error
@@ -189,3 +192,35 @@ def test_pose_from_axis_angle_gradcheck_at_zero_and_away():
         aa = aa.double().requires_grad_(True)
         t = torch.tensor([[0.3, 0.2, -0.1]], dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(pose_from_axis_angle, (aa, t))
+
+
+@pytest.mark.parametrize("factor", [2, 4, 8])
+def test_stride_grid_downsample_puts_coarse_pixel_u_over_full_pixel_factor_u(factor):
+    # a linear ramp: a box centred on full pixel (factor v, factor u) averages to its value there
+    ys, xs = torch.meshgrid(torch.arange(32.0), torch.arange(48.0), indexing="ij")
+    ramp = (3.0 * xs + 7.0 * ys)[None, None]
+    box = stride_grid_downsample(ramp, factor)
+    assert box.shape == (1, 1, 32 // factor, 48 // factor)
+    # interior pixels (the border windows are cut by the image edge)
+    assert torch.allclose(box[..., 1:, 1:], ramp[..., factor::factor, factor::factor])
+    assert torch.equal(stride_grid_downsample(ramp, factor, "nearest"), ramp[..., ::factor, ::factor])
+    assert stride_grid_downsample(ramp, 1) is ramp
+    with pytest.raises(ValueError, match="not a multiple of"):
+        stride_grid_downsample(ramp[..., :30, :], factor if 30 % factor else 4)
+    with pytest.raises(ValueError, match="mode"):
+        stride_grid_downsample(ramp, factor, "area")
+
+
+def test_stride_grid_intrinsics_project_to_the_grid_pixel():
+    # a point that projects to full pixel (factor u, factor v) projects to coarse pixel (u, v)
+    K = torch.tensor([[[40.0, 0.0, 23.5], [0.0, 38.0, 15.5], [0.0, 0.0, 1.0]]])
+    factor = 4
+    Kc = stride_grid_intrinsics(K, factor)
+    points = backproject(torch.full((1, 1, 32, 48), 7.0), torch.linalg.inv(K))
+    full = project(points, K)[0, ::factor, ::factor]
+    coarse = project(points, Kc)[0, ::factor, ::factor]
+    assert torch.allclose(coarse * factor, full, atol=1e-4)
+    assert torch.equal(K, stride_grid_intrinsics(K, 1))
+    assert stride_grid_factor((32, 48), (8, 12)) == 4
+    with pytest.raises(ValueError, match="integer multiple"):
+        stride_grid_factor((32, 48), (8, 13))

@@ -169,6 +169,60 @@ def test_per_scale_resolution_is_the_full_loss_of_each_downsampled_scale():
     assert float(same[0]) == pytest.approx(float(same[1]), rel=1e-6)
 
 
+def test_per_scale_grid_resolution_is_the_full_loss_on_the_stride_grid():
+    # per_scale_grid at scale s is the full-resolution objective of the frames box-filtered onto
+    # the stride grid (coarse pixel u over full pixel 2^s u), with K0 scaled to that grid
+    from stages.depth.geometry import stride_grid_downsample, stride_grid_intrinsics
+
+    target, sources, disps, poses, K, weight, static = _per_scale_setup()
+    out = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
+                                      identity_mask=static, resolution="per_scale_grid")
+    photo, smooth = [], []
+    for s, disp in enumerate(disps):
+        f = 2 ** s
+
+        def down(x, mode="box"):
+            return stride_grid_downsample(x, f, mode)
+
+        one = multiscale_photometric_loss(down(target), [down(x) for x in sources], [disp], poses,
+                                          stride_grid_intrinsics(K[:, 0], f), smoothness=1e-3 / f,
+                                          pixel_weight=down(weight), identity_mask=down(static, "nearest"))
+        photo.append(float(one["photometric"]))
+        smooth.append(float(one["smoothness"]))
+    assert float(out["photometric"]) == pytest.approx(np.mean(photo), rel=1e-5)
+    assert float(out["smoothness"]) == pytest.approx(np.mean(smooth), rel=1e-5)
+    area = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
+                                       identity_mask=static, resolution="per_scale")
+    assert float(area["photometric"]) != pytest.approx(float(out["photometric"]), rel=1e-4)
+    # a single K is enough (the grid's intrinsics come from scale 0), and one full-size scale
+    # is the full-size loss
+    single = multiscale_photometric_loss(target, sources, disps, poses, K[:, 0], pixel_weight=weight,
+                                         identity_mask=static, resolution="per_scale_grid")
+    assert torch.equal(single["loss"], out["loss"])
+    same = [multiscale_photometric_loss(target, sources, disps[:1], poses, K, resolution=r)["loss"]
+            for r in ("full", "per_scale_grid")]
+    assert float(same[0]) == pytest.approx(float(same[1]), rel=1e-6)
+
+
+def test_per_scale_sfm_resolution_is_area_frames_with_K_divided_by_2_to_the_s():
+    from stages.depth.geometry import stride_grid_intrinsics
+
+    target, sources, disps, poses, K, weight, _ = _per_scale_setup()
+    out = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
+                                      resolution="per_scale_sfm")
+    photo = []
+    for s, disp in enumerate(disps):
+        size = disp.shape[-2:]
+
+        def down(x):
+            return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="area")
+
+        one = multiscale_photometric_loss(down(target), [down(x) for x in sources], [disp], poses,
+                                          stride_grid_intrinsics(K[:, 0], 2 ** s), pixel_weight=down(weight))
+        photo.append(float(one["photometric"]))
+    assert float(out["photometric"]) == pytest.approx(np.mean(photo), rel=1e-5)
+
+
 def test_full_resolution_reads_scale_0_of_a_per_scale_K():
     target, sources, disps, poses, K, _, _ = _per_scale_setup()
     a = multiscale_photometric_loss(target, sources, disps, poses, K)["loss"]

@@ -121,7 +121,8 @@ def test_paper_nuscenes_is_the_release_nuscenes_config():
 
 def test_default_profile_deviates_to_a_per_scale_photometric_loss_and_says_so():
     """docs/method.md section 4: the default profile (not the paper profiles) computes scale s
-    on frames downsampled to the disparity's size."""
+    on frames downsampled to the disparity's size, with SfMLearner's intrinsics."""
     for variant in ("md2", "rnw", "steps"):
-        assert _cfg("default", variant).loss.photometric_resolution == "per_scale", variant
-    assert "photometric_resolution" in (ROOT / "docs" / "method.md").read_text()
+        assert _cfg("default", variant).loss.photometric_resolution == "per_scale_sfm", variant
+    method = (ROOT / "docs" / "method.md").read_text()
+    assert "photometric_resolution" in method and "per_scale_sfm" in method

@@ -152,6 +152,46 @@ def warp(src: torch.Tensor, depth_tgt: torch.Tensor, T_target_to_source: torch.T
     return warped, valid
 
 
+def stride_grid_factor(full: tuple[int, int], coarse: tuple[int, int]) -> int:
+    """The integer factor f with ``full == f * coarse`` in both dimensions (ValueError otherwise)."""
+    f = full[0] // coarse[0]
+    if f < 1 or full[0] != f * coarse[0] or full[1] != f * coarse[1]:
+        raise ValueError(f"size {tuple(full)} is not an integer multiple of {tuple(coarse)}")
+    return f
+
+
+def stride_grid_downsample(x: torch.Tensor, factor: int, mode: Literal["box", "nearest"] = "box") -> torch.Tensor:
+    """Downsample (B, C, H, W) by ``factor`` onto the *stride grid*: output pixel u sits over input
+    pixel ``factor * u`` (not over ``factor * u + (factor - 1) / 2`` as area resizing puts it).
+
+    This is where a stride-``factor`` conv (odd kernel, padding kernel // 2) of the depth net puts
+    its outputs, so the frames, the intrinsics (:func:`stride_grid_intrinsics`) and the net's
+    coarse disparity describe the same points. "box" averages the odd (factor + 1)^2 window
+    centred there (borders average only the pixels inside); "nearest" picks that pixel (masks).
+
+    Returns (B, C, H / factor, W / factor); H and W must be multiples of ``factor``.
+    """
+    if factor == 1:
+        return x
+    h, w = x.shape[-2:]
+    if h % factor or w % factor:
+        raise ValueError(f"stride_grid_downsample: size {(h, w)} is not a multiple of {factor}")
+    if mode == "nearest":
+        return x[..., ::factor, ::factor]
+    if mode != "box":
+        raise ValueError(f"stride_grid_downsample: mode must be 'box' or 'nearest', got {mode!r}")
+    return F.avg_pool2d(x, kernel_size=factor + 1, stride=factor, padding=factor // 2, count_include_pad=False)
+
+
+def stride_grid_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
+    """Intrinsics (..., 3, 3) of the frames of :func:`stride_grid_downsample`: pixel u of the
+    coarse grid is pixel ``factor * u`` of the full one, so the first two rows divide by
+    ``factor`` (fx, skew, cx, fy, cy; no half-pixel shift)."""
+    out = K.clone()
+    out[..., :2, :] = out[..., :2, :] / factor
+    return out
+
+
 def compose(T_ab: torch.Tensor, T_bc: torch.Tensor) -> torch.Tensor:
     """Chain rigid transforms: (B, 4, 4) ``T_ab @ T_bc`` (first T_bc, then T_ab)."""
     return compose_transformations(T_ab, T_bc)

@@ -42,6 +42,10 @@ from stages.enhance.sie import SIEConfig
 from stages.methods.registry import method_class
 from stages.training import TrainConfig
 
+#: ``loss.photometric_resolution``: where the photometric terms of scale s are computed
+#: (stages/methods/monodepth2.py, multiscale_photometric_loss).
+PHOTOMETRIC_RESOLUTIONS = ("full", "per_scale", "per_scale_grid", "per_scale_sfm")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -89,7 +93,7 @@ class LossConfig:
     smoothness: float = field(default=1e-3, metadata={"min": 0, "help": "edge-aware smoothness weight (divided by 2^s)"})
     automask: bool = field(default=True, metadata={"help": "Monodepth2 identity automasking"})
     photometric_resolution: str = field(default="full", metadata={
-        "choices": ("full", "per_scale"),
+        "choices": PHOTOMETRIC_RESOLUTIONS,
         "help": "photometric terms of scale s at full size (Monodepth2, the release) or at the "
                 "disparity's size (Monodepth; docs/method.md, deviations)"})
     gan_weight: float = field(default=4e-4, metadata={"min": 0, "help": "RNW/STEPS GAN weight for G and D (0 = no prior)"})

@@ -5,7 +5,8 @@ The objective (Monodepth2 as the STEPS/RNW release uses it, docs/method.md secti
 output scale s = 0 .. S-1:
 
 1. the disparity disp_s (B, 1, H/2^s, W/2^s) is upsampled bilinearly to the full input
-   size and turned into depth with :func:`~stages.depth.nets.disp_to_depth` (0.1-100 m);
+   size (``loss.photometric_resolution: full``; the per-scale modes instead downsample the
+   frames to disp_s, :func:`multiscale_photometric_loss`) and turned into depth with :func:`~stages.depth.nets.disp_to_depth` (0.1-100 m);
 2. each source frame (ids -1, +1) is warped into frame 0 with that depth, the predicted pose
    ``T_target_to_source`` and the full-resolution K (bilinear, border padding);
 3. per-pixel photometric errors pe = 0.85 SSIM-dissimilarity + 0.15 robust L1 of the warped
@@ -26,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.depth.geometry import batched_matrix, pose_from_axis_angle, warp
+from stages.depth.geometry import (batched_matrix, pose_from_axis_angle, stride_grid_downsample, stride_grid_factor,
+                                   stride_grid_intrinsics, warp)
 from stages.depth.losses import StaticMask, edge_aware_smoothness, min_reprojection_loss, photometric_error
 from stages.config import ConfigError
 from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
@@ -34,7 +36,7 @@ from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationErr
 from stages.methods.checkpoints import PathLike, load_denoiser, resolve_checkpoint
 from stages.methods.common import (build_denoiser, build_depth_net, build_pose_net, depth_prediction, frame0_input,
                                    frames_of, preprocess)
-from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.config import PHOTOMETRIC_RESOLUTIONS, TrainStageConfig, task_hparams
 from stages.methods.registry import register
 from stages.training import CheckpointError, TaskBase, load_weights
 
@@ -65,10 +67,6 @@ def poses_from_output(axisangle: torch.Tensor, translation: torch.Tensor,
     n = len(frame_ids)
     aa, tr = axisangle.chunk(n, dim=0), translation.chunk(n, dim=0)
     return [pose_from_axis_angle(a, t, invert_pose=i < 0) for a, t, i in zip(aa, tr, frame_ids)]
-
-
-#: ``loss.photometric_resolution``: where the photometric terms of scale s are computed.
-PHOTOMETRIC_RESOLUTIONS = ("full", "per_scale")
 
 
 def _photometric_terms(target: torch.Tensor, src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor,
@@ -128,7 +126,7 @@ def multiscale_photometric_loss(
         poses: N poses (B, 4, 4) ``T_target_to_source``.
         K: intrinsics in pixels: (B, 3, 3) at full resolution (H, W), or (B, S', 3, 3) per
             scale (scale s at the size of disps[s], the triplet dataset's "K"), S' >= S;
-            ``per_scale`` needs the latter.
+            ``per_scale`` needs the latter, the others read scale 0.
         alpha: SSIM weight of the photometric error (0.85).
         smoothness: smoothness weight at scale 0 (1e-3), divided by 2^s at scale s.
         automask: include the identity (un-warped) errors in the per-pixel minimum.
@@ -136,11 +134,19 @@ def multiscale_photometric_loss(
         pixel_weight: (B, 1, H, W) in [0, 1] multiplying every photometric term (warped and
             identity) before the minimum (STEPS's M_uc or M_h), or None.
         identity_mask: (B, N or 1, H, W) in {0, 1}, RNW's static mask on the identity terms.
-        resolution: ``full`` (Monodepth2 and the release: every scale's disparity upsampled
-            to (H, W), the frames at full size) or ``per_scale`` (Monodepth and SfMLearner:
-            scale s on the frames area-downsampled to the disparity's size, with that scale's
-            K, the pixel weight area-downsampled and the static mask nearest-downsampled).
-            docs/diagnostics.md section 7 says why per_scale learns near surfaces better.
+        resolution: where the photometric terms of scale s are computed:
+            ``full`` (Monodepth2 and the release): every disparity upsampled to (H, W), the
+            frames at full size; ``per_scale``: the frames area-downsampled to the
+            disparity's size, with that scale's pixel-centre K from ``K`` (consistent with
+            the frames, offset from the net's stride grid);
+            ``per_scale_grid``: the frames downsampled onto the net's stride grid (coarse
+            pixel u over full pixel 2^s u, :func:`stride_grid_downsample`) with K0 scaled to
+            that grid; ``per_scale_sfm`` (SfMLearner's and Monodepth's convention): the frames
+            area-downsampled, K0 with its first two rows divided by 2^s, so the principal
+            point follows the stride grid while the frames do not (they disagree by
+            (2^s - 1) / 2 full pixels). In the per-scale modes the pixel weight is
+            downsampled like the frames and the static mask by picking pixels.
+            docs/diagnostics.md section 7 compares the four.
 
     Returns:
         "loss" (scalar, the mean over scales of photometric + weighted smoothness),
@@ -163,43 +169,89 @@ def multiscale_photometric_loss(
         raise ValueError("multiscale_photometric_loss: resolution per_scale needs K per scale, (B, S, 3, 3)")
     T = torch.cat([batched_matrix(p, b, (4, 4), f"poses[{i}]") for i, p in enumerate(poses)])  # (N*B, 4, 4)
     src = torch.cat(list(sources))  # (N*B, 3, H, W)
+    terms = dict(n=n, alpha=alpha, automask=automask, min_depth=min_depth, max_depth=max_depth,
+                 pixel_weight=pixel_weight, identity_mask=identity_mask)
     if resolution == "full":
         K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")
-        depth = torch.cat([disp_to_depth(d if d.shape[-2:] == (h, w) else
-                                         F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
-                                         min_depth, max_depth) for d in disps])  # (S*B, 1, H, W)
-        reprojection, identity = _photometric_terms(target, src, depth, T, K0, n, alpha, automask)
-
-        def stacked(m: torch.Tensor | None) -> torch.Tensor | None:
-            return None if m is None else m.repeat(n_scales, 1, 1, 1)
-
-        # All scales are at full resolution, so the mean over the stacked scales is the mean
-        # of the per-scale means.
-        photo, auto = min_reprojection_loss(reprojection, identity, stacked(pixel_weight), stacked(identity_mask))
-        auto = auto[:b]
-    smooth_sum, photo_sum = target.new_zeros(()), target.new_zeros(())
+        photo, auto = _full_size_photometric(target, src, disps, T, K0, **terms)
+    else:
+        photo, auto = _per_scale_photometric(target, src, disps, T, K, resolution, **terms)
+    smooth_sum = target.new_zeros(())
     for s, disp in enumerate(disps):
-        size = disp.shape[-2:]
-
-        def down(x: torch.Tensor, mode: str = "area") -> torch.Tensor:
-            return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode=mode)
-
-        scaled_target = down(target)
-        smooth_sum = smooth_sum + smoothness / (2 ** s) * edge_aware_smoothness(disp, scaled_target)
-        if resolution == "per_scale":
-            Ks = batched_matrix(K[:, s], b, (3, 3), f"K[:, {s}]")
-            rep, ident = _photometric_terms(scaled_target, down(src), disp_to_depth(disp, min_depth, max_depth),
-                                            T, Ks, n, alpha, automask)
-            photo_s, auto_s = min_reprojection_loss(
-                rep, ident, None if pixel_weight is None else down(pixel_weight),
-                None if identity_mask is None else down(identity_mask, "nearest"))
-            photo_sum = photo_sum + photo_s
-            if s == 0:
-                auto = auto_s
-    if resolution == "per_scale":
-        photo = photo_sum / n_scales
+        down = _downsampler(resolution, (h, w), disp.shape[-2:])
+        smooth_sum = smooth_sum + smoothness / (2 ** s) * edge_aware_smoothness(disp, down(target))
     return {"loss": photo + smooth_sum / n_scales, "photometric": photo.detach(),
             "smoothness": smooth_sum.detach() / n_scales, "automask": auto.mean().detach()}
+
+
+def _downsampler(resolution: str, full_size: tuple[int, int], size: tuple[int, int]
+                 ) -> Callable[..., torch.Tensor]:
+    """``down(x, mask=False)``: (B, C, H, W) at ``full_size`` to ``size`` as the scale's loss sees
+    it: area resizing (``full``, ``per_scale``) or the stride grid's box filter
+    (``per_scale_grid``); masks (``mask=True``) by picking the nearest pixel."""
+    size = tuple(size)
+    if resolution == "per_scale_grid":
+        factor = stride_grid_factor(tuple(full_size), size)
+
+        def down(x: torch.Tensor, mask: bool = False) -> torch.Tensor:
+            return stride_grid_downsample(x, factor, "nearest" if mask else "box")
+    else:
+        def down(x: torch.Tensor, mask: bool = False) -> torch.Tensor:
+            return x if tuple(x.shape[-2:]) == size else F.interpolate(x, size=size, mode="nearest" if mask else "area")
+    return down
+
+
+def _full_size_photometric(target: torch.Tensor, src: torch.Tensor, disps: Sequence[torch.Tensor], T: torch.Tensor,
+                           K0: torch.Tensor, *, n: int, alpha: float, automask: bool, min_depth: float,
+                           max_depth: float, pixel_weight: torch.Tensor | None,
+                           identity_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Monodepth2's photometric term: every disparity upsampled (bilinear) to the frames' (H, W)
+    and all S scales warped in one :func:`_photometric_terms` call with K0 (B, 3, 3).
+
+    Returns (the mean over scales of the per-pixel minimum, a scalar; (B, 1, H, W) the
+    automask of scale 0, 1 where a warped source won)."""
+    b, h, w = target.shape[0], *target.shape[-2:]
+    n_scales = len(disps)
+    depth = torch.cat([disp_to_depth(d if d.shape[-2:] == (h, w) else
+                                     F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
+                                     min_depth, max_depth) for d in disps])  # (S*B, 1, H, W)
+    reprojection, identity = _photometric_terms(target, src, depth, T, K0, n, alpha, automask)
+
+    def stacked(m: torch.Tensor | None) -> torch.Tensor | None:
+        return None if m is None else m.repeat(n_scales, 1, 1, 1)
+
+    # All scales are at full resolution, so the mean over the stacked scales is the mean
+    # of the per-scale means.
+    photo, auto = min_reprojection_loss(reprojection, identity, stacked(pixel_weight), stacked(identity_mask))
+    return photo, auto[:b]
+
+
+def _per_scale_photometric(target: torch.Tensor, src: torch.Tensor, disps: Sequence[torch.Tensor], T: torch.Tensor,
+                           K: torch.Tensor, resolution: str, *, n: int, alpha: float, automask: bool,
+                           min_depth: float, max_depth: float, pixel_weight: torch.Tensor | None,
+                           identity_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The photometric term of each scale at its disparity's size (``per_scale`` with K[:, s],
+    the grid modes with K0 on the stride grid; :func:`_downsampler` resizes the frames,
+    the pixel weight and the static mask). Returns what :func:`_full_size_photometric` does."""
+    b, h, w = target.shape[0], *target.shape[-2:]
+    photo_sum = target.new_zeros(())
+    for s, disp in enumerate(disps):
+        size = tuple(disp.shape[-2:])
+        down = _downsampler(resolution, (h, w), size)
+        if resolution == "per_scale":
+            Ks = batched_matrix(K[:, s], b, (3, 3), f"K[:, {s}]")
+        else:  # per_scale_grid, per_scale_sfm
+            K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")
+            Ks = stride_grid_intrinsics(K0, stride_grid_factor((h, w), size))
+        rep, ident = _photometric_terms(down(target), down(src), disp_to_depth(disp, min_depth, max_depth),
+                                        T, Ks, n, alpha, automask)
+        photo_s, auto_s = min_reprojection_loss(
+            rep, ident, None if pixel_weight is None else down(pixel_weight),
+            None if identity_mask is None else down(identity_mask, mask=True))
+        photo_sum = photo_sum + photo_s
+        if s == 0:
+            auto = auto_s
+    return photo_sum / len(disps), auto
 
 
 @register("md2")

@@ -154,6 +154,7 @@ def show_run(out_dir: str | os.PathLike) -> None:
     line); a missing summary raises FileNotFoundError naming it."""
     import json
 
+    import matplotlib.pyplot as plt
     from IPython.display import display
 
     summary = Path(out_dir) / "summary.json"
@@ -164,3 +165,6 @@ def show_run(out_dir: str | os.PathLike) -> None:
         figure = plot_history(Path(out_dir) / "dvclive", group)
         if figure is not None:
             display(figure)
+            # closed once shown: the inline backend would draw every open figure again at the
+            # end of the cell
+            plt.close(figure)
