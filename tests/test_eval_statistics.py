@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from stages.evaluation.statistics import align_images, gap_closed, paired_bootstrap, seed_summary
+from stages.evaluation.statistics import align_images, compare_methods, gap_closed, paired_bootstrap, seed_summary
 
 
 def test_seed_summary_mean_and_sample_std():
@@ -89,3 +89,20 @@ def test_per_image_values_of_a_region_leave_out_images_without_it():
     assert per_image_values(rows, "regions.normal.abs_rel") == {"s/0": 0.4, "s/1": 0.5}
     with pytest.raises(KeyError, match="regions.under.rmse"):
         per_image_values(rows, "regions.under.rmse")
+
+
+def test_sequence_differences_show_a_gain_that_one_scene_carries():
+    # 30 frames of scene "a" where A is better by 0.1, 30 of "b" and "c" where A is worse by
+    # 0.01: the interval over images excludes 0, the per-sequence column shows one scene of three
+    keys = [f"{q}/{i:03d}" for q in "abc" for i in range(30)]
+    rng = np.random.default_rng(0)
+    b = 0.3 + 0.01 * rng.standard_normal((2, 90))
+    a = b + np.where(np.arange(90) < 30, -0.1, 0.01)[None]
+    runs = {"A": {str(s): dict(zip(keys, a[s])) for s in range(2)},
+            "B": {str(s): dict(zip(keys, b[s])) for s in range(2)}}
+    (_, _, d), = compare_methods(runs, [("A", "B")])
+    assert d.significant and d.high < 0
+    assert [q for q, _ in d.sequences] == ["a", "b", "c"]
+    assert np.allclose([v for _, v in d.sequences], [-0.1, 0.01, 0.01])
+    assert d.format_sequences() == "A lower in 1 of 3: -0.100, +0.010, +0.010"
+    assert paired_bootstrap(a, b).format_sequences() == "-"

@@ -100,7 +100,8 @@ def test_seed_spread_headroom_and_significance_tables():
 
     per_image = {"md2": runs(0.05, [1, 2]), "steps": runs(0.0, [1, 2]), "day": {"method": "day", "night_test": {}}}
     sig = rep.significance_table(per_image, "night_test", "dense", [("steps", "md2"), ("rnw", "md2")])
-    assert "| steps - md2 | -0.050 [-0.050, -0.050] | 2 | 2 | 40 |" in sig and "rnw" not in sig
+    assert "| steps - md2 | -0.050 [-0.050, -0.050] | 2 | 2 | 40 | A lower in 1 of 1: -0.050 |" in sig
+    assert "rnw" not in sig
     assert "No per-image" in rep.significance_table(per_image, "day_test", "dense", [("steps", "md2")])
     abl = rep.ablation_table(metrics, per_image, "night_test", "dense",
                              [("MD2", "md2"), ("missing", "steps_mh"), ("STEPS", "steps")]).splitlines()

@@ -213,7 +213,11 @@ def run(
     parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
     parts.append("Paired bootstrap over the test images (the same images for both methods) and over each "
                  "method's training seeds (drawn independently): 2000 replicates, 95% percentile interval. "
-                 "A difference whose interval contains 0 is marked not significant. Negative = A better.\n\n")
+                 "A difference whose interval contains 0 is marked not significant. Negative = A better. "
+                 "The frames of a sequence are consecutive views of one scene, not independent samples, so "
+                 "the interval is optimistic when a split has few sequences: the last column gives the "
+                 "difference in each sequence (mean over its frames and the seeds), to show whether it "
+                 "holds scene by scene.\n\n")
     per_image = rep.load_per_image(metrics_dir)
     parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons))
     parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")

@@ -195,8 +195,10 @@ def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: st
     found = compare_methods(seeded_runs(per_image, split, gt_kind, key), [tuple(p) for p in pairs])
     if not found:
         return f"_No per-image results of the compared variants on {split} / {gt_kind} GT._\n"
-    rows = [[f"{a} - {b}", d.format(), str(d.seeds_a), str(d.seeds_b), str(d.images)] for a, b, d in found]
-    return markdown_table([f"{METRIC_HEADERS[key]} difference", "mean [95% interval]", "seeds A", "seeds B", "images"], rows)
+    rows = [[f"{a} - {b}", d.format(), str(d.seeds_a), str(d.seeds_b), str(d.images), d.format_sequences()]
+            for a, b, d in found]
+    return markdown_table([f"{METRIC_HEADERS[key]} difference", "mean [95% interval]", "seeds A", "seeds B", "images",
+                           "per sequence"], rows)
 
 
 def dense_sparse_table(metrics: Mapping[str, dict], split: str, order: Sequence[str] = ()) -> str:

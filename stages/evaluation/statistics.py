@@ -21,7 +21,7 @@ methods); values are per-image metrics such as AbsRel (dimensionless, lower is b
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -79,6 +79,10 @@ class PairedDifference:
     seeds_a: int
     seeds_b: int
     images: int
+    #: ``(sequence, mean(A) - mean(B) over that sequence's images and all seeds)``, in the
+    #: images' order, when the images are known by ``"<seq>/<frame>"`` keys
+    #: (:func:`compare_methods`); empty otherwise
+    sequences: tuple[tuple[str, float], ...] = ()
 
     @property
     def significant(self) -> bool:
@@ -89,6 +93,15 @@ class PairedDifference:
         contains 0."""
         text = f"{self.difference:+.{decimals}f} [{self.low:+.{decimals}f}, {self.high:+.{decimals}f}]"
         return text if self.significant else text + " not significant"
+
+    def format_sequences(self, decimals: int = 3) -> str:
+        """``"A lower in 3 of 4: -0.021, -0.010, +0.004, -0.015"`` (the per-sequence
+        differences), or ``"-"`` when they are not known."""
+        if not self.sequences:
+            return "-"
+        lower = sum(d < 0 for _, d in self.sequences)
+        values = ", ".join(f"{d:+.{decimals}f}" for _, d in self.sequences)
+        return f"A lower in {lower} of {len(self.sequences)}: {values}"
 
 
 def _as_seed_image_matrix(values, name: str) -> np.ndarray:
@@ -220,5 +233,28 @@ def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs
                                 **{f"b{k}": v for k, v in runs[b].items()}})
         _, ma = align_images(runs[a], keys)
         _, mb = align_images(runs[b], keys)
-        out.append((a, b, paired_bootstrap(ma, mb, **bootstrap)))
+        found = paired_bootstrap(ma, mb, **bootstrap)
+        out.append((a, b, replace(found, sequences=sequence_differences(ma, mb, keys))))
     return out
+
+
+def sequence_differences(a: np.ndarray, b: np.ndarray, keys: Sequence[str]) -> tuple[tuple[str, float], ...]:
+    """``mean(A) - mean(B)`` per sequence, over its images and all seeds of each method.
+
+    The frames of a sequence are consecutive views of one scene, so they are not independent
+    samples: an interval over images can exclude 0 for a difference that only one scene
+    carries. The per-sequence differences show whether it holds scene by scene.
+
+    Args:
+        a, b: (S_a, N) and (S_b, N) per-image values, columns in ``keys`` order.
+        keys: N image keys ``"<seq>/<frame>"``.
+
+    Returns:
+        ``(sequence, difference)`` in the order the sequences first appear in ``keys``.
+    """
+    seqs = [k.split("/", 1)[0] for k in keys]
+    out = []
+    for seq in dict.fromkeys(seqs):
+        cols = [i for i, q in enumerate(seqs) if q == seq]
+        out.append((seq, float(a[:, cols].mean() - b[:, cols].mean())))
+    return tuple(out)
