@@ -139,26 +139,44 @@ def _per_scale_setup():
     return target, sources, disps, poses, K, weight, static
 
 
+def _one_scale_losses(target, sources, disps, poses, down_of, K_of, weight=None, static=None):
+    """The full-resolution objective of each scale on its own: frames, weight and static mask
+    resampled by ``down_of(s, disp)`` (a ``down(x, mask=False)``), intrinsics ``K_of(s)``,
+    smoothness 1e-3 / 2^s. The reference the per-scale modes are tested against."""
+    out = []
+    for s, disp in enumerate(disps):
+        down = down_of(s, disp)
+        out.append(multiscale_photometric_loss(
+            down(target), [down(x) for x in sources], [disp], poses, K_of(s), smoothness=1e-3 / 2 ** s,
+            pixel_weight=None if weight is None else down(weight),
+            identity_mask=None if static is None else down(static, True)))
+    return out
+
+
+def _area(s, disp):
+    size = disp.shape[-2:]
+
+    def down(x, mask=False):
+        return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="nearest" if mask else "area")
+    return down
+
+
+def _stride_grid(s, disp):
+    from stages.depth.geometry import stride_grid_downsample
+
+    return lambda x, mask=False: stride_grid_downsample(x, 2 ** s, "nearest" if mask else "box")
+
+
 def test_per_scale_resolution_is_the_full_loss_of_each_downsampled_scale():
     # per_scale at scale s is the full-resolution objective of the frames area-downsampled to
     # disps[s], with that scale's K, the weight area- and the static mask nearest-downsampled
     target, sources, disps, poses, K, weight, static = _per_scale_setup()
     out = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
                                       identity_mask=static, resolution="per_scale")
-    photo, smooth = [], []
-    for s, disp in enumerate(disps):
-        size = disp.shape[-2:]
-
-        def down(x, mode="area"):
-            return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode=mode)
-
-        one = multiscale_photometric_loss(down(target), [down(x) for x in sources], [disp], poses, K[:, s],
-                                          smoothness=1e-3 / 2 ** s, pixel_weight=down(weight),
-                                          identity_mask=down(static, "nearest"))
-        photo.append(float(one["photometric"]))
-        smooth.append(float(one["smoothness"]))
-        if s == 0:
-            assert float(out["automask"]) == pytest.approx(float(one["automask"]), abs=1e-6)
+    ones = _one_scale_losses(target, sources, disps, poses, _area, lambda s: K[:, s], weight, static)
+    photo = [float(one["photometric"]) for one in ones]
+    smooth = [float(one["smoothness"]) for one in ones]
+    assert float(out["automask"]) == pytest.approx(float(ones[0]["automask"]), abs=1e-6)
     assert float(out["photometric"]) == pytest.approx(np.mean(photo), rel=1e-5)
     assert float(out["smoothness"]) == pytest.approx(np.mean(smooth), rel=1e-5)
     full = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight, identity_mask=static)
@@ -172,23 +190,15 @@ def test_per_scale_resolution_is_the_full_loss_of_each_downsampled_scale():
 def test_per_scale_grid_resolution_is_the_full_loss_on_the_stride_grid():
     # per_scale_grid at scale s is the full-resolution objective of the frames box-filtered onto
     # the stride grid (coarse pixel u over full pixel 2^s u), with K0 scaled to that grid
-    from stages.depth.geometry import stride_grid_downsample, stride_grid_intrinsics
+    from stages.depth.geometry import stride_grid_intrinsics
 
     target, sources, disps, poses, K, weight, static = _per_scale_setup()
     out = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
                                       identity_mask=static, resolution="per_scale_grid")
-    photo, smooth = [], []
-    for s, disp in enumerate(disps):
-        f = 2 ** s
-
-        def down(x, mode="box"):
-            return stride_grid_downsample(x, f, mode)
-
-        one = multiscale_photometric_loss(down(target), [down(x) for x in sources], [disp], poses,
-                                          stride_grid_intrinsics(K[:, 0], f), smoothness=1e-3 / f,
-                                          pixel_weight=down(weight), identity_mask=down(static, "nearest"))
-        photo.append(float(one["photometric"]))
-        smooth.append(float(one["smoothness"]))
+    ones = _one_scale_losses(target, sources, disps, poses, _stride_grid,
+                             lambda s: stride_grid_intrinsics(K[:, 0], 2 ** s), weight, static)
+    photo = [float(one["photometric"]) for one in ones]
+    smooth = [float(one["smoothness"]) for one in ones]
     assert float(out["photometric"]) == pytest.approx(np.mean(photo), rel=1e-5)
     assert float(out["smoothness"]) == pytest.approx(np.mean(smooth), rel=1e-5)
     area = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
@@ -210,16 +220,8 @@ def test_per_scale_sfm_resolution_is_area_frames_with_K_divided_by_2_to_the_s():
     target, sources, disps, poses, K, weight, _ = _per_scale_setup()
     out = multiscale_photometric_loss(target, sources, disps, poses, K, pixel_weight=weight,
                                       resolution="per_scale_sfm")
-    photo = []
-    for s, disp in enumerate(disps):
-        size = disp.shape[-2:]
-
-        def down(x):
-            return x if x.shape[-2:] == size else F.interpolate(x, size=size, mode="area")
-
-        one = multiscale_photometric_loss(down(target), [down(x) for x in sources], [disp], poses,
-                                          stride_grid_intrinsics(K[:, 0], 2 ** s), pixel_weight=down(weight))
-        photo.append(float(one["photometric"]))
+    photo = [float(one["photometric"]) for one in _one_scale_losses(
+        target, sources, disps, poses, _area, lambda s: stride_grid_intrinsics(K[:, 0], 2 ** s), weight)]
     assert float(out["photometric"]) == pytest.approx(np.mean(photo), rel=1e-5)
 
 
