@@ -221,8 +221,8 @@ def run(
     per_image = rep.load_per_image(metrics_dir)
     parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons))
     parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")
-    parts.append("Each step against the one above it, paired over images and seeds (`make ablations` trains "
-                 "every variant of this table).\n\n")
+    parts.append("Each step against the one above it, paired over images and seeds, and per sequence "
+                 "(`make ablations` trains every variant of this table).\n\n")
     parts.append(rep.ablation_table(metrics, per_image, cfg.split, cfg.gt_kind, cfg.ablation))
     parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III)\n")
     parts.append(rep.dense_sparse_table(metrics, cfg.split, order))
@@ -231,7 +231,7 @@ def run(
                  "in which the region has valid GT. Same median scale as the whole image.\n\n")
     parts.append(rep.region_table(metrics, cfg.split, cfg.gt_kind, order))
     parts.append("\nWhere the differences sit: per region, paired over the images in which the region has GT and "
-                 "over seeds (negative = A better there).\n\n")
+                 "over seeds, and per sequence (negative = A better there).\n\n")
     parts.append(rep.region_significance_table(per_image, cfg.split, cfg.gt_kind, cfg.region_comparisons))
     for split in cfg.extra_splits:
         parts.append(f"\n## Depth on {split}, {cfg.gt_kind} GT\n")
