@@ -19,6 +19,7 @@ RUNS = {
                       ["bench_depth_latency.py", "--only", "r18w0.5,r50", "--sizes", "96x320", "--repeats", "5"]),
     "training throughput": (["bench_train.py"], ["bench_train.py", "--steps", "3", "--warmup", "1"]),
     "engine overhead": (["bench_engine.py"], ["bench_engine.py", "--steps", "10"]),
+    "threads, wait policy, processes": (["bench_parallel.py"], ["bench_parallel.py", "--steps", "3", "--repeats", "1"]),
 }
 
 
