@@ -204,3 +204,26 @@ def test_bad_arguments(dataset):
         TripletDataset(dataset, "night_train", height=32)
     with pytest.raises(IndexError, match="out of range"):
         TripletDataset(dataset, "night_train")[100]
+
+
+def test_frame_cache_gives_the_same_items_and_keeps_to_its_size(dataset):
+    kw = dict(height=32, width=96, day_split="day_train", augment=True)
+    cached = TripletDataset(dataset, "night_train", **kw)
+    plain = TripletDataset(dataset, "night_train", cache_bytes=0, **kw)
+    for epoch in (0, 1):  # the second epoch reads every frame from the cache
+        cached.set_epoch(epoch)
+        plain.set_epoch(epoch)
+        for i in range(len(plain)):
+            a, b = cached[i], plain[i]
+            for key in ("color", "gray", "K", "day_color"):
+                assert torch.equal(a[key], b[key]), (epoch, i, key)
+            a["color"].mul_(0)  # an item is the caller's to change: the cache must not see it
+            a["day_color"].mul_(0)
+    assert cached._rgb_cache and not plain._rgb_cache
+    frame_bytes = 32 * 96 * 3
+    small = TripletDataset(dataset, "night_train", height=32, width=96, cache_bytes=2 * frame_bytes)
+    small[0]  # three frames, room for two
+    assert len(small._rgb_cache) == 2 and small._rgb_cache_used == 2 * frame_bytes
+    assert torch.equal(small[0]["color"], TripletDataset(dataset, "night_train", height=32, width=96)[0]["color"])
+    with pytest.raises(ValueError, match="cache_bytes"):
+        TripletDataset(dataset, "night_train", cache_bytes=-1)

@@ -40,6 +40,9 @@ from stages.datasets import schema
 from stages.imaging import luma
 
 _MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
+# Decoded, resized frames kept per dataset (per DataLoader worker): 256 MiB holds every frame
+# of a SynthNight train split at 96x320 several times over; beyond it frames are decoded anew.
+FRAME_CACHE_BYTES = 256 * 2**20
 
 
 def _resize(image: np.ndarray, height: int | None, width: int | None) -> np.ndarray:
@@ -50,7 +53,7 @@ def _resize(image: np.ndarray, height: int | None, width: int | None) -> np.ndar
 
 def _to_tensor(rgb: np.ndarray) -> torch.Tensor:
     """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255.0)
+    return torch.from_numpy(rgb.transpose(2, 0, 1).copy()).float().div_(255.0)
 
 
 def _jitter(color: torch.Tensor, b: float, c: float, s: float, h: float) -> torch.Tensor:
@@ -81,6 +84,9 @@ class TripletDataset(Dataset):
         day_split: a split (of the same dataset) to draw ``"day_color"`` from.
         augment: horizontal flip + colour jitter.
         seed: seed of the augmentation and day-frame draws.
+        cache_bytes: keep up to this many bytes of decoded, resized RGB frames (uint8) in
+            memory, so that later epochs skip the PNG decode and the resize (the items are
+            the same bit for bit); 0 turns the cache off.
 
     Raises:
         SchemaError: a missing or empty split, an entry whose neighbours are missing,
@@ -106,6 +112,7 @@ class TripletDataset(Dataset):
         day_split: str | None = None,
         augment: bool = False,
         seed: int = 0,
+        cache_bytes: int = FRAME_CACHE_BYTES,
     ):
         self.reader = schema.DatasetReader(root)
         self.root = Path(root)
@@ -125,6 +132,11 @@ class TripletDataset(Dataset):
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        if cache_bytes < 0:
+            raise ValueError(f"cache_bytes must be >= 0, got {cache_bytes}")
+        self.cache_bytes = int(cache_bytes)
+        self._rgb_cache: dict[tuple[str, str], np.ndarray] = {}
+        self._rgb_cache_used = 0
         self._index: dict[str, dict[str, int]] = {}
         split_path = self.root / "splits" / f"{split}.txt"
         self.entries = self.reader.split(split)
@@ -183,6 +195,19 @@ class TripletDataset(Dataset):
             return self.height, self.width
         return self.reader.info.height, self.reader.info.width
 
+    def _rgb(self, seq: str, frame: str) -> np.ndarray:
+        """(h, w, 3) uint8 RGB of ``seq``/``frame`` at the output size, from the cache when
+        it is there (read-only: callers copy before they change it)."""
+        key = (seq, frame)
+        image = self._rgb_cache.get(key)
+        if image is None:
+            image = _resize(self.reader.rgb(seq, frame), *self._size())
+            if self._rgb_cache_used + image.nbytes <= self.cache_bytes:
+                image.setflags(write=False)
+                self._rgb_cache[key] = image
+                self._rgb_cache_used += image.nbytes
+        return image
+
     def intrinsics(self, seq: str, flip: bool = False) -> torch.Tensor:
         """(S, 3, 3) float32 intrinsics of ``seq`` at every scale of the output size."""
         K0 = self.reader.meta(seq).K_array
@@ -206,7 +231,7 @@ class TripletDataset(Dataset):
         jitter = (rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2), rng.uniform(-0.1, 0.1))
         h, w = self._size()
         names = [self._neighbour(seq, frame, off) for off in self.frame_ids]
-        frames = [_resize(self.reader.rgb(seq, name), h, w) for name in names]
+        frames = [self._rgb(seq, name) for name in names]
         color = torch.stack([_to_tensor(f) for f in frames])
         if flip:
             color = color.flip(-1)
@@ -239,5 +264,5 @@ class TripletDataset(Dataset):
                 item["day_matched"] = layer(_to_tensor(_resize(self.reader.day_rgb(seq, frame), h, w)))
         if self.day_entries:
             dseq, dframe = self.day_entries[int(rng.integers(len(self.day_entries)))]
-            item["day_color"] = _to_tensor(_resize(self.reader.rgb(dseq, dframe), h, w))
+            item["day_color"] = _to_tensor(self._rgb(dseq, dframe))
         return item

@@ -171,11 +171,11 @@ def multiscale_photometric_loss(
     src = torch.cat(list(sources))  # (N*B, 3, H, W)
     terms = dict(n=n, alpha=alpha, automask=automask, min_depth=min_depth, max_depth=max_depth,
                  pixel_weight=pixel_weight, identity_mask=identity_mask)
+    K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")  # (B, 3, 3) at (H, W)
     if resolution == "full":
-        K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")
         photo, auto = _full_size_photometric(target, src, disps, T, K0, **terms)
     else:
-        photo, auto = _per_scale_photometric(target, src, disps, T, K, resolution, **terms)
+        photo, auto = _per_scale_photometric(target, src, disps, T, K, K0, resolution, **terms)
     smooth_sum = target.new_zeros(())
     for s, disp in enumerate(disps):
         down = _downsampler(resolution, (h, w), disp.shape[-2:])
@@ -227,11 +227,11 @@ def _full_size_photometric(target: torch.Tensor, src: torch.Tensor, disps: Seque
 
 
 def _per_scale_photometric(target: torch.Tensor, src: torch.Tensor, disps: Sequence[torch.Tensor], T: torch.Tensor,
-                           K: torch.Tensor, resolution: str, *, n: int, alpha: float, automask: bool,
+                           K: torch.Tensor, K0: torch.Tensor, resolution: str, *, n: int, alpha: float, automask: bool,
                            min_depth: float, max_depth: float, pixel_weight: torch.Tensor | None,
                            identity_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """The photometric term of each scale at its disparity's size (``per_scale`` with K[:, s],
-    the grid modes with K0 on the stride grid; :func:`_downsampler` resizes the frames,
+    the grid modes with K0, (B, 3, 3) at full size, on the stride grid; :func:`_downsampler` resizes the frames,
     the pixel weight and the static mask). Returns what :func:`_full_size_photometric` does."""
     b, h, w = target.shape[0], *target.shape[-2:]
     photo_sum = target.new_zeros(())
@@ -241,7 +241,6 @@ def _per_scale_photometric(target: torch.Tensor, src: torch.Tensor, disps: Seque
         if resolution == "per_scale":
             Ks = batched_matrix(K[:, s], b, (3, 3), f"K[:, {s}]")
         else:  # per_scale_grid, per_scale_sfm
-            K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")
             Ks = stride_grid_intrinsics(K0, stride_grid_factor((h, w), size))
         rep, ident = _photometric_terms(down(target), down(src), disp_to_depth(disp, min_depth, max_depth),
                                         T, Ks, n, alpha, automask)

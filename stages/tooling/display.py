@@ -18,6 +18,7 @@ from pathlib import Path
 
 from IPython.display import Image, Markdown, display
 
+
 def existing(path: str | Path, parts: tuple[str, ...] = ()) -> Path:
     """``path / parts...``, or FileNotFoundError naming it."""
     target = Path(path).joinpath(*parts)
