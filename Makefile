@@ -33,14 +33,20 @@ nuscenes: $(STAMP)
 # PASSIVE: OpenMP threads sleep instead of spinning while they wait, about 2x faster on a
 # 2-core machine that also runs anything else, 1.15-1.5x slower on an idle one (README,
 # Benchmarks). `OMP_WAIT_POLICY=default make repro` leaves the library default.
+# REPRO_JOBS stages run at once, each with REPRO_THREADS OpenMP threads (stages/tooling/repro.py:
+# two one-thread training runs side by side do 2.3x the work of one two-thread run on 2 cores).
+# `make repro REPRO_JOBS=1 REPRO_THREADS=2` runs the stages one after the other, as `dvc repro report`.
+REPRO_JOBS ?= 2
+REPRO_THREADS ?= 1
+REPRO := $(PY) -m stages.tooling.repro --jobs $(REPRO_JOBS) --threads $(REPRO_THREADS)
 repro: $(STAMP)
 	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
 	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
-	$(VENV)/bin/dvc repro report
+	$(REPRO) report
 
 # Table II by one command: the ablation variants of the paper (separate SIE, joint SIE, + M_h,
 # + M_uc, + M_uc + denoise) beside MD2 and RNW, each with every seed of `seeds`, as one DVC
-# experiment in the workspace; artifacts/report/results.md then holds the ablation table with
+# experiment in the workspace (run as `make repro` runs, then recorded by `dvc exp save`); artifacts/report/results.md then holds the ablation table with
 # paired intervals (`dvc exp show --md` compares it with other experiments).
 # ABLATION_SEEDS (e.g. '[1024,1]') replaces `seeds` for this experiment; empty keeps params.yaml's.
 ABLATION_METHODS ?= [md2,he,rnw,steps_separate,steps_nomask,steps_mh,steps]
@@ -49,8 +55,8 @@ ABLATION_SEEDS ?=
 ablations: $(STAMP)
 	policy="$${OMP_WAIT_POLICY:-PASSIVE}"; \
 	if [ "$$policy" = default ]; then unset OMP_WAIT_POLICY; else export OMP_WAIT_POLICY="$$policy"; fi; \
-	$(VENV)/bin/dvc exp run -S 'night_methods=$(ABLATION_METHODS)' -S 'denoised_night_methods=$(ABLATION_DENOISED)' \
-	  $(if $(ABLATION_SEEDS),-S 'seeds=$(ABLATION_SEEDS)')
+	$(REPRO) report -S 'night_methods=$(ABLATION_METHODS)' -S 'denoised_night_methods=$(ABLATION_DENOISED)' \
+	  $(if $(ABLATION_SEEDS),-S 'seeds=$(ABLATION_SEEDS)') --save-experiment
 
 test: $(STAMP)
 	$(PY) -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
