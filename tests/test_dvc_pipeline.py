@@ -6,8 +6,9 @@ that notebook and every notebook parameter is passed; every command quoted in RE
 docs/ exists (an executable, a make target, a python module).
 
 End to end on the smoke profile, in a copy of the repository with a PATH that lacks .venv/bin
-(the stage commands must not depend on PATH): `dvc repro report` produces the report, metrics and
-plots and a second run does nothing; then the documented experiment commands: a queued sweep
+(the stage commands must not depend on PATH): `make repro`'s driver (stages/tooling/repro.py,
+two stages at once) produces the report, metrics and plots and a second `dvc repro report` does
+nothing; then the documented experiment commands: a queued sweep
 of two values, `dvc queue start`, `dvc exp show --md` with one row per experiment, and
 `dvc plots diff` between them.
 """
@@ -26,7 +27,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from stages.tooling import notebooks, pipeline, profiles
+from stages.tooling import notebooks, pipeline, profiles, repro
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
@@ -272,7 +273,8 @@ def _git(repo: Path, *args: str) -> str:
 @pytest.fixture(scope="module")
 def smoke_repo(tmp_path_factory):
     """A git copy of the repository on the smoke profile with its own .venv (a link to this
-    interpreter's environment, as `make venv` would make), after `dvc repro report`."""
+    interpreter's environment, as `make venv` would make), after `make repro`'s driver ran
+    `report` two stages at a time. The output holds the driver's lines and every stage log."""
     repo = tmp_path_factory.mktemp("dag") / "repo"
     for rel in _files_of_repo():
         if rel == "dvc.lock":  # the committed lock belongs to the default profile
@@ -286,8 +288,9 @@ def smoke_repo(tmp_path_factory):
     _git(repo, "add", "-A")
     _git(repo, "commit", "-qm", "smoke")
     t0 = time.time()
-    out = _run([str(BIN / "dvc"), "repro", "report"], repo)
-    return repo, out, time.time() - t0
+    out = _run([str(BIN / "python"), "-m", "stages.tooling.repro", "report", "--jobs", "2", "--threads", "1"], repo)
+    logs = "".join(p.read_text() for p in sorted((repo / repro.LOG_DIR).glob("*.log")))
+    return repo, out + logs, time.time() - t0
 
 
 @pytest.mark.slow

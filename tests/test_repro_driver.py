@@ -53,7 +53,8 @@ def _fake_start(tmp_path: Path, events: list, fail: str | None = None, sleep_s: 
         code = 3 if stage == fail else 0
         script = (f"import time; print(\"Running stage '{stage}':\", flush=True); time.sleep({sleep_s}); "
                   f"print('boom' if {code} else 'ok'); raise SystemExit({code})")
-        proc = subprocess.Popen([sys.executable, "-c", script], stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen([sys.executable, "-c", script], stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
         events.append((stage, time.perf_counter()))
         return repro.Child(stage, proc, log_path, log)
     return start
@@ -70,9 +71,8 @@ def test_run_plan_runs_jobs_stages_at_once_after_their_deps(tmp_path):
     running = [ln.split("running: ")[1].rstrip(")").split(", ") for ln in said if ln.startswith("[start]")]
     assert max(len(r) for r in running) == 2
     assert any(ln.startswith("[done 10/10] report") and "Running stage 'report'" in ln for ln in said)
-    # the two night runs overlapped (both wait only on what had finished)
-    t = dict(events)
-    assert abs(t["train_night@md2-1"] - t["train_night@md2-2"]) < 0.15
+    # the two night runs ran side by side (both wait only on what had finished)
+    assert ["train_night@md2-1", "train_night@md2-2"] in [sorted(r) for r in running]
 
 
 def test_run_plan_stops_starting_stages_after_a_failure_and_names_it(tmp_path):
@@ -95,3 +95,82 @@ def test_dvc_lines_keep_dvcs_messages_and_drop_progress(tmp_path):
     log.write_text("Running stage 'a':\n> bin/run-notebook ...\nExecuting:  50%|#####     | 1/2\r"
                    "Executing: 100%|##########| 2/2\nUpdating lock file 'dvc.lock'\n")
     assert repro.dvc_lines(log) == ["Running stage 'a':", "Updating lock file 'dvc.lock'"]
+
+
+def _toy_project(root: Path) -> None:
+    """A DVC project of three stages: ``left`` and ``right`` (each records when it ran and
+    its param) feed ``join``."""
+    root.mkdir()
+    py = sys.executable
+    stage = (f"{py} -c \"import sys, time; t0 = time.time(); time.sleep(1.5); "
+             "open(sys.argv[1], 'w').write(f'{t0} {time.time()} {sys.argv[2]}')\"")
+    (root / "params.yaml").write_text("left: {x: 1}\nright: {x: 2}\n")
+    (root / "dvc.yaml").write_text(
+        "stages:\n"
+        f"  left:\n    cmd: {stage} left.txt ${{left.x}}\n    params: [left.x]\n    outs: [left.txt]\n"
+        f"  right:\n    cmd: {stage} right.txt ${{right.x}}\n    params: [right.x]\n    outs: [right.txt]\n"
+        f"  join:\n    cmd: cat left.txt right.txt > join.txt\n    deps: [left.txt, right.txt]\n"
+        "    metrics: [{join.txt: {cache: false}}]\n")
+    git = ["git", "-c", "user.email=t@t", "-c", "user.name=t"]
+    subprocess.run(git + ["init", "-q"], cwd=root, check=True)
+    subprocess.run([repro.dvc_executable(), "init", "-q"], cwd=root, check=True)
+    subprocess.run(git + ["add", "-A"], cwd=root, check=True)
+    subprocess.run(git + ["commit", "-qm", "toy"], cwd=root, check=True)
+
+
+def test_driver_runs_independent_stages_of_a_dvc_project_side_by_side(tmp_path, monkeypatch, capsys):
+    """Real DVC: two stages overlap under the repository lock, dvc.lock records all three, a
+    second run has nothing to do, and -S with --save-experiment leaves an experiment."""
+    root = tmp_path / "toy"
+    _toy_project(root)
+    monkeypatch.chdir(root)
+    monkeypatch.setenv("DVC_NO_ANALYTICS", "1")
+    assert repro.main(["join", "--jobs", "2", "--threads", "1"]) == 0
+    (l0, l1, lx), (r0, r1, rx) = ((root / f).read_text().split() for f in ("left.txt", "right.txt"))
+    assert float(l0) < float(r1) and float(r0) < float(l1), "left and right did not overlap"
+    assert (lx, rx) == ("1", "2")
+    status = subprocess.run([repro.dvc_executable(), "status"], cwd=root, capture_output=True, text=True)
+    assert "up to date" in status.stdout, status.stdout
+    out = capsys.readouterr().out
+    assert "[done 3/3] join" in out and "Running stage 'left'" in out and (root / repro.LOG_DIR / "left.log").is_file()
+
+    assert repro.main(["join", "-S", "left.x=5", "--save-experiment", "five"]) == 0
+    assert (root / "left.txt").read_text().split()[2] == "5" and "x: 5" in (root / "params.yaml").read_text()
+    out = capsys.readouterr().out
+    assert "Stage 'right' didn't change" in out or "skipping" in out
+    exps = subprocess.run([repro.dvc_executable(), "exp", "ls", "--name-only"], cwd=root, capture_output=True,
+                          text=True, check=True).stdout.split()
+    assert exps == ["five"], exps
+
+
+def test_killing_the_driver_stops_its_stages_and_a_rerun_finishes(tmp_path):
+    """SIGTERM to the driver interrupts the running stages (none is left behind) and exits 130;
+    the next run reproduces what is missing."""
+    import psutil
+
+    root = tmp_path / "toy"
+    _toy_project(root)
+    (root / "params.yaml").write_text("left: {x: 1}\nright: {x: 2}\n")
+    dvc_yaml = (root / "dvc.yaml").read_text().replace("time.sleep(1.5)", "time.sleep(float(sys.argv[2]))")
+    (root / "dvc.yaml").write_text(dvc_yaml)
+    (root / "params.yaml").write_text("left: {x: 60}\nright: {x: 0.1}\n")
+    env = {**__import__("os").environ, "DVC_NO_ANALYTICS": "1"}
+    cmd = [sys.executable, "-m", "stages.tooling.repro", "join", "--jobs", "2"]
+    driver = subprocess.Popen(cmd, cwd=root, env={**env, "PYTHONPATH": str(Path(repro.__file__).parents[2])},
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 60
+    while not (root / "right.txt").exists():
+        assert time.time() < deadline and driver.poll() is None, driver.stdout.read() if driver.poll() else "timeout"
+        time.sleep(0.2)
+    time.sleep(1.0)  # left is sleeping its 60 s now
+    children = psutil.Process(driver.pid).children(recursive=True)
+    assert children, "no stage running"
+    driver.terminate()
+    out, _ = driver.communicate(timeout=60)
+    assert driver.returncode == 130 and "run again to go on" in out, out
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, [p.cmdline() for p in alive]
+    (root / "params.yaml").write_text("left: {x: 0.1}\nright: {x: 0.1}\n")
+    done = subprocess.run(cmd, cwd=root, env={**env, "PYTHONPATH": str(Path(repro.__file__).parents[2])},
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and (root / "join.txt").is_file(), done.stdout + done.stderr

@@ -124,8 +124,28 @@ class Child:
         self._log_file.close()
 
     def interrupt(self) -> None:
+        """SIGINT to the stage's process group (dvc, its command, the notebook's kernel), as
+        Ctrl-C in a terminal would send: DVC stops the command and releases its locks."""
+        self._signal(signal.SIGINT)
+
+    def stop(self, grace_s: float = 60.0) -> None:
+        """Wait for the interrupted stage; SIGTERM, then SIGKILL, to a group that outstays
+        ``grace_s``."""
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                self.proc.wait(timeout=grace_s)
+                break
+            except subprocess.TimeoutExpired:
+                self._signal(sig)
+        self.proc.wait()
+        self.close()
+
+    def _signal(self, sig: int) -> None:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)  # DVC stops its command and releases its locks
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
 
 
 def dvc_executable() -> str:
@@ -152,8 +172,10 @@ def start_stage(stage: str, threads: int, root: Path, dvc: str) -> Child:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log_file = open(log_path, "w")
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    # its own process group: the driver decides when a stage is interrupted (Child.interrupt)
     proc = subprocess.Popen([dvc, "--wait-for-lock", "repro", "--single-item", stage], cwd=root, env=env,
-                            stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                            stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
     return Child(stage, proc, log_path, log_file)
 
 
@@ -216,8 +238,7 @@ def run_plan(plan: Plan, jobs: int, start: Callable[[str], Child], say: Callable
         for child in running:
             child.interrupt()
         for child in running:
-            child.proc.wait()
-            child.close()
+            child.stop()
         raise
     if failed:
         names = ", ".join(f"{c.stage} ({c.log_path})" for c in failed)
@@ -236,6 +257,10 @@ def save_experiment(root: Path, dvc: str, name: str | None) -> None:
     for path in include:
         cmd += ["-I", path]
     subprocess.run(cmd, cwd=root, check=True)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -263,6 +288,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{len(plan.order)} stages for {' '.join(args.targets)}, {args.jobs} at once, {threads} thread(s) each; "
           f"logs in {LOG_DIR}/")
     t0 = time.perf_counter()
+    # `kill <driver>` stops the stages it started too, as Ctrl-C does (run_plan interrupts them)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         walls = run_plan(plan, args.jobs, lambda s: start_stage(s, threads, root, dvc))
     except ReproError as exc:
