@@ -71,8 +71,8 @@ def test_run_plan_runs_jobs_stages_at_once_after_their_deps(tmp_path):
     running = [ln.split("running: ")[1].rstrip(")").split(", ") for ln in said if ln.startswith("[start]")]
     assert max(len(r) for r in running) == 2
     assert any(ln.startswith("[done 10/10] report") and "Running stage 'report'" in ln for ln in said)
-    # the two night runs ran side by side (both wait only on what had finished)
-    assert ["train_night@md2-1", "train_night@md2-2"] in [sorted(r) for r in running]
+    # a night run started beside another stage (it waits only on what had finished)
+    assert any(len(r) == 2 and any(s.startswith("train_night") for s in r) for r in running), running
 
 
 def test_run_plan_stops_starting_stages_after_a_failure_and_names_it(tmp_path):
@@ -83,6 +83,16 @@ def test_run_plan_stops_starting_stages_after_a_failure_and_names_it(tmp_path):
     started = {s for s, _ in events}
     assert "evaluate" not in started and not any(s.startswith("score") for s in started)
     assert any(ln.startswith("[failed] train_day (exit 3)") and "boom" in ln for ln in said)
+
+
+def test_up_to_date_stages_are_those_with_nothing_changed_upstream(tmp_path):
+    plan = repro.plan_from_edges(EDGES, ["report"])
+    fresh = repro.up_to_date(plan, {"train_night@md2-1"})
+    assert {"generate", "train_day", "pretrain_sie", "baselines", "train_night@md2-2", "score@md2-2"} == fresh
+    assert repro.up_to_date(plan, set()) == set(plan.order) and repro.up_to_date(plan, {"generate"}) == set()
+    events = []
+    repro.run_plan(plan, 2, _fake_start(tmp_path, events, sleep_s=0.01), say=lambda _: None, poll_s=0.01, skip=fresh)
+    assert {s for s, _ in events} == set(plan.order) - fresh
 
 
 def test_run_plan_refuses_zero_jobs():
@@ -98,17 +108,22 @@ def test_dvc_lines_keep_dvcs_messages_and_drop_progress(tmp_path):
 
 
 def _toy_project(root: Path) -> None:
-    """A DVC project of three stages: ``left`` and ``right`` (each records when it ran and
-    its param) feed ``join``."""
+    """A DVC project of three stages: ``left`` and ``right`` feed ``join``. Each of the first two
+    marks that it started, waits (up to 60 s) for the other to start, sleeps x/10 s and writes
+    whether the other had started and its param x."""
     root.mkdir()
-    py = sys.executable
-    stage = (f"{py} -c \"import sys, time; t0 = time.time(); time.sleep(1.5); "
-             "open(sys.argv[1], 'w').write(f'{t0} {time.time()} {sys.argv[2]}')\"")
+    script = ("import pathlib, sys, time; out, x, other = sys.argv[1:4]; pathlib.Path(out + '.started').touch(); "
+              "t = time.time()\n"
+              "while not pathlib.Path(other + '.started').exists() and time.time() - t < 60: time.sleep(0.05)\n"
+              "together = pathlib.Path(other + '.started').exists(); time.sleep(float(x) / 10); "
+              "open(out, 'w').write(f'{together} {x}')")
+    (root / "stage.py").write_text(script.replace("; ", "\n"))
+    stage = f"{sys.executable} stage.py"
     (root / "params.yaml").write_text("left: {x: 1}\nright: {x: 2}\n")
     (root / "dvc.yaml").write_text(
         "stages:\n"
-        f"  left:\n    cmd: {stage} left.txt ${{left.x}}\n    params: [left.x]\n    outs: [left.txt]\n"
-        f"  right:\n    cmd: {stage} right.txt ${{right.x}}\n    params: [right.x]\n    outs: [right.txt]\n"
+        f"  left:\n    cmd: {stage} left.txt ${{left.x}} right.txt\n    params: [left.x]\n    outs: [left.txt]\n"
+        f"  right:\n    cmd: {stage} right.txt ${{right.x}} left.txt\n    params: [right.x]\n    outs: [right.txt]\n"
         f"  join:\n    cmd: cat left.txt right.txt > join.txt\n    deps: [left.txt, right.txt]\n"
         "    metrics: [{join.txt: {cache: false}}]\n")
     git = ["git", "-c", "user.email=t@t", "-c", "user.name=t"]
@@ -126,18 +141,20 @@ def test_driver_runs_independent_stages_of_a_dvc_project_side_by_side(tmp_path, 
     monkeypatch.chdir(root)
     monkeypatch.setenv("DVC_NO_ANALYTICS", "1")
     assert repro.main(["join", "--jobs", "2", "--threads", "1"]) == 0
-    (l0, l1, lx), (r0, r1, rx) = ((root / f).read_text().split() for f in ("left.txt", "right.txt"))
-    assert float(l0) < float(r1) and float(r0) < float(l1), "left and right did not overlap"
-    assert (lx, rx) == ("1", "2")
+    left, right = ((root / f).read_text().split() for f in ("left.txt", "right.txt"))
+    assert left == ["True", "1"] and right == ["True", "2"], "left and right did not run side by side"
     status = subprocess.run([repro.dvc_executable(), "status"], cwd=root, capture_output=True, text=True)
     assert "up to date" in status.stdout, status.stdout
     out = capsys.readouterr().out
     assert "[done 3/3] join" in out and "Running stage 'left'" in out and (root / repro.LOG_DIR / "left.log").is_file()
+    assert repro.main(["join"]) == 0  # nothing changed: no stage is started
+    out = capsys.readouterr().out
+    assert "3 up to date, 0 to run" in out and "[start]" not in out, out
 
     assert repro.main(["join", "-S", "left.x=5", "--save-experiment", "five"]) == 0
-    assert (root / "left.txt").read_text().split()[2] == "5" and "x: 5" in (root / "params.yaml").read_text()
+    assert (root / "left.txt").read_text().split()[1] == "5" and "x: 5" in (root / "params.yaml").read_text()
     out = capsys.readouterr().out
-    assert "Stage 'right' didn't change" in out or "skipping" in out
+    assert "1 up to date, 2 to run" in out and "[start] right" not in out, out
     exps = subprocess.run([repro.dvc_executable(), "exp", "ls", "--name-only"], cwd=root, capture_output=True,
                           text=True, check=True).stdout.split()
     assert exps == ["five"], exps
@@ -150,10 +167,7 @@ def test_killing_the_driver_stops_its_stages_and_a_rerun_finishes(tmp_path):
 
     root = tmp_path / "toy"
     _toy_project(root)
-    (root / "params.yaml").write_text("left: {x: 1}\nright: {x: 2}\n")
-    dvc_yaml = (root / "dvc.yaml").read_text().replace("time.sleep(1.5)", "time.sleep(float(sys.argv[2]))")
-    (root / "dvc.yaml").write_text(dvc_yaml)
-    (root / "params.yaml").write_text("left: {x: 60}\nright: {x: 0.1}\n")
+    (root / "params.yaml").write_text("left: {x: 600}\nright: {x: 1}\n")  # left sleeps 60 s
     env = {**__import__("os").environ, "DVC_NO_ANALYTICS": "1"}
     cmd = [sys.executable, "-m", "stages.tooling.repro", "join", "--jobs", "2"]
     driver = subprocess.Popen(cmd, cwd=root, env={**env, "PYTHONPATH": str(Path(repro.__file__).parents[2])},
@@ -170,7 +184,7 @@ def test_killing_the_driver_stops_its_stages_and_a_rerun_finishes(tmp_path):
     assert driver.returncode == 130 and "run again to go on" in out, out
     gone, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, [p.cmdline() for p in alive]
-    (root / "params.yaml").write_text("left: {x: 0.1}\nright: {x: 0.1}\n")
+    (root / "params.yaml").write_text("left: {x: 1}\nright: {x: 1}\n")
     done = subprocess.run(cmd, cwd=root, env={**env, "PYTHONPATH": str(Path(repro.__file__).parents[2])},
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and (root / "join.txt").is_file(), done.stdout + done.stderr

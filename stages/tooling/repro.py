@@ -14,7 +14,8 @@ It reads the stage graph from DVC, and starts ``dvc --wait-for-lock repro --sing
 repository lock while its command runs and locks it again to write dvc.lock). Every stage still
 decides by itself whether it changed, and is restored from the run-cache when it can be, so the
 outcome is that of ``dvc repro <targets>``; a closing serial ``dvc repro <targets>`` checks that
-nothing is left to run. A killed driver leaves finished stages in dvc.lock: run it again and only
+nothing is left to run. Stages that ``dvc status`` finds unchanged, with nothing changed upstream,
+are not started at all (a second ``make repro`` only checks). A killed driver leaves finished stages in dvc.lock: run it again and only
 the rest runs (a stage killed mid-way starts over, as under ``dvc repro``).
 
 ``-S key=value`` (the syntax of ``dvc exp run -S``) edits params.yaml first, and
@@ -110,6 +111,33 @@ def plan_from_dvc(targets: Sequence[str], root: str | os.PathLike = ".") -> Plan
     return plan_from_edges(deps, targets)
 
 
+def changed_stages(targets: Sequence[str], root: Path, dvc: str) -> set[str]:
+    """The stages upstream of ``targets`` (and the targets) that ``dvc status`` finds changed
+    (changed deps, params or outs, missing outputs, always-changed stages).
+
+    Raises:
+        ReproError: ``dvc status`` failed (its message included).
+    """
+    import json
+
+    proc = subprocess.run([dvc, "status", "--with-deps", "--json", *targets], cwd=root, capture_output=True,
+                          text=True)
+    if proc.returncode != 0:
+        raise ReproError(f"dvc status failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+    text = proc.stdout.strip()
+    return set(json.loads(text[text.index("{"):])) if "{" in text else set()
+
+
+def up_to_date(plan: Plan, changed: set[str]) -> set[str]:
+    """Stages of ``plan`` that nothing will change: unchanged themselves and every stage
+    upstream of them unchanged too (a changed upstream stage may rewrite their inputs)."""
+    fresh: set[str] = set()
+    for stage in plan.order:  # deps come first
+        if stage not in changed and plan.needs[stage] <= fresh:
+            fresh.add(stage)
+    return fresh
+
+
 class Child:
     """A running stage: the process and its log."""
 
@@ -191,8 +219,9 @@ def _tail(log_path: Path, lines: int = 40) -> str:
 
 
 def run_plan(plan: Plan, jobs: int, start: Callable[[str], Child], say: Callable[[str], None] = print,
-             poll_s: float = 0.5) -> dict[str, float]:
+             poll_s: float = 0.5, skip: Iterable[str] = ()) -> dict[str, float]:
     """Run ``plan`` with at most ``jobs`` stages at once; returns each stage's wall time (s).
+    Stages in ``skip`` (up to date, :func:`up_to_date`) count as done without starting.
 
     Raises:
         ReproError: a stage failed (after the running ones have finished; nothing new starts).
@@ -200,8 +229,8 @@ def run_plan(plan: Plan, jobs: int, start: Callable[[str], Child], say: Callable
     """
     if jobs < 1:
         raise ReproError(f"--jobs must be at least 1, got {jobs}")
-    pending = list(plan.order)
-    done: set[str] = set()
+    done: set[str] = set(skip) & set(plan.order)
+    pending = [s for s in plan.order if s not in done]
     running: list[Child] = []
     failed: list[Child] = []
     walls: dict[str, float] = {}
@@ -285,13 +314,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         apply_overrides(root / "params.yaml", list(args.set_param))
         print(f"params.yaml: {' '.join(args.set_param)}")
     plan = plan_from_dvc(args.targets, root)
-    print(f"{len(plan.order)} stages for {' '.join(args.targets)}, {args.jobs} at once, {threads} thread(s) each; "
-          f"logs in {LOG_DIR}/")
+    try:
+        fresh = up_to_date(plan, changed_stages(args.targets, root, dvc))
+    except ReproError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{len(plan.order)} stages for {' '.join(args.targets)}: {len(fresh)} up to date, "
+          f"{len(plan.order) - len(fresh)} to run, {args.jobs} at once, {threads} thread(s) each; logs in {LOG_DIR}/")
     t0 = time.perf_counter()
     # `kill <driver>` stops the stages it started too, as Ctrl-C does (run_plan interrupts them)
     signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        walls = run_plan(plan, args.jobs, lambda s: start_stage(s, threads, root, dvc))
+        walls = run_plan(plan, args.jobs, lambda s: start_stage(s, threads, root, dvc), skip=fresh)
     except ReproError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -303,8 +337,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if final.returncode != 0:
         return final.returncode
     busiest = sorted(walls.items(), key=lambda kv: -kv[1])[:5]
-    print(f"pipeline done in {time.perf_counter() - t0:.0f} s wall ({sum(walls.values()):.0f} s of stage time); "
-          f"longest: {', '.join(f'{s} {w:.0f} s' for s, w in busiest)}")
+    if walls:
+        print(f"pipeline done in {time.perf_counter() - t0:.0f} s wall ({sum(walls.values()):.0f} s of stage time); "
+              f"longest: {', '.join(f'{s} {w:.0f} s' for s, w in busiest)}")
     if args.save_experiment is not None:
         save_experiment(root, dvc, args.save_experiment or None)
     return 0
