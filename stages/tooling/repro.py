@@ -14,9 +14,10 @@ It reads the stage graph from DVC, and starts ``dvc --wait-for-lock repro --sing
 repository lock while its command runs and locks it again to write dvc.lock). Every stage still
 decides by itself whether it changed, and is restored from the run-cache when it can be, so the
 outcome is that of ``dvc repro <targets>``; a closing serial ``dvc repro <targets>`` checks that
-nothing is left to run. Stages that ``dvc status`` finds unchanged, with nothing changed upstream,
-are not started at all (a second ``make repro`` only checks). A killed driver leaves finished stages in dvc.lock: run it again and only
-the rest runs (a stage killed mid-way starts over, as under ``dvc repro``).
+nothing is left to run. Stages that ``dvc status`` finds unchanged, with nothing changed
+upstream, are not started at all (a second ``make repro`` only checks). A killed driver (Ctrl-C,
+SIGTERM) interrupts the stages it started; the finished ones are in dvc.lock, so running it
+again runs only the rest (a stage killed mid-way starts over, as under ``dvc repro``).
 
 ``-S key=value`` (the syntax of ``dvc exp run -S``) edits params.yaml first, and
 ``--save-experiment NAME`` records the finished workspace as a DVC experiment (``dvc exp save``),
