@@ -82,10 +82,15 @@ stages:
       - metrics/enhancement_${data.name}.json:
           cache: false
 
+  # One day prior per seed: train_day@<seed>. The night runs of seed s start from day prior s,
+  # so the spread over seeds covers the day prior's too (a seeded chain).
   train_day:
+    matrix:
+      seed: ${seeds}
     cmd: >-
-      bin/run-notebook notebooks/train_day.ipynb artifacts/notebooks/train_day.ipynb
-      -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/train_day
+      bin/run-notebook notebooks/train_day.ipynb artifacts/notebooks/train_day_seed${item.seed}.ipynb
+      -p params_path params.yaml -p seed ${item.seed} -p data_dir ${data.dir}
+      -p out_dir artifacts/train_day/seed${item.seed}
     deps:
       - bin/run-notebook
       - notebooks/train_day.ipynb
@@ -108,11 +113,11 @@ stages:
       - train_common
       - train_day
     outs:
-      - artifacts/train_day/checkpoints
-      - artifacts/train_day/summary.json
-      - artifacts/notebooks/train_day.ipynb
+      - artifacts/train_day/seed${item.seed}/checkpoints
+      - artifacts/train_day/seed${item.seed}/summary.json
+      - artifacts/notebooks/train_day_seed${item.seed}.ipynb
     plots:
-      - artifacts/train_day/dvclive/plots/metrics:
+      - artifacts/train_day/seed${item.seed}/dvclive/plots/metrics:
           x: step
           cache: false
 
@@ -159,7 +164,7 @@ stages:
       bin/run-notebook notebooks/train_night.ipynb artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb
       -p params_path params.yaml -p variant ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
       -p out_dir artifacts/train_night/${item.variant}/seed${item.seed}
-      -p day_checkpoint artifacts/train_day/checkpoints/best.pt
+      -p day_checkpoint artifacts/train_day/seed${item.seed}/checkpoints/best.pt
       -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
       -p denoiser_checkpoint ''
     deps:
@@ -180,7 +185,7 @@ stages:
       - stages/dag/train.py
       - stages/training
       - ${data.dir}
-      - artifacts/train_day/checkpoints/best.pt
+      - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
       - artifacts/pretrain_sie/checkpoints/best.pt
     params:
       - train_common
@@ -238,7 +243,7 @@ stages:
       bin/run-notebook notebooks/train_night.ipynb artifacts/notebooks/train_night_${item.variant}_seed${item.seed}.ipynb
       -p params_path params.yaml -p variant ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
       -p out_dir artifacts/train_night/${item.variant}/seed${item.seed}
-      -p day_checkpoint artifacts/train_day/checkpoints/best.pt
+      -p day_checkpoint artifacts/train_day/seed${item.seed}/checkpoints/best.pt
       -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
       -p denoiser_checkpoint artifacts/train_denoiser/checkpoints/best.pt
     deps:
@@ -259,7 +264,7 @@ stages:
       - stages/dag/train.py
       - stages/training
       - ${data.dir}
-      - artifacts/train_day/checkpoints/best.pt
+      - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
       - artifacts/pretrain_sie/checkpoints/best.pt
       - artifacts/train_denoiser/checkpoints/best.pt
     params:
@@ -345,7 +350,44 @@ stages:
       - artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
       - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb
 
-  # The day prior and the sanity rows, then every variant's runs gathered (mean over seeds);
+  # The day prior of each seed, scored on the test frames (row day) and on their matched day
+  # views (row oracle_day_views: the ceiling of a night method of this budget).
+  score_day:
+    matrix:
+      row: [day, oracle_day_views]
+      seed: ${seeds}
+    cmd: >-
+      bin/run-notebook notebooks/score.ipynb artifacts/notebooks/score_${item.row}_seed${item.seed}.ipynb
+      -p params_path params.yaml -p method ${item.row} -p seed ${item.seed} -p data_dir ${data.dir}
+      -p checkpoint artifacts/train_day/seed${item.seed}/checkpoints/best.pt
+      -p out_dir artifacts/scores/${data.name}/${item.row}/seed${item.seed}
+    deps:
+      - bin/run-notebook
+      - notebooks/score.ipynb
+      - stages/config.py
+      - stages/datasets/realism.py
+      - stages/datasets/schema.py
+      - stages/depth
+      - stages/enhance
+      - stages/dag/evaluate.py
+      - stages/evaluation/metrics.py
+      - stages/evaluation/protocol.py
+      - stages/evaluation/regions.py
+      - stages/evaluation/sanity.py
+      - stages/imaging.py
+      - stages/io.py
+      - stages/methods
+      - stages/tooling/pipeline.py
+      - stages/training
+      - ${data.dir}
+      - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
+    params:
+      - evaluate
+    outs:
+      - artifacts/scores/${data.name}/${item.row}/seed${item.seed}
+      - artifacts/notebooks/score_${item.row}_seed${item.seed}.ipynb
+
+  # The sanity rows, then the day prior's and every variant's runs gathered (mean over seeds);
   # metrics/<dataset>.json is the small headline file git tracks (dvc exp show compares it).
   evaluate:
     cmd: >-
@@ -353,7 +395,6 @@ stages:
       -p params_path params.yaml -p data_dir ${data.dir}
       -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
       -p scores_dir artifacts/scores/${data.name}
-      -p day_checkpoint artifacts/train_day/checkpoints/best.pt
       -p headline_path metrics/${data.name}.json
     deps:
       - bin/run-notebook
@@ -374,7 +415,6 @@ stages:
       - stages/tooling/pipeline.py
       - stages/training
       - ${data.dir}
-      - artifacts/train_day/checkpoints/best.pt
       - artifacts/scores/${data.name}
     params:
       - evaluate
@@ -415,9 +455,9 @@ stages:
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
       - artifacts/baselines/${data.name}/enhancement.json
-      # the learning curves; each night run's curves come with its checkpoint, whose scores
-      # are in artifacts/metrics above
-      - artifacts/train_day/dvclive/plots/metrics
+      # the learning curves (artifacts/train_day: every seed's day prior); each night run's
+      # curves come with its checkpoint, whose scores are in artifacts/metrics above
+      - artifacts/train_day
       - artifacts/pretrain_sie/dvclive/plots/metrics
     params:
       - report

@@ -183,7 +183,7 @@ train_common:
 train_day:
   method: md2
   init: scratch
-  data: {train_split: day_train, val_split: night_val, val_views: day_matched, day_split: ''}
+  data: {train_split: day_train, val_split: night_val, val_views: day_matched, day_split: '', max_val_images: 0}
   engine:
     lr: 0.0005
     max_steps: 500

@@ -182,8 +182,10 @@ train_common:
 train_day:
   method: md2
   init: scratch
-  # selected on the matched *day* renderings of night_val: a day model chosen on day views
-  data: {train_split: day_train, val_split: night_val, val_views: day_matched, day_split: ''}
+  # selected on the matched *day* renderings of night_val: a day model chosen on day views;
+  # on all 100 of them (not 24): its curve is noisy, and the night runs of its seed start
+  # from the step it selects (docs/diagnostics.md section 9)
+  data: {train_split: day_train, val_split: night_val, val_views: day_matched, day_split: '', max_val_images: 0}
   engine:
     lr: 0.0005
     max_steps: 500

@@ -316,7 +316,13 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert len(rows) == metrics["night_test"]["dense"]["protocol"]["n_images"]
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
     assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "md2", "rnw", "steps", "steps_denoise"}
-    assert (repo / "artifacts/train_day/dvclive/plots/metrics").is_dir()
+    # a seeded chain: one day prior per seed, scored per seed as the day and oracle rows
+    assert (repo / "artifacts/train_day/seed1024/dvclive/plots/metrics").is_dir()
+    assert "Running stage 'train_day@1024'" in out and "Running stage 'score_day@oracle_day_views-1024'" in out
+    day = json.loads((repo / "artifacts/metrics/synthnight/day.json").read_text())
+    assert day["kind"] == "prior" and day["seeds"] == [1024]
+    steps_run = json.loads((repo / "artifacts/train_night/steps/seed1024/summary.json").read_text())
+    assert "train_day/seed1024/" in json.dumps(steps_run), "the night run of seed 1024 starts from day prior 1024"
     # every night method's saved predictions reach the report's figures
     index = json.loads((repo / "artifacts/predictions/synthnight/index.json").read_text())
     for method in ("md2", "steps", "steps_denoise"):
@@ -325,11 +331,11 @@ def test_smoke_dag_end_to_end(smoke_repo):
         assert (repo / f"artifacts/report/figures/{method}.png").is_file(), method
     assert "no predictions to draw" not in results
     # the learning curves of the day prior, the SIE and every night run, with the flattening table
-    assert "## Learning curves" in results and "| steps | 1024 | val/abs_rel |" in results and "| day | - |" in results
+    assert "## Learning curves" in results and "| steps | 1024 | val/abs_rel |" in results and "| day | 1024 |" in results
     for name in ("day", "sie", "night"):
         assert (repo / f"artifacts/report/figures/curves_{name}.png").is_file(), name
-    for stage in ("generate", "baselines", "train_day", "train_night_steps_seed1024", "train_denoiser",
-                  "train_night_steps_denoise_seed1024", "score_steps_seed1024", "evaluate", "report"):
+    for stage in ("generate", "baselines", "train_day_seed1024", "train_night_steps_seed1024", "train_denoiser",
+                  "train_night_steps_denoise_seed1024", "score_steps_seed1024", "score_day_seed1024", "score_oracle_day_views_seed1024", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage
     # git tracks the headline metrics and the curves, not the rest of artifacts/
     status = _git(repo, "status", "--porcelain", "--untracked-files=all")

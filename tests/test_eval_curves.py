@@ -43,13 +43,16 @@ def test_report_section_reads_the_runs_of_the_metrics_files(tmp_path):
     from stages.dag.report import learning_curves
 
     runs = tmp_path / "artifacts"
-    write_history(runs / "train_day" / "dvclive", "val/abs_rel", [(100, 0.33), (200, 0.30)])
+    for seed in (1024, 1):  # one day prior per seed
+        write_history(runs / "train_day" / f"seed{seed}" / "dvclive", "val/abs_rel", [(100, 0.33), (200, 0.30)])
     for seed in (1024, 1):
         write_history(runs / "train_night" / "steps" / f"seed{seed}" / "dvclive", "val/abs_rel",
                       [(40, 0.31), (80, 0.30)])
-    metrics = {"steps": {"seeds": [1024, 1]}, "day": {"kind": "method"}, "sanity_constant": {"kind": "sanity"}}
+    metrics = {"steps": {"kind": "method", "seeds": [1024, 1]}, "day": {"kind": "prior", "seeds": [1024, 1]},
+               "oracle_day_views": {"kind": "oracle", "seeds": [1024, 1]}, "sanity_constant": {"kind": "sanity"}}
     text = learning_curves(metrics, runs, tmp_path / "figures")
     assert "figures/curves_day.png" in text and "figures/curves_night.png" in text
     assert "curves_sie" not in text  # no SIE run under runs_dir
-    assert "| steps | 1024 |" in text and "| steps | 1 |" in text and "| day | - |" in text
+    assert "| steps | 1024 |" in text and "| steps | 1 |" in text and "| day | 1024 |" in text and "| day | 1 |" in text
+    assert "oracle_day_views |" not in text  # the oracle is the day prior: no run of its own
     assert (tmp_path / "figures" / "curves_night.png").is_file()

@@ -40,6 +40,37 @@ def test_paired_bootstrap_seed_noise_makes_the_difference_not_significant():
     assert not d.significant and d.format().endswith("not significant")  # ... not over seeds
 
 
+def test_paired_seeds_remove_a_shift_that_both_methods_share():
+    # a seeded chain: seed s of both methods starts from the same day prior, which shifts every
+    # image of both by the same +-0.03; A is better by 0.005 in every seed
+    rng = np.random.default_rng(4)
+    base = rng.uniform(0.1, 0.6, size=200)
+    shifts = (-0.03, 0.0, 0.03)
+    a = np.stack([base - 0.005 + s + rng.normal(0, 0.001, 200) for s in shifts])
+    b = np.stack([base + s + rng.normal(0, 0.001, 200) for s in shifts])
+    unpaired = paired_bootstrap(a, b)
+    paired = paired_bootstrap(a, b, paired_seeds=True)
+    assert not unpaired.significant and not unpaired.paired_seeds
+    assert paired.significant and paired.paired_seeds and paired.high < 0
+    assert paired.difference == unpaired.difference
+    with pytest.raises(ValueError, match="as many seeds"):
+        paired_bootstrap(a, b[:2], paired_seeds=True)
+
+
+def test_compare_methods_pairs_seeds_only_when_both_ran_the_same_ones():
+    from stages.evaluation.statistics import per_image_values
+
+    rows = lambda shift: [{"seq": "s", "frame": f"{i:03d}", "abs_rel": 0.2 + 0.1 * (i % 5) + shift} for i in range(40)]
+    # B's seeds in another order: pairing follows the seed names, not the order
+    same = {"a": {"1": per_image_values(rows(0.03)), "2": per_image_values(rows(-0.03))},
+            "b": {"2": per_image_values(rows(-0.028)), "1": per_image_values(rows(0.032))}}
+    (_, _, d), = compare_methods(same, [("a", "b")])
+    assert d.paired_seeds and d.significant and d.difference == pytest.approx(-0.002, abs=1e-9)
+    other = {"a": same["a"], "b": {"2": same["b"]["2"], "7": same["b"]["1"]}}
+    (_, _, d), = compare_methods(other, [("a", "b")])
+    assert not d.paired_seeds and not d.significant
+
+
 def test_paired_bootstrap_is_deterministic_and_checks_its_input():
     a, b = np.random.default_rng(3).random((2, 2, 50))
     assert paired_bootstrap(a, b) == paired_bootstrap(a, b)

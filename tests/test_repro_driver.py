@@ -162,21 +162,27 @@ def test_driver_runs_independent_stages_of_a_dvc_project_side_by_side(tmp_path, 
 
 def test_killing_the_driver_stops_its_stages_and_a_rerun_finishes(tmp_path):
     """SIGTERM to the driver interrupts the running stages (none is left behind) and exits 130;
-    the next run reproduces what is missing."""
+    the next run reproduces what is missing. The driver starts with SIGINT ignored, as a job
+    started with `&` from a script does: its stages must still get the SIGINT it sends (were
+    they to ignore it, only the SIGTERM a minute later would stop them, after communicate's
+    timeout)."""
+    import signal
+
     import psutil
 
     root = tmp_path / "toy"
     _toy_project(root)
-    (root / "params.yaml").write_text("left: {x: 600}\nright: {x: 1}\n")  # left sleeps 60 s
+    (root / "params.yaml").write_text("left: {x: 1800}\nright: {x: 1}\n")  # left sleeps 180 s
     env = {**__import__("os").environ, "DVC_NO_ANALYTICS": "1"}
     cmd = [sys.executable, "-m", "stages.tooling.repro", "join", "--jobs", "2"]
     driver = subprocess.Popen(cmd, cwd=root, env={**env, "PYTHONPATH": str(Path(repro.__file__).parents[2])},
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.time() + 60
     while not (root / "right.txt").exists():
         assert time.time() < deadline and driver.poll() is None, driver.stdout.read() if driver.poll() else "timeout"
         time.sleep(0.2)
-    time.sleep(1.0)  # left is sleeping its 60 s now
+    time.sleep(1.0)  # left is sleeping its 180 s now
     children = psutil.Process(driver.pid).children(recursive=True)
     assert children, "no stage running"
     driver.terminate()

@@ -2,14 +2,17 @@
 on the test splits, against dense GT and against sparse LiDAR GT wherever the dataset has them.
 
 ``score`` (one DVC stage per (variant, seed), a ``matrix:`` in dvc.yaml) scores one night
-checkpoint; ``evaluate`` scores the day prior and the sanity rows, then gathers the ``score``
-outputs into one file per variant (the mean over seeds) and a small headline file. Both read
+checkpoint, and ``score_day`` (one per seed) the day prior of that seed twice: on the frames
+(row ``day``) and on their matched day views (row ``oracle_day_views``); ``evaluate`` scores
+the sanity rows, then gathers the ``score`` and ``score_day`` outputs into one file per row (the
+mean over seeds) and a small headline file. Both read
 only checkpoints, the dataset and the params: never wall times or logs, so a checkout of
 identical weights re-runs nothing.
 
 Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
 
     artifacts/scores/<ds>/<variant>/seed<seed>/        stage score@<variant>-<seed>
+                                                       (day, oracle_day_views: score_day@<row>-<seed>)
         metrics.json      one run: the <method>.json schema below, plus "seed" and "checkpoint"
         per_image.json    one run, image by image (below)
         predictions/      <seq>__<frame>.npy (+ .enhanced.png): the first save_predictions frames
@@ -23,11 +26,11 @@ Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
 
 ``<method>.json``::
 
-    {"method": "steps", "dataset": "synthnight", "kind": "method" | "oracle" | "sanity",
+    {"method": "steps", "dataset": "synthnight", "kind": "method" | "prior" | "oracle" | "sanity",
      "night_test": {"dense": <result>, "sparse": <result>},
      "day_test":   {"dense": <result>, "sparse": <result>},
      "skipped": {"day_test/sparse": "why"},
-     "seeds": [1024, 1, 2]}              # variants only: the runs averaged
+     "seeds": [1024, 1, 2]}              # seeded rows (variants, day, oracle): the runs averaged
 
 where ``<result>`` is :func:`stages.evaluation.protocol.evaluate_predictions`'s dict (the 7
 metrics, median-ratio statistics, per-region figures and the protocol record). For a variant
@@ -87,8 +90,12 @@ from stages.evaluation.sanity import constant_predictor, ground_plane_predictor,
 METHOD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 GT_KEYS = {"dense": "depth_gt", "sparse": "lidar_gt"}
 SANITY_NAMES = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
+#: the day prior (train_day), scored on the test frames as they are
+DAY_PRIOR = "day"
 #: the day prior on the matched day renderings of the night frames: the ceiling of a night method
 ORACLE_DAY_VIEWS = "oracle_day_views"
+#: the rows of stage score_day, each scored once per seed from that seed's day prior
+DAY_ROWS = (DAY_PRIOR, ORACLE_DAY_VIEWS)
 
 
 def on_matched_day_views(predict_fn: Callable) -> Callable:
@@ -179,10 +186,11 @@ HEADLINE_METRICS = ("abs_rel", "a1")
 
 
 def _kind(name: str) -> str:
-    """"sanity" (reference predictors), "oracle" (the day prior on day views) or "method"."""
+    """"sanity" (reference predictors), "prior" (the day prior), "oracle" (the day prior on
+    day views) or "method" (a night variant, or a method given to ``evaluate``)."""
     if name in SANITY_NAMES:
         return "sanity"
-    return "oracle" if name == ORACLE_DAY_VIEWS else "method"
+    return {DAY_PRIOR: "prior", ORACLE_DAY_VIEWS: "oracle"}.get(name, "method")
 
 
 def _check_names(methods: Mapping[str, Any]) -> None:
@@ -294,15 +302,18 @@ def score(
     seed: int,
     progress: bool = False,
 ) -> dict:
-    """Stage ``score``: one trained night checkpoint (one (variant, seed)) on every split and
-    GT kind; writes ``out_dir/{metrics.json, per_image.json, predictions/}`` (module docstring).
+    """Stages ``score`` and ``score_day``: one trained checkpoint (one (variant, seed), or the
+    day prior of one seed) on every split and GT kind; writes ``out_dir/{metrics.json,
+    per_image.json, predictions/}`` (module docstring). ``method`` ``oracle_day_views`` feeds
+    the checkpoint the matched day views (:func:`on_matched_day_views`).
 
     Args:
         cfg: the validated ``evaluate`` section (the same protocol as ``evaluate``).
         data_dir: dataset root in the schema.
         checkpoint: the run's ``best.pt`` (stages.dag.train output).
         out_dir: this run's folder, e.g. artifacts/scores/<ds>/<variant>/seed<seed>.
-        method: the variant's name; seed: the run's engine seed (from the DAG's seeds matrix).
+        method: the variant's name (or ``day`` / ``oracle_day_views`` for a day prior);
+            seed: the run's engine seed (from the DAG's seeds matrix).
 
     Returns:
         {"method", "seed", "checkpoint", "headline": abs_rel on the first split's first GT kind}.
@@ -312,8 +323,11 @@ def score(
     _check_names({method: None})
     reader = DatasetReader(data_dir)
     out_dir = Path(out_dir)
+    predictor = load_predictor(checkpoint)
+    if method == ORACLE_DAY_VIEWS:
+        predictor = on_matched_day_views(predictor)
     files, per_image, jobs, _, _ = _score_methods(
-        cfg, reader, {method: load_predictor(checkpoint)}, out_dir / "predictions", progress, sanity=False)
+        cfg, reader, {method: predictor}, out_dir / "predictions", progress, sanity=False)
     data = {**files[method], "seed": int(seed), "checkpoint": str(checkpoint)}
     io.write_json(out_dir / "metrics.json", data)
     io.write_json(out_dir / "per_image.json", _per_image_file(method, int(seed), reader.info.name, per_image[method]))
@@ -395,9 +409,11 @@ def run(
     params_path: str | os.PathLike | None = None,
     headline_path: str | os.PathLike | None = None,
 ) -> dict:
-    """Stage ``evaluate``: score the sanity rows, ``methods``, ``checkpoints`` and the day prior
-    on ``cfg.splits`` x ``cfg.gt_kinds``, and gather the ``score`` runs of every (variant, seed)
-    that ``params_path`` lists into one file per variant (module docstring for the layout).
+    """Stage ``evaluate``: score the sanity rows, ``methods``, ``checkpoints`` (and
+    ``day_checkpoint``) on ``cfg.splits`` x ``cfg.gt_kinds``, and gather the ``score`` runs of
+    every (variant, seed) that ``params_path`` lists, and the ``score_day`` runs of the day
+    prior of every seed (rows ``day`` and ``oracle_day_views``, unless ``day_checkpoint`` is
+    given), into one file per row (module docstring for the layout).
 
     Args:
         cfg: the validated section.
@@ -409,9 +425,11 @@ def run(
         progress: tqdm bars.
         checkpoints: more methods as name -> checkpoint file (stages.dag.train output), rebuilt
             with :func:`stages.methods.predictor.load_predictor`.
-        day_checkpoint: the day prior's checkpoint, scored as method ``day``.
-        scores_dir: the ``score`` stages' root (artifacts/scores/<ds>); with ``params_path``,
-            whose night_methods / denoised_night_methods / seeds say which runs to gather.
+        day_checkpoint: one day prior's checkpoint, scored here as rows ``day`` and
+            ``oracle_day_views`` (the DAG gathers them per seed from ``scores_dir`` instead).
+        scores_dir: the ``score`` / ``score_day`` stages' root (artifacts/scores/<ds>); with
+            ``params_path``, whose night_methods / denoised_night_methods / seeds say which
+            runs to gather.
         headline_path: the small git-tracked metrics file (metrics/<ds>.json); None = don't.
 
     Returns:
@@ -430,9 +448,15 @@ def run(
     if scores_dir is not None or params_path is not None:
         if scores_dir is None or params_path is None:
             raise ValueError("evaluate: scores_dir and params_path go together (the runs to gather)")
-        from stages.tooling.pipeline import trained_checkpoints
+        from stages.config import read_params
+        from stages.tooling.pipeline import seeds_of, trained_checkpoints
 
-        for variant, seed in trained_checkpoints(params_path):
+        trained = list(trained_checkpoints(params_path))
+        if day_checkpoint is None:
+            # every seed's day prior, scored by score_day@<row>-<seed>
+            seeds = list(dict.fromkeys(seed for _, seed in trained)) or seeds_of(read_params(params_path), params_path)
+            trained = [(row, seed) for row in DAY_ROWS for seed in seeds] + trained
+        for variant, seed in trained:
             runs.setdefault(variant, []).append((seed, Path(scores_dir) / variant / f"seed{seed}"))
     if checkpoints:
         from stages.methods.predictor import load_predictor
@@ -457,7 +481,8 @@ def run(
         for seed, run_dir in seeded:
             path = run_dir / "metrics.json"
             if not path.is_file():
-                raise FileNotFoundError(f"evaluate: {path} is missing: run stage score for {variant} seed {seed} "
+                stage = "score_day" if variant in DAY_ROWS else "score"
+                raise FileNotFoundError(f"evaluate: {path} is missing: run stage {stage} for {variant} seed {seed} "
                                         "(dvc repro evaluate runs it)")
             data = io.read_json(path)
             if data.get("method") != variant or data.get("seed") != seed:

@@ -29,6 +29,7 @@ from stages.evaluation import curves
 from stages.evaluation import report as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
 from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
+from stages.tooling.pipeline import day_run_dir
 
 
 @dataclass(frozen=True)
@@ -132,15 +133,20 @@ def method_figure(cfg: ReportConfig, method: str, data: Mapping, frames, reader:
 
 
 def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) -> str:
-    """The "Learning curves" section: validation curves of the day prior and the SIE
-    (``runs_dir/{train_day,pretrain_sie}/dvclive``) and of every seeded night run of
-    ``metrics`` (``runs_dir/train_night/<variant>/seed<seed>/dvclive``), drawn to
+    """The "Learning curves" section: validation curves of the day prior of every seed
+    (``runs_dir/train_day/seed<seed>/dvclive``, the seeds of ``metrics["day"]``), of the SIE
+    (``runs_dir/pretrain_sie/dvclive``) and of every seeded night run of ``metrics``
+    (``runs_dir/train_night/<variant>/seed<seed>/dvclive``), drawn to
     ``fig_dir/curves_{day,sie,night}.png``, and the flattening table of all of them."""
-    # the day prior and the SIE are single runs (no seed matrix): seed None
-    prior = {name: {None: runs_dir / stage / "dvclive"} for name, stage in (("day", "train_day"), ("sie", "pretrain_sie"))
-             if (runs_dir / stage / "dvclive").is_dir()}
+    prior = {}
+    day_seeds = (metrics.get("day") or {}).get("seeds") or []
+    day = {int(s): Path(day_run_dir(int(s), runs_dir)) / "dvclive" for s in day_seeds}
+    if day and all(d.is_dir() for d in day.values()):
+        prior["day"] = day
+    if (runs_dir / "pretrain_sie" / "dvclive").is_dir():
+        prior["sie"] = {None: runs_dir / "pretrain_sie" / "dvclive"}  # one SIE, shared by every seed
     night = {name: {int(s): runs_dir / "train_night" / name / f"seed{s}" / "dvclive" for s in data["seeds"]}
-             for name, data in metrics.items() if data.get("seeds")}
+             for name, data in metrics.items() if data.get("seeds") and data.get("kind") == "method"}
     out = ["\n## Learning curves\n",
            "Validation after every `val_every` steps (AbsRel on the run's validation split for depth runs, "
            f"the SIE loss for the SIE); a run has flattened when its last two validations differ by at most "
@@ -148,7 +154,7 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
            "run on night_val.\n\n"]
     # (figure name, {run name: {seed: dvclive dir}}, title); a missing day prior / SIE draws nothing
     figures = [(name, {name: prior[name]}, title) for name, title in
-               (("day", "day prior (train_day)"), ("sie", "SIE pretraining")) if name in prior]
+               (("day", "day prior (train_day), one line per seed"), ("sie", "SIE pretraining")) if name in prior]
     if night:
         figures.append(("night", night, "night runs, one line per seed"))
     for name, runs, title in figures:
@@ -211,8 +217,10 @@ def run(
                  "night. The share closed is (floor - method) / (floor - oracle), 0% at the floor.\n\n")
     parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, "oracle_day_views", order))
     parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
-    parts.append("Paired bootstrap over the test images (the same images for both methods) and over each "
-                 "method's training seeds (drawn independently): 2000 replicates, 95% percentile interval. "
+    parts.append("Paired bootstrap over the test images (the same images for both methods) and over the "
+                 "seeds. A seed names a whole chain (the night run of seed s starts from the day prior of seed s), "
+                 "so two methods with the same seeds are resampled seed by seed, the same draw for both; "
+                 "2000 replicates, 95% percentile interval. "
                  "A difference whose interval contains 0 is marked not significant. Negative = A better. "
                  "The frames of a sequence are consecutive views of one scene, not independent samples, so "
                  "the interval is optimistic when a split has few sequences: the last column gives the "

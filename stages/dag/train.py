@@ -20,7 +20,8 @@ writes under ``out_dir``::
                           split, the final weights
     dvclive/              DVCLive logs (train/*, lr/*, val/* under plots/metrics)
     config.json           the resolved stage config
-    summary.json          steps, wall time, samples/s, final and best validation metrics
+    summary.json          steps, wall time, samples/s, final and best validation metrics, the
+                          day prior / SIE checkpoints it started from
 
 Checkpoint arguments are files or training-stage output folders (``<dir>/checkpoints/best.pt``).
 The checkpoint stores the resolved config, so :func:`stages.methods.load_predictor` rebuilds
@@ -237,6 +238,9 @@ def run(cfg: TrainStageConfig, data_dir: str | os.PathLike, out_dir: str | os.Pa
         "last_checkpoint": str(out_dir / "checkpoints" / "last.pt"),
         "best_checkpoint": str(out_dir / "checkpoints" / "best.pt"),
         "protocol": protocol.record() if cfg.is_depth else None,
+        # what the run started from (the night run of seed s: the day prior of seed s)
+        "day_checkpoint": str(day_checkpoint) if day_checkpoint else None,
+        "sie_checkpoint": str(sie_checkpoint) if sie_checkpoint else None,
     }
     io.write_json(out_dir / "summary.json", summary)
     return summary

@@ -8,8 +8,10 @@ the seed moves a method by more than the spread between methods at a small budge
 bootstrap replicate therefore draws
 
 * the test images with replacement, the same draw for both methods (pairing), and
-* the seeds of each method with replacement, independently for the two methods (seeds are not
-  paired: seed k of method A and seed k of method B are different trainings),
+* the seeds with replacement. In the DAG the seed names a whole chain: the night run of seed s
+  starts from the day prior of seed s, so seed s of method A and seed s of method B share their
+  start, and two methods trained with the same seeds are resampled seed by seed, the same draw
+  for both (``paired_seeds``). Methods with different seeds are drawn independently,
 
 and takes ``mean(A over its drawn seeds and images) - mean(B over its drawn seeds and
 images)``. The percentile interval of those replicates is reported; a difference whose interval
@@ -69,8 +71,8 @@ def seed_summary(values: Sequence[float]) -> SeedSummary:
 class PairedDifference:
     """``mean(A) - mean(B)`` over seeds and images with a bootstrap percentile interval.
 
-    ``significant`` is True when the interval excludes 0. ``seeds_a``, ``seeds_b`` and
-    ``images`` record what the interval is over."""
+    ``significant`` is True when the interval excludes 0. ``seeds_a``, ``seeds_b``,
+    ``images`` and ``paired_seeds`` record what the interval is over."""
 
     difference: float
     low: float
@@ -83,6 +85,8 @@ class PairedDifference:
     #: images' order, when the images are known by ``"<seq>/<frame>"`` keys
     #: (:func:`compare_methods`); empty otherwise
     sequences: tuple[tuple[str, float], ...] = ()
+    #: the seeds were resampled in pairs (both methods ran the same seeds)
+    paired_seeds: bool = False
 
     @property
     def significant(self) -> bool:
@@ -116,7 +120,7 @@ def _as_seed_image_matrix(values, name: str) -> np.ndarray:
 
 
 def paired_bootstrap(a, b, *, level: float = 0.95, n_boot: int = N_BOOTSTRAP,
-                     seed: int = BOOTSTRAP_SEED) -> PairedDifference:
+                     seed: int = BOOTSTRAP_SEED, paired_seeds: bool = False) -> PairedDifference:
     """Paired two-level bootstrap of ``mean(a) - mean(b)`` (see the module docstring).
 
     Args:
@@ -125,18 +129,23 @@ def paired_bootstrap(a, b, *, level: float = 0.95, n_boot: int = N_BOOTSTRAP,
         level: coverage of the percentile interval, in (0, 1).
         n_boot: bootstrap replicates (>= 100).
         seed: seed of the resampling generator.
+        paired_seeds: row k of ``a`` and row k of ``b`` come from the same seed (the same day
+            prior): draw one set of seed rows for both. Needs S_a == S_b.
 
     Returns:
         the observed difference (mean over all seeds and images of A minus that of B) and its
         interval.
 
     Raises:
-        ValueError: shapes that do not pair (different N), a non-finite value, a bad level.
+        ValueError: shapes that do not pair (different N, or different S with
+            ``paired_seeds``), a non-finite value, a bad level.
     """
     a = _as_seed_image_matrix(a, "a")
     b = _as_seed_image_matrix(b, "b")
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"paired_bootstrap: a has {a.shape[1]} images and b {b.shape[1]}: they must be the same images")
+    if paired_seeds and a.shape[0] != b.shape[0]:
+        raise ValueError(f"paired_bootstrap: paired_seeds needs as many seeds in a ({a.shape[0]}) as in b ({b.shape[0]})")
     if not 0.0 < level < 1.0:
         raise ValueError(f"paired_bootstrap: level must be in (0, 1), got {level}")
     if n_boot < 100:
@@ -147,12 +156,12 @@ def paired_bootstrap(a, b, *, level: float = 0.95, n_boot: int = N_BOOTSTRAP,
     for r in range(n_boot):
         images = rng.integers(0, n, n)
         sa = rng.integers(0, a.shape[0], a.shape[0])
-        sb = rng.integers(0, b.shape[0], b.shape[0])
+        sb = sa if paired_seeds else rng.integers(0, b.shape[0], b.shape[0])
         diffs[r] = a[np.ix_(sa, images)].mean() - b[np.ix_(sb, images)].mean()
     tail = (1.0 - level) / 2.0
     low, high = np.quantile(diffs, [tail, 1.0 - tail])
     return PairedDifference(float(a.mean() - b.mean()), float(low), float(high), level,
-                            a.shape[0], b.shape[0], n)
+                            a.shape[0], b.shape[0], n, paired_seeds=paired_seeds)
 
 
 def align_images(per_image: Mapping[str, Mapping[str, float]], keys: Sequence[str] | None = None
@@ -223,7 +232,8 @@ def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs
         bootstrap: passed to :func:`paired_bootstrap`.
 
     Returns:
-        (A, B, difference) for every pair present, on the images all seeds of both share.
+        (A, B, difference) for every pair present, on the images all seeds of both share;
+        the seeds are paired when A and B ran the same seed names (one chain per seed).
     """
     out = []
     for a, b in pairs:
@@ -231,9 +241,11 @@ def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs
             continue
         keys, _ = align_images({**{f"a{k}": v for k, v in runs[a].items()},
                                 **{f"b{k}": v for k, v in runs[b].items()}})
+        paired = len(runs[a]) > 1 and set(runs[a]) == set(runs[b])
         _, ma = align_images(runs[a], keys)
-        _, mb = align_images(runs[b], keys)
-        found = paired_bootstrap(ma, mb, **bootstrap)
+        # with paired seeds, B's rows in A's seed order
+        _, mb = align_images({k: runs[b][k] for k in runs[a]} if paired else runs[b], keys)
+        found = paired_bootstrap(ma, mb, paired_seeds=paired, **bootstrap)
         out.append((a, b, replace(found, sequences=sequence_differences(ma, mb, keys))))
     return out
 

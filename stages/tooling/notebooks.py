@@ -140,9 +140,11 @@ SPECS: tuple[NotebookSpec, ...] = (
     ),
     _train_spec(
         "train_day", "Daytime depth prior (Monodepth2 on day frames)",
-        "Monodepth2's self-supervised objective on day_train. The frozen result is RNW's and "
-        "STEPS's daytime prior: the discriminator learns what day disparities look like from it.",
-        "train_day", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_day"},
+        "Monodepth2's self-supervised objective on day_train, once per `seed` of the DAG's seeds. "
+        "The frozen result is RNW's and STEPS's daytime prior (the discriminator learns what day "
+        "disparities look like from it) and the start of every night run of the same seed.",
+        "train_day", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_day/seed1024"},
+        seeded=True,
     ),
     _train_spec(
         "pretrain_sie", "Pretrain the illumination estimator (SIE)",
@@ -158,7 +160,7 @@ SPECS: tuple[NotebookSpec, ...] = (
         "enhancement + depth with the bridge mask M_uc), and the ablations `steps_*`.",
         "train_night.<variant>",
         {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps/seed1024",
-         "day_checkpoint": "artifacts/train_day/checkpoints/best.pt",
+         "day_checkpoint": "artifacts/train_day/seed1024/checkpoints/best.pt",
          "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
          "denoiser_checkpoint": ""},
         variant="steps", seeded=True,
@@ -173,9 +175,10 @@ SPECS: tuple[NotebookSpec, ...] = (
     ),
     NotebookSpec(
         stage="score",
-        title="Score one night run",
-        purpose="One trained night checkpoint (one variant, one seed of the DAG's `seeds` matrix) "
-        "under the protocol of section `evaluate`: the 7 standard metrics against dense and sparse "
+        title="Score one night run (or one seed's day prior)",
+        purpose="One trained night checkpoint (one variant, one seed of the DAG's `seeds` matrix), or "
+        "the day prior of one seed as `method` `day` (the frames) or `oracle_day_views` (their matched "
+        "day views; stage score_day), under the protocol of section `evaluate`: the 7 standard metrics against dense and sparse "
         "GT, per exposure region, and image by image so that methods pair frame by frame.",
         inputs="the dataset, one `best.pt`, section `evaluate`",
         outputs="`artifacts/scores/<dataset>/<variant>/seed<seed>/{metrics.json,per_image.json,predictions/}`",
@@ -191,16 +194,15 @@ SPECS: tuple[NotebookSpec, ...] = (
         title="Evaluate depth",
         purpose="The 7 standard metrics under the protocol named in params (cap, min depth, per-image "
         "median scaling, resize, crop), against dense and sparse LiDAR-like GT, per exposure region, "
-        "for the sanity references and the day prior; then every night variant's `score` runs "
-        "gathered into its mean over seeds, and the small headline file `dvc exp show` compares.",
-        inputs="the dataset, the day checkpoint, the `score` outputs, section `evaluate`",
+        "for the sanity references; then the day prior's `score_day` runs and every night variant's "
+        "`score` runs gathered into their means over seeds, and the small headline file `dvc exp show` compares.",
+        inputs="the dataset, the `score` and `score_day` outputs, section `evaluate`",
         outputs="`artifacts/metrics/<dataset>/<method>.json` (+ `per_image/`), a few saved predictions "
         "for the report, `metrics/<dataset>.json`",
         section="evaluate",
         paths={"data_dir": "data/synthnight", "metrics_dir": "artifacts/metrics/synthnight",
                "predictions_dir": "artifacts/predictions/synthnight",
                "scores_dir": "artifacts/scores/synthnight",
-               "day_checkpoint": "artifacts/train_day/checkpoints/best.pt",
                "headline_path": "metrics/synthnight.json"},
         run_kwargs=("params_path=params_path", "progress=True"),
     ),
@@ -285,14 +287,14 @@ def build_ablation_notebook() -> nbformat.NotebookNode:
         'params_path = "params.yaml"\n'
         'data_dir = "data/synthnight"\n'
         'out_dir = "artifacts/ablation"  # outside the DAG\'s outputs\n'
-        'artifacts_dir = "artifacts"  # the DAG\'s train_day / pretrain_sie / train_denoiser\n'
+        'artifacts_dir = "artifacts"  # the DAG\'s train_day/seed<seed> / pretrain_sie / train_denoiser\n'
         "overrides = {}  # merged over every variant's section, e.g. {'engine': {'max_steps': 50}}")
     params.metadata["tags"] = ["parameters"]
     nb.cells = [
         nbformat.v4.new_markdown_cell(
             "# Ablation: a chosen set of night variants\n\n"
             "Trains each variant of `variants` with each seed of `seeds` (the DAG's `train_night` and "
-            "`score` functions, from its day prior and pretrained SIE), then shows their table (mean ± "
+            "`score` functions, from the day prior of the same seed and the pretrained SIE), then shows their table (mean ± "
             "std over seeds) and training curves. Run it with papermill, e.g.\n\n"
             "    bin/run-notebook notebooks/ablation.ipynb artifacts/notebooks/ablation.ipynb \\\n"
             "        -y '{variants: [steps, steps_mh], seeds: [1024, 1]}'\n\n"

@@ -171,7 +171,16 @@ def stage_arguments(stage: str) -> list[str]:
     return [name for name in inspect.signature(fn).parameters if name != "cfg"]
 
 
-DAY_CHECKPOINT = "train_day/checkpoints/best.pt"  # under the artifacts root
+def day_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
+    """The train_day stage's folder of one seed, as dvc.yaml names it. Every seed of ``seeds``
+    has its own day prior, and the night run of seed s starts from day prior s (a seeded
+    chain: the seeds' spread includes the day prior's)."""
+    return str(Path(root) / "train_day" / f"seed{seed}")
+
+
+def day_checkpoint(seed: int, root: str | os.PathLike = "artifacts") -> str:
+    """The day prior of ``seed``: ``<root>/train_day/seed<seed>/checkpoints/best.pt``."""
+    return str(Path(day_run_dir(seed, root)) / "checkpoints" / "best.pt")
 
 
 def seeds_of(params: Mapping[str, Any], params_path: str | os.PathLike = "<params>") -> list[int]:
@@ -199,8 +208,8 @@ def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "pa
     """Every night run the DAG trains: (variant, seed) -> its ``best.pt``, for each variant of
     ``night_methods`` (stage train_night) then ``denoised_night_methods`` (stage
     train_night_denoised), each with every seed of ``seeds``, by the paths dvc.yaml gives them
-    (``<root>/train_night/<variant>/seed<seed>/checkpoints/best.pt``). The day prior is
-    ``<root>/`` + :data:`DAY_CHECKPOINT`.
+    (``<root>/train_night/<variant>/seed<seed>/checkpoints/best.pt``). The day prior of
+    seed s is :func:`day_checkpoint` (s).
 
     Raises:
         ConfigError: a list is malformed, names a variant without a ``train_night`` section,
@@ -242,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
 
         torchrun --standalone --nproc_per_node 8 -m stages.tooling.pipeline train_night --variant steps \\
             --seed 1024 --path data_dir=data/nuscenes --path out_dir=artifacts/train_night/steps/seed1024 \\
-            --path day_checkpoint=artifacts/train_day/checkpoints/best.pt \\
+            --path day_checkpoint=artifacts/train_day/seed1024/checkpoints/best.pt \\
             --path sie_checkpoint=artifacts/pretrain_sie/checkpoints/best.pt
 
     The config is validated exactly as in the notebook (params file + ``--set`` overrides);

@@ -325,6 +325,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     # `kill <driver>` stops the stages it started too, as Ctrl-C does (run_plan interrupts them)
     signal.signal(signal.SIGTERM, _raise_interrupt)
+    # A job started with `&` from a script inherits SIGINT ignored, and so would every stage it
+    # starts: the stages would then only stop at the SIGTERM a minute later. A handler (unlike
+    # SIG_IGN) is reset to the default by exec, so the stages get the default back.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         walls = run_plan(plan, args.jobs, lambda s: start_stage(s, threads, root, dvc), skip=fresh)
     except ReproError as exc:
