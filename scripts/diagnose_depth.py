@@ -1,8 +1,8 @@
 """Where a trained depth net's error sits, and what the photometric loss says there
 (docs/diagnostics.md section 7).
 
-    .venv/bin/python scripts/diagnose_depth.py errors artifacts/train_day data/synthnight
-    .venv/bin/python scripts/diagnose_depth.py landscape artifacts/train_day data/synthnight
+    .venv/bin/python scripts/diagnose_depth.py errors artifacts/train_day/seed1024 data/synthnight
+    .venv/bin/python scripts/diagnose_depth.py landscape artifacts/train_day/seed1024 data/synthnight
 
 ``errors``: AbsRel of the checkpoint on a split (dense GT, 40 m cap, median scaling, the
 evaluate stage's protocol), broken down by GT depth bin, by image-row quarter (top first) and
