@@ -110,7 +110,8 @@ def test_dvc_lines_keep_dvcs_messages_and_drop_progress(tmp_path):
 def _toy_project(root: Path) -> None:
     """A DVC project of three stages: ``left`` and ``right`` feed ``join``. Each of the first two
     marks that it started, waits (up to 60 s) for the other to start, sleeps x/10 s and writes
-    whether the other had started and its param x."""
+    whether the other had started and its param x. Like the project's prepare/dvc.yaml, a second
+    pipeline file holds a stage that is never run (its output does not exist)."""
     root.mkdir()
     script = ("import pathlib, sys, time; out, x, other = sys.argv[1:4]; pathlib.Path(out + '.started').touch(); "
               "t = time.time()\n"
@@ -126,6 +127,9 @@ def _toy_project(root: Path) -> None:
         f"  right:\n    cmd: {stage} right.txt ${{right.x}} left.txt\n    params: [right.x]\n    outs: [right.txt]\n"
         f"  join:\n    cmd: cat left.txt right.txt > join.txt\n    deps: [left.txt, right.txt]\n"
         "    metrics: [{join.txt: {cache: false}}]\n")
+    (root / "prepare").mkdir()
+    (root / "prepare" / "dvc.yaml").write_text("stages:\n  fetch:\n    cmd: echo no > ../fetched.txt\n"
+                                               "    wdir: ..\n    outs: [fetched.txt]\n")
     git = ["git", "-c", "user.email=t@t", "-c", "user.name=t"]
     subprocess.run(git + ["init", "-q"], cwd=root, check=True)
     subprocess.run([repro.dvc_executable(), "init", "-q"], cwd=root, check=True)
@@ -143,7 +147,7 @@ def test_driver_runs_independent_stages_of_a_dvc_project_side_by_side(tmp_path, 
     assert repro.main(["join", "--jobs", "2", "--threads", "1"]) == 0
     left, right = ((root / f).read_text().split() for f in ("left.txt", "right.txt"))
     assert left == ["True", "1"] and right == ["True", "2"], "left and right did not run side by side"
-    status = subprocess.run([repro.dvc_executable(), "status"], cwd=root, capture_output=True, text=True)
+    status = subprocess.run([repro.dvc_executable(), "status", "join"], cwd=root, capture_output=True, text=True)
     assert "up to date" in status.stdout, status.stdout
     out = capsys.readouterr().out
     assert "[done 3/3] join" in out and "Running stage 'left'" in out and (root / repro.LOG_DIR / "left.log").is_file()
