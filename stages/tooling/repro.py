@@ -279,8 +279,11 @@ def run_plan(plan: Plan, jobs: int, start: Callable[[str], Child], say: Callable
 def save_experiment(root: Path, dvc: str, name: str | None, stages: Sequence[str]) -> None:
     """``dvc exp save`` of the workspace, with the untracked metrics and curves it wrote (the
     git-tracked outputs of new variants), as ``dvc exp run`` would have kept them. ``stages``
-    (those the driver reproduced) limit what it commits: without them it commits every stage
-    of every pipeline file, and fails on prepare/dvc.yaml's, whose real-data outputs are absent."""
+    (the driver's targets) limit what it commits to the DVC cache: without them it commits every
+    stage of every pipeline file, and fails on prepare/dvc.yaml's, whose real-data outputs are
+    absent. The targets suffice, since every stage the driver ran was committed by its own
+    ``dvc repro``; naming all of them made ``dvc exp save`` rehash the data for each (over 12
+    minutes for the 63 stages of ``make ablations``)."""
     out = subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "metrics", "artifacts"],
                          cwd=root, capture_output=True, text=True, check=True).stdout.split()
     include = sorted({p for p in out if p.startswith("metrics/")} |
@@ -348,7 +351,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pipeline done in {time.perf_counter() - t0:.0f} s wall ({sum(walls.values()):.0f} s of stage time); "
               f"longest: {', '.join(f'{s} {w:.0f} s' for s, w in busiest)}")
     if args.save_experiment is not None:
-        save_experiment(root, dvc, args.save_experiment or None, plan.order)
+        save_experiment(root, dvc, args.save_experiment or None, args.targets)
     return 0
 
 
