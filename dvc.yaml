@@ -44,12 +44,13 @@ stages:
     cmd: >-
       bin/run-notebook notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/baselines/${data.name}
-      -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+      -p sie_checkpoint artifacts/pretrain_sie/seed${seeds[0]}/checkpoints/best.pt
       -p headline_path metrics/enhancement_${data.name}.json
     deps:
       - bin/run-notebook
       - notebooks/baselines.ipynb
-      - artifacts/pretrain_sie/checkpoints/best.pt
+      # the enhancement table's SIE row is the first seed's SIE
+      - artifacts/pretrain_sie/seed${seeds[0]}/checkpoints/best.pt
       - stages/dag/baselines.py
       - stages/config.py
       - stages/datasets/realism.py
@@ -121,10 +122,15 @@ stages:
           x: step
           cache: false
 
+  # One pretrained SIE per seed: pretrain_sie@<seed>; the STEPS-family night runs of seed s
+  # start from SIE s (sie_init: pretrained), like the day prior.
   pretrain_sie:
+    matrix:
+      seed: ${seeds}
     cmd: >-
-      bin/run-notebook notebooks/pretrain_sie.ipynb artifacts/notebooks/pretrain_sie.ipynb
-      -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/pretrain_sie
+      bin/run-notebook notebooks/pretrain_sie.ipynb artifacts/notebooks/pretrain_sie_seed${item.seed}.ipynb
+      -p params_path params.yaml -p seed ${item.seed} -p data_dir ${data.dir}
+      -p out_dir artifacts/pretrain_sie/seed${item.seed}
     deps:
       - bin/run-notebook
       - notebooks/pretrain_sie.ipynb
@@ -147,11 +153,11 @@ stages:
       - train_common
       - pretrain_sie
     outs:
-      - artifacts/pretrain_sie/checkpoints
-      - artifacts/pretrain_sie/summary.json
-      - artifacts/notebooks/pretrain_sie.ipynb
+      - artifacts/pretrain_sie/seed${item.seed}/checkpoints
+      - artifacts/pretrain_sie/seed${item.seed}/summary.json
+      - artifacts/notebooks/pretrain_sie_seed${item.seed}.ipynb
     plots:
-      - artifacts/pretrain_sie/dvclive/plots/metrics:
+      - artifacts/pretrain_sie/seed${item.seed}/dvclive/plots/metrics:
           x: step
           cache: false
 
@@ -165,7 +171,7 @@ stages:
       -p params_path params.yaml -p variant ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
       -p out_dir artifacts/train_night/${item.variant}/seed${item.seed}
       -p day_checkpoint artifacts/train_day/seed${item.seed}/checkpoints/best.pt
-      -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+      -p sie_checkpoint artifacts/pretrain_sie/seed${item.seed}/checkpoints/best.pt
       -p denoiser_checkpoint ''
     deps:
       - bin/run-notebook
@@ -186,7 +192,7 @@ stages:
       - stages/training
       - ${data.dir}
       - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
-      - artifacts/pretrain_sie/checkpoints/best.pt
+      - artifacts/pretrain_sie/seed${item.seed}/checkpoints/best.pt
     params:
       - train_common
       - train_night.${item.variant}
@@ -244,7 +250,7 @@ stages:
       -p params_path params.yaml -p variant ${item.variant} -p seed ${item.seed} -p data_dir ${data.dir}
       -p out_dir artifacts/train_night/${item.variant}/seed${item.seed}
       -p day_checkpoint artifacts/train_day/seed${item.seed}/checkpoints/best.pt
-      -p sie_checkpoint artifacts/pretrain_sie/checkpoints/best.pt
+      -p sie_checkpoint artifacts/pretrain_sie/seed${item.seed}/checkpoints/best.pt
       -p denoiser_checkpoint artifacts/train_denoiser/checkpoints/best.pt
     deps:
       - bin/run-notebook
@@ -265,7 +271,7 @@ stages:
       - stages/training
       - ${data.dir}
       - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
-      - artifacts/pretrain_sie/checkpoints/best.pt
+      - artifacts/pretrain_sie/seed${item.seed}/checkpoints/best.pt
       - artifacts/train_denoiser/checkpoints/best.pt
     params:
       - train_common
@@ -455,10 +461,10 @@ stages:
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
       - artifacts/baselines/${data.name}/enhancement.json
-      # the learning curves (artifacts/train_day: every seed's day prior); each night run's
-      # curves come with its checkpoint, whose scores are in artifacts/metrics above
+      # the learning curves (every seed's day prior and SIE); each night run's curves come
+      # with its checkpoint, whose scores are in artifacts/metrics above
       - artifacts/train_day
-      - artifacts/pretrain_sie/dvclive/plots/metrics
+      - artifacts/pretrain_sie
     params:
       - report
     outs:

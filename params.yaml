@@ -144,7 +144,7 @@ train_common:
     width: 192
     frame_ids: [0, -1, 1]
     augment: false
-    max_val_images: 24
+    max_val_images: 0
     train_split: night_train
     val_split: night_val
     day_split: day_train

@@ -158,7 +158,9 @@ train_common:
     width: 192
     frame_ids: [0, -1, 1]
     augment: false
-    max_val_images: 24
+    # 0 = every night_val frame (100): best.pt of a night run is picked on all of them, not on 24,
+    # whose noise was as large as the differences between methods (docs/diagnostics.md section 11)
+    max_val_images: 0
     train_split: night_train
     val_split: night_val
     day_split: day_train

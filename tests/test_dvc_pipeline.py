@@ -323,6 +323,8 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert day["kind"] == "prior" and day["seeds"] == [1024]
     steps_run = json.loads((repo / "artifacts/train_night/steps/seed1024/summary.json").read_text())
     assert "train_day/seed1024/" in json.dumps(steps_run), "the night run of seed 1024 starts from day prior 1024"
+    assert "Running stage 'pretrain_sie@1024'" in out  # and from the SIE of its seed
+    assert steps_run["sie_checkpoint"].endswith("pretrain_sie/seed1024/checkpoints/best.pt"), steps_run
     # every night method's saved predictions reach the report's figures
     index = json.loads((repo / "artifacts/predictions/synthnight/index.json").read_text())
     for method in ("md2", "steps", "steps_denoise"):
@@ -334,7 +336,7 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert "## Learning curves" in results and "| steps | 1024 | val/abs_rel |" in results and "| day | 1024 |" in results
     for name in ("day", "sie", "night"):
         assert (repo / f"artifacts/report/figures/curves_{name}.png").is_file(), name
-    for stage in ("generate", "baselines", "train_day_seed1024", "train_night_steps_seed1024", "train_denoiser",
+    for stage in ("generate", "baselines", "train_day_seed1024", "pretrain_sie_seed1024", "train_night_steps_seed1024", "train_denoiser",
                   "train_night_steps_denoise_seed1024", "score_steps_seed1024", "score_day_seed1024", "score_oracle_day_views_seed1024", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage
     # git tracks the headline metrics and the curves, not the rest of artifacts/

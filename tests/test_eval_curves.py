@@ -56,3 +56,9 @@ def test_report_section_reads_the_runs_of_the_metrics_files(tmp_path):
     assert "| steps | 1024 |" in text and "| steps | 1 |" in text and "| day | 1024 |" in text and "| day | 1 |" in text
     assert "oracle_day_views |" not in text  # the oracle is the day prior: no run of its own
     assert (tmp_path / "figures" / "curves_night.png").is_file()
+    # one SIE per seed: drawn once each seed of the chain has its run
+    write_history(runs / "pretrain_sie" / "seed1024" / "dvclive", "val/loss", [(50, 0.5), (100, 0.45)])
+    assert "curves_sie" not in learning_curves(metrics, runs, tmp_path / "figures")  # seed 1 has none
+    write_history(runs / "pretrain_sie" / "seed1" / "dvclive", "val/loss", [(50, 0.4), (100, 0.39)])
+    text = learning_curves(metrics, runs, tmp_path / "figures")
+    assert "figures/curves_sie.png" in text and "| sie | 1024 | val/loss |" in text and "| sie | 1 | val/loss |" in text

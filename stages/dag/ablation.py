@@ -3,7 +3,7 @@ variants, each with a chosen set of seeds, score them under the ``evaluate`` pro
 their table (mean ± std over seeds) and training curves.
 
 It calls the same functions as the DAG's stages (``train_night`` then ``score``), starting
-from the DAG's day prior of the same seed and its pretrained SIE (and the denoiser for
+from the DAG's day prior and pretrained SIE of the same seed (and the denoiser for
 ``denoise: true`` variants),
 so its numbers are those ``dvc repro`` would give the same variants; it writes into its own
 folder, outside DVC's outputs::
@@ -26,7 +26,7 @@ import numpy as np
 from stages import io
 from stages.config import ConfigError, read_params
 from stages.evaluation.curves import draw_curves
-from stages.tooling.pipeline import check_top_level, day_checkpoint, load_stage_config, run_stage
+from stages.tooling.pipeline import check_top_level, day_checkpoint, load_stage_config, run_stage, sie_checkpoint
 
 
 def run(
@@ -47,8 +47,8 @@ def run(
         params_path: the params file (its train_common + train_night.<variant>, and evaluate).
         data_dir: dataset root in the schema.
         out_dir: this ablation's folder (layout in the module docstring).
-        artifacts_dir: where the DAG left train_day (one day prior per seed of its ``seeds``),
-            pretrain_sie (and train_denoiser).
+        artifacts_dir: where the DAG left train_day and pretrain_sie (one day prior and one
+            SIE per seed of its ``seeds``) and train_denoiser.
         overrides: merged over every variant's section (e.g. {"engine": {"max_steps": 50}}).
 
     Returns:
@@ -57,7 +57,7 @@ def run(
 
     Raises:
         ConfigError: no variants or seeds, an unknown variant (named), a seed given twice.
-        FileNotFoundError: a seed without a day prior in ``artifacts_dir`` (named).
+        FileNotFoundError: a seed without a day prior or a pretrained SIE in ``artifacts_dir`` (named).
     """
     params = read_params(params_path)
     check_top_level(params, params_path)
@@ -70,11 +70,12 @@ def run(
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"ablation: seeds {list(seeds)} list a seed twice")
     out_dir, artifacts = Path(out_dir), Path(artifacts_dir)
-    missing = [int(s) for s in seeds if not Path(day_checkpoint(int(s), artifacts)).is_file()]
-    if missing:
-        raise FileNotFoundError(f"ablation: seeds {missing} have no day prior ({day_checkpoint(missing[0], artifacts)}): "
-                                "every night run starts from the day prior of its seed; add the seeds to params.yaml's "
-                                "seeds and run `dvc repro train_day`, or pick seeds the DAG has")
+    for what, path_of, stage in (("day prior", day_checkpoint, "train_day"), ("pretrained SIE", sie_checkpoint, "pretrain_sie")):
+        missing = [int(s) for s in seeds if not Path(path_of(int(s), artifacts)).is_file()]
+        if missing:
+            raise FileNotFoundError(f"ablation: seeds {missing} have no {what} ({path_of(missing[0], artifacts)}): "
+                                    f"every night run starts from the {what} of its seed; add the seeds to params.yaml's "
+                                    f"seeds and run `dvc repro {stage}`, or pick seeds the DAG has")
     eval_cfg = load_stage_config("score", params_path)
     runs: dict[str, dict[int, dict]] = {}
     for variant in variants:
@@ -83,7 +84,7 @@ def run(
             run_dir = out_dir / variant / f"seed{seed}"
             run_stage("train_night", cfg, data_dir=data_dir, out_dir=run_dir,
                       day_checkpoint=day_checkpoint(int(seed), artifacts),
-                      sie_checkpoint=artifacts / "pretrain_sie" / "checkpoints" / "best.pt",
+                      sie_checkpoint=sie_checkpoint(int(seed), artifacts),
                       denoiser_checkpoint=(artifacts / "train_denoiser" / "checkpoints" / "best.pt") if cfg.denoise else None,
                       progress=progress)
             score_dir = out_dir / "scores" / variant / f"seed{seed}"

@@ -80,18 +80,19 @@ import numpy as np
 import torch
 
 from stages import io
-from stages.config import ConfigError
+from stages.config import ConfigError, read_params
 from stages.datasets.schema import DatasetReader
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
+from stages.tooling.pipeline import DAY_PRIOR, seeds_of, trained_checkpoints
 
 METHOD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 GT_KEYS = {"dense": "depth_gt", "sparse": "lidar_gt"}
 SANITY_NAMES = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
-#: the day prior (train_day), scored on the test frames as they are
-DAY_PRIOR = "day"
+# DAY_PRIOR ("day"): the day prior (train_day), scored on the test frames as they are; its row
+# name lives with the stage paths in stages.tooling.pipeline, which the report reads too
 #: the day prior on the matched day renderings of the night frames: the ceiling of a night method
 ORACLE_DAY_VIEWS = "oracle_day_views"
 #: the rows of stage score_day, each scored once per seed from that seed's day prior
@@ -406,7 +407,7 @@ def run(
     checkpoints: Mapping[str, str | os.PathLike] | None = None,
     day_checkpoint: str | os.PathLike | None = None,
     scores_dir: str | os.PathLike | None = None,
-    params_path: str | os.PathLike | None = None,
+    params_path: str | os.PathLike | Mapping[str, Any] | None = None,
     headline_path: str | os.PathLike | None = None,
 ) -> dict:
     """Stage ``evaluate``: score the sanity rows, ``methods``, ``checkpoints`` (and
@@ -428,8 +429,8 @@ def run(
         day_checkpoint: one day prior's checkpoint, scored here as rows ``day`` and
             ``oracle_day_views`` (the DAG gathers them per seed from ``scores_dir`` instead).
         scores_dir: the ``score`` / ``score_day`` stages' root (artifacts/scores/<ds>); with
-            ``params_path``, whose night_methods / denoised_night_methods / seeds say which
-            runs to gather.
+            ``params_path`` (a params file or its mapping), whose night_methods /
+            denoised_night_methods / seeds say which runs to gather.
         headline_path: the small git-tracked metrics file (metrics/<ds>.json); None = don't.
 
     Returns:
@@ -443,19 +444,19 @@ def run(
     methods = dict(methods or {})
     checkpoints = dict(checkpoints or {})
     if day_checkpoint is not None:
-        checkpoints = {"day": day_checkpoint, **checkpoints}
+        checkpoints = {DAY_PRIOR: day_checkpoint, **checkpoints}
     runs: dict[str, list[tuple[int, Path]]] = {}
     if scores_dir is not None or params_path is not None:
         if scores_dir is None or params_path is None:
             raise ValueError("evaluate: scores_dir and params_path go together (the runs to gather)")
-        from stages.config import read_params
-        from stages.tooling.pipeline import seeds_of, trained_checkpoints
-
-        trained = list(trained_checkpoints(params_path))
+        if isinstance(params_path, Mapping):
+            params, params_path = params_path, "<params>"
+        else:
+            params = read_params(params_path)
+        trained = list(trained_checkpoints(params))
         if day_checkpoint is None:
             # every seed's day prior, scored by score_day@<row>-<seed>
-            seeds = list(dict.fromkeys(seed for _, seed in trained)) or seeds_of(read_params(params_path), params_path)
-            trained = [(row, seed) for row in DAY_ROWS for seed in seeds] + trained
+            trained = [(row, seed) for row in DAY_ROWS for seed in seeds_of(params, params_path)] + trained
         for variant, seed in trained:
             runs.setdefault(variant, []).append((seed, Path(scores_dir) / variant / f"seed{seed}"))
     if checkpoints:
@@ -465,8 +466,8 @@ def run(
             if name in methods:
                 raise ValueError(f"evaluate: method {name!r} given both as a function and as checkpoint {path}")
             methods[name] = load_predictor(path)
-    if "day" in methods and ORACLE_DAY_VIEWS not in methods:
-        methods[ORACLE_DAY_VIEWS] = on_matched_day_views(methods["day"])
+    if DAY_PRIOR in methods and ORACLE_DAY_VIEWS not in methods:
+        methods[ORACLE_DAY_VIEWS] = on_matched_day_views(methods[DAY_PRIOR])
     clash = sorted(set(runs) & set(methods))
     if clash:
         raise ValueError(f"evaluate: {clash} are both scored here and gathered from {scores_dir}")

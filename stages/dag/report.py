@@ -29,7 +29,7 @@ from stages.evaluation import curves
 from stages.evaluation import report as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
 from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
-from stages.tooling.pipeline import day_run_dir
+from stages.tooling.pipeline import DAY_PRIOR, day_run_dir, night_run_dir, sie_run_dir
 
 
 @dataclass(frozen=True)
@@ -133,19 +133,18 @@ def method_figure(cfg: ReportConfig, method: str, data: Mapping, frames, reader:
 
 
 def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) -> str:
-    """The "Learning curves" section: validation curves of the day prior of every seed
-    (``runs_dir/train_day/seed<seed>/dvclive``, the seeds of ``metrics["day"]``), of the SIE
-    (``runs_dir/pretrain_sie/dvclive``) and of every seeded night run of ``metrics``
-    (``runs_dir/train_night/<variant>/seed<seed>/dvclive``), drawn to
-    ``fig_dir/curves_{day,sie,night}.png``, and the flattening table of all of them."""
+    """The "Learning curves" section: validation curves of the day prior and of the SIE of
+    every seed (``runs_dir/train_day/seed<seed>/dvclive`` and
+    ``runs_dir/pretrain_sie/seed<seed>/dvclive``, the seeds of ``metrics["day"]``) and of every
+    seeded night run of ``metrics`` (``runs_dir/train_night/<variant>/seed<seed>/dvclive``),
+    drawn to ``fig_dir/curves_{day,sie,night}.png``, and the flattening table of all of them."""
     prior = {}
-    day_seeds = (metrics.get("day") or {}).get("seeds") or []
-    day = {int(s): Path(day_run_dir(int(s), runs_dir)) / "dvclive" for s in day_seeds}
-    if day and all(d.is_dir() for d in day.values()):
-        prior["day"] = day
-    if (runs_dir / "pretrain_sie" / "dvclive").is_dir():
-        prior["sie"] = {None: runs_dir / "pretrain_sie" / "dvclive"}  # one SIE, shared by every seed
-    night = {name: {int(s): runs_dir / "train_night" / name / f"seed{s}" / "dvclive" for s in data["seeds"]}
+    seeds = [int(s) for s in (metrics.get(DAY_PRIOR) or {}).get("seeds") or []]
+    for name, run_dir in ((DAY_PRIOR, day_run_dir), ("sie", sie_run_dir)):
+        runs = {s: Path(run_dir(s, runs_dir)) / "dvclive" for s in seeds}
+        if runs and all(d.is_dir() for d in runs.values()):
+            prior[name] = runs
+    night = {name: {int(s): Path(night_run_dir(name, int(s), runs_dir)) / "dvclive" for s in data["seeds"]}
              for name, data in metrics.items() if data.get("seeds") and data.get("kind") == "method"}
     out = ["\n## Learning curves\n",
            "Validation after every `val_every` steps (AbsRel on the run's validation split for depth runs, "
@@ -154,7 +153,7 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
            "run on night_val.\n\n"]
     # (figure name, {run name: {seed: dvclive dir}}, title); a missing day prior / SIE draws nothing
     figures = [(name, {name: prior[name]}, title) for name, title in
-               (("day", "day prior (train_day), one line per seed"), ("sie", "SIE pretraining")) if name in prior]
+               ((DAY_PRIOR, "day prior (train_day), one line per seed"), ("sie", "SIE pretraining, one line per seed")) if name in prior]
     if night:
         figures.append(("night", night, "night runs, one line per seed"))
     for name, runs, title in figures:

@@ -129,7 +129,7 @@ SPECS: tuple[NotebookSpec, ...] = (
         "the git-tracked `metrics/enhancement_<dataset>.json`",
         section="baselines",
         paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight",
-               "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
+               "sie_checkpoint": "artifacts/pretrain_sie/seed1024/checkpoints/best.pt",
                "headline_path": "metrics/enhancement_synthnight.json"},
         display=(
             Show("show_markdown", "out_dir", ("enhancement.md",)),
@@ -149,9 +149,10 @@ SPECS: tuple[NotebookSpec, ...] = (
     _train_spec(
         "pretrain_sie", "Pretrain the illumination estimator (SIE)",
         "The SCI-style self-supervised illumination estimator alone on night frames (fidelity + "
-        "24-neighbour smoothness). Used by the `steps_separate` ablation and as the start of STEPS "
-        "when `sie_init: pretrained`.",
-        "pretrain_sie", {"data_dir": "data/synthnight", "out_dir": "artifacts/pretrain_sie"},
+        "24-neighbour smoothness), once per `seed` of the DAG's seeds. Used by the `steps_separate` "
+        "ablation and as the start of STEPS when `sie_init: pretrained`, by the night runs of the same seed.",
+        "pretrain_sie", {"data_dir": "data/synthnight", "out_dir": "artifacts/pretrain_sie/seed1024"},
+        seeded=True,
     ),
     _train_spec(
         "train_night", "Night training (one method per variant)",
@@ -161,7 +162,7 @@ SPECS: tuple[NotebookSpec, ...] = (
         "train_night.<variant>",
         {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps/seed1024",
          "day_checkpoint": "artifacts/train_day/seed1024/checkpoints/best.pt",
-         "sie_checkpoint": "artifacts/pretrain_sie/checkpoints/best.pt",
+         "sie_checkpoint": "artifacts/pretrain_sie/seed1024/checkpoints/best.pt",
          "denoiser_checkpoint": ""},
         variant="steps", seeded=True,
     ),
@@ -287,14 +288,14 @@ def build_ablation_notebook() -> nbformat.NotebookNode:
         'params_path = "params.yaml"\n'
         'data_dir = "data/synthnight"\n'
         'out_dir = "artifacts/ablation"  # outside the DAG\'s outputs\n'
-        'artifacts_dir = "artifacts"  # the DAG\'s train_day/seed<seed> / pretrain_sie / train_denoiser\n'
+        'artifacts_dir = "artifacts"  # the DAG\'s train_day/seed<seed> / pretrain_sie/seed<seed> / train_denoiser\n'
         "overrides = {}  # merged over every variant's section, e.g. {'engine': {'max_steps': 50}}")
     params.metadata["tags"] = ["parameters"]
     nb.cells = [
         nbformat.v4.new_markdown_cell(
             "# Ablation: a chosen set of night variants\n\n"
             "Trains each variant of `variants` with each seed of `seeds` (the DAG's `train_night` and "
-            "`score` functions, from the day prior of the same seed and the pretrained SIE), then shows their table (mean ± "
+            "`score` functions, from the day prior and the pretrained SIE of the same seed), then shows their table (mean ± "
             "std over seeds) and training curves. Run it with papermill, e.g.\n\n"
             "    bin/run-notebook notebooks/ablation.ipynb artifacts/notebooks/ablation.ipynb \\\n"
             "        -y '{variants: [steps, steps_mh], seeds: [1024, 1]}'\n\n"

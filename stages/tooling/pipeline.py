@@ -171,6 +171,10 @@ def stage_arguments(stage: str) -> list[str]:
     return [name for name in inspect.signature(fn).parameters if name != "cfg"]
 
 
+#: the row name of the day prior in the evaluate stage's metrics (artifacts/metrics/<ds>/day.json)
+DAY_PRIOR = "day"
+
+
 def day_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
     """The train_day stage's folder of one seed, as dvc.yaml names it. Every seed of ``seeds``
     has its own day prior, and the night run of seed s starts from day prior s (a seeded
@@ -181,6 +185,18 @@ def day_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
 def day_checkpoint(seed: int, root: str | os.PathLike = "artifacts") -> str:
     """The day prior of ``seed``: ``<root>/train_day/seed<seed>/checkpoints/best.pt``."""
     return str(Path(day_run_dir(seed, root)) / "checkpoints" / "best.pt")
+
+
+def sie_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
+    """The pretrain_sie stage's folder of one seed, as dvc.yaml names it. Like the day prior,
+    every seed has its own pretrained SIE, and the STEPS-family night runs of seed s start
+    from SIE s, so the spread over seeds covers the enhancer's too."""
+    return str(Path(root) / "pretrain_sie" / f"seed{seed}")
+
+
+def sie_checkpoint(seed: int, root: str | os.PathLike = "artifacts") -> str:
+    """The pretrained SIE of ``seed``: ``<root>/pretrain_sie/seed<seed>/checkpoints/best.pt``."""
+    return str(Path(sie_run_dir(seed, root)) / "checkpoints" / "best.pt")
 
 
 def seeds_of(params: Mapping[str, Any], params_path: str | os.PathLike = "<params>") -> list[int]:
@@ -209,7 +225,7 @@ def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "pa
     ``night_methods`` (stage train_night) then ``denoised_night_methods`` (stage
     train_night_denoised), each with every seed of ``seeds``, by the paths dvc.yaml gives them
     (``<root>/train_night/<variant>/seed<seed>/checkpoints/best.pt``). The day prior of
-    seed s is :func:`day_checkpoint` (s).
+    seed s is :func:`day_checkpoint` (s), its pretrained SIE :func:`sie_checkpoint` (s).
 
     Raises:
         ConfigError: a list is malformed, names a variant without a ``train_night`` section,
@@ -252,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         torchrun --standalone --nproc_per_node 8 -m stages.tooling.pipeline train_night --variant steps \\
             --seed 1024 --path data_dir=data/nuscenes --path out_dir=artifacts/train_night/steps/seed1024 \\
             --path day_checkpoint=artifacts/train_day/seed1024/checkpoints/best.pt \\
-            --path sie_checkpoint=artifacts/pretrain_sie/checkpoints/best.pt
+            --path sie_checkpoint=artifacts/pretrain_sie/seed1024/checkpoints/best.pt
 
     The config is validated exactly as in the notebook (params file + ``--set`` overrides);
     ``--seed`` replaces ``engine.seed`` as the DAG's seeds matrix does. A ``--path`` name the
