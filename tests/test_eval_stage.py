@@ -200,6 +200,9 @@ def test_evaluate_gathers_the_day_prior_of_every_seed_from_the_scores(tmp_path):
     assert day["kind"] == "prior" and day["seeds"] == [1, 2]
     assert io.read_json(tmp_path / "m" / f"{ORACLE_DAY_VIEWS}.json")["kind"] == "oracle"
     assert set(io.read_json(tmp_path / "m" / "per_image" / "day.json")["seeds"]) == {"1", "2"}
+    # no night method at all: the day rows still come from the params' seeds
+    only_prior = run(cfg, root, tmp_path / "m3", scores_dir=scores, params_path={**params, "night_methods": []})
+    assert only_prior["runs"] == {"day": [1, 2], ORACLE_DAY_VIEWS: [1, 2]}
     (scores / ORACLE_DAY_VIEWS / "seed2" / "metrics.json").unlink()
     with pytest.raises(FileNotFoundError, match="run stage score_day for oracle_day_views seed 2"):
         run(cfg, root, tmp_path / "m2", scores_dir=scores, params_path=params)
