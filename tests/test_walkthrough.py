@@ -363,3 +363,14 @@ def test_figures_are_written_and_empty_input_is_refused(tmp_path):
         wt.panel_figure([])
     with pytest.raises(ValueError, match="x has 96 pixels but the mask 4"):
         wt.bridge_figure(x, torch.ones(2, 2), 0.6, 1.2)
+
+
+def test_the_notebook_finds_the_dags_checkpoints_through_the_pipelines_paths():
+    """The SIE and day prior it loads after `make repro` are named by stages.tooling.pipeline,
+    the same helpers dvc.yaml's layout is tested against: a hand-built path went stale once
+    (the SIE moved to pretrain_sie/seed<seed>/) and the notebook silently trained a fresh SIE."""
+    nb = json.loads(NOTEBOOK.read_text())
+    code = "\n".join(c["source"] if isinstance(c["source"], str) else "".join(c["source"])
+                     for c in nb["cells"] if c["cell_type"] == "code")
+    assert "sie_checkpoint(1024, artifacts_dir)" in code and "day_checkpoint(1024, artifacts_dir)" in code
+    assert '"pretrain_sie" /' not in code and '"train_day" /' not in code
