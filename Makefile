@@ -9,7 +9,8 @@ STAMP := $(VENV)/.installed
 # Pytest options, e.g. `make test PYTEST_ARGS="-k metrics"`.
 PYTEST_ARGS ?=
 # Test processes (pytest-xdist; each test uses one thread, tests/conftest.py). Whole files go to
-# one worker (--dist loadfile) so module-scoped fixtures such as the smoke DAG are built once.
+# one worker (--dist loadfile) so module-scoped fixtures such as the smoke DAG are built once, in
+# the order of tests/conftest.py (slowest files first: --no-loadscope-reorder).
 # `make test PYTEST_WORKERS=0` runs in this process.
 PYTEST_WORKERS ?= 2
 
@@ -59,7 +60,7 @@ ablations: $(STAMP)
 	  $(if $(ABLATION_SEEDS),-S 'seeds=$(ABLATION_SEEDS)') --save-experiment
 
 test: $(STAMP)
-	$(PY) -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
+	$(PY) -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder) $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

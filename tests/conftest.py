@@ -10,6 +10,17 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
+# The slowest files first (the Makefile passes --no-loadscope-reorder, so pytest-xdist hands out
+# whole files in this order instead of by test count): the smoke DAG and its sweep are minutes of
+# work on one worker, the suite's long pole, and start at once while the other worker takes the rest.
+SLOW_FILES_FIRST = ("test_dvc_pipeline.py", "test_repro_driver.py", "test_training_distributed.py",
+                    "test_walkthrough.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES_FIRST)))  # stable: the rest keep their order
+
 
 @pytest.fixture(autouse=True)
 def _seed():

@@ -370,7 +370,7 @@ def test_documented_sweep_commands(smoke_repo):
     deadline = time.time() + 900
     while re.search(r"Queued|Running", status := _run([dvc, "queue", "status"], repo)):
         assert time.time() < deadline, status
-        time.sleep(5)
+        time.sleep(1)
     assert "Failed" not in status, status + _run([dvc, "queue", "logs", status.split()[0]], repo, check=False)
     table = _run([dvc, "exp", "show", "--md", "--only-changed", "--drop", ".*/"], repo)
     rows = [ln for ln in table.splitlines() if ln.startswith("|") and "---" not in ln]
