@@ -142,9 +142,11 @@ def build_datasets(cfg: TrainStageConfig, data_dir: str | os.PathLike) -> tuple[
             raise ConfigError(f"data.day_split: method {cfg.method} needs unpaired day frames for its GAN prior")
         _check_split(reader, d.day_split, f"data.day_split: unpaired day frames for the {cfg.method} prior")
         day_split = d.day_split
-    frame_ids = method_class(cfg.method).train_frame_ids(cfg)
+    task_class = method_class(cfg.method)
+    frame_ids = task_class.train_frame_ids(cfg)
     common = {"height": d.height, "width": d.width, "num_scales": cfg.model.num_scales, "seed": cfg.engine.seed}
-    train = FreshDraws(TripletDataset(data_dir, d.train_split, frame_ids=frame_ids, with_gt=False,
+    train = FreshDraws(TripletDataset(data_dir, d.train_split, frame_ids=frame_ids,
+                                      with_gt=bool(getattr(task_class, "trains_on_gt", False)),
                                       day_split=day_split, augment=d.augment, **common))
     val = None
     if d.val_split:

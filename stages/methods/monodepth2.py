@@ -442,8 +442,7 @@ class Monodepth2Task(TaskBase):
         target = frames[:, 0]
         sources = [frames[:, i] for i in range(1, frames.shape[1])]
         disps = self.nets["depth"](target)[: self.cfg.model.num_scales]
-        axisangle, translation = self.nets["pose"](pose_pairs(target, sources, ids))
-        poses = poses_from_output(axisangle, translation, ids)
+        poses = self.relative_poses(target, sources, ids, batch)
         identity_mask = None
         if self.static is not None:
             self.static.update(sources, target)
@@ -459,6 +458,12 @@ class Monodepth2Task(TaskBase):
         if identity_mask is not None:
             out["static_share"] = identity_mask.mean().detach()
         return out
+
+    def relative_poses(self, target: torch.Tensor, sources: Sequence[torch.Tensor], ids: Sequence[int],
+                       batch: Mapping[str, Any]) -> list[torch.Tensor]:
+        """The pose net's ``T_target_to_source`` (B, 4, 4) for each source frame id in ``ids``."""
+        axisangle, translation = self.nets["pose"](pose_pairs(target, sources, ids))
+        return poses_from_output(axisangle, translation, ids)
 
     def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Any]:
         prep = self.prepare(batch)
