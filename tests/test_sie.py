@@ -13,6 +13,7 @@ from stages.enhance.sie import (
     SIE,
     SIEConfig,
     SIEOutput,
+    batch_statistics,
     count_parameters,
     enhance,
     fidelity_loss,
@@ -335,6 +336,47 @@ def test_task_validate_restores_mode():
     assert figures["enhanced_mean"] > figures["input_mean"]
     with pytest.raises(ValueError, match=r"no validation batches"):
         task.validate([])
+
+
+def test_batch_statistics_normalises_by_the_batch_and_keeps_the_running_statistics():
+    sie = SIE()
+    with torch.no_grad():  # running statistics far from any batch's, as after training
+        for m in sie.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.fill_(3.0)
+                m.running_var.fill_(0.01)
+    sie.eval()
+    buffers = {k: v.clone() for k, v in sie.state_dict().items()}
+    gray = dark_image()
+    with torch.no_grad():
+        eval_x = sie(gray).illumination[1]
+        with batch_statistics(sie):
+            x = sie(gray).illumination[1]
+        assert all(torch.equal(v, buffers[k]) for k, v in sie.state_dict().items()), "running statistics moved"
+        assert not sie.training and all(m.track_running_stats for m in sie.modules()
+                                        if isinstance(m, torch.nn.BatchNorm2d)), "mode not restored"
+        sie.train()
+        train_x = sie(gray).illumination[1]
+    assert torch.allclose(x, train_x) and not torch.allclose(x, eval_x)
+
+
+def test_task_validate_is_the_training_loss_on_the_batch():
+    # the SIE's validation loss is its training objective on held-out frames: BatchNorm with
+    # the batch's statistics, not the running ones that the three stages share
+    task = SIETask()
+    with torch.no_grad():
+        for m in task.model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.fill_(0.5)
+    batch = _triplet_batch()
+    before = {k: v.clone() for k, v in task.model.state_dict().items()}
+    figures = task.validate([batch])
+    assert all(torch.equal(v, before[k]) for k, v in task.model.state_dict().items())
+    task.model.train()
+    with torch.no_grad():
+        train = task.training_step(batch, 0)
+    assert figures["loss"] == pytest.approx(float(train["G"]), rel=1e-5)
+    assert figures["smooth"] == pytest.approx(float(train["smooth"]), rel=1e-5)
 
 
 class _NightTriplets(torch.utils.data.Dataset):

@@ -37,7 +37,9 @@ Decisions (documented because the release is silent or quirky here):
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -343,6 +345,34 @@ class SIE(nn.Module):
         """
         self._check(gray)
         return torch.clamp(self.illumination_net(gray), ILLUMINATION_MIN, 1.0)
+
+
+@contextmanager
+def batch_statistics(module: nn.Module) -> Iterator[nn.Module]:
+    """Run ``module`` with every BatchNorm normalising by the current batch's statistics (as in
+    training) while its running statistics stay untouched; the previous mode is restored.
+
+    Why the SIE's validation needs it: Phi_E is shared by the three stages, whose inputs differ
+    (the raw frame, then the calibrated ones), so in training its BatchNorm running statistics
+    average over the three distributions. In eval mode every stage is then normalised with that
+    blend, which is no stage's own: the three-stage loss in eval mode rose while the training loss
+    fell (docs/diagnostics.md section 12), and selecting on it picked early checkpoints. Stage 1
+    alone (the inference path) moves much less.
+    """
+    modes = [(m, m.training) for m in module.modules()]
+    norms = [(m, m.track_running_stats) for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    module.train()
+    for m, _ in norms:
+        # untracked in training mode: F.batch_norm gets no running buffers, so it uses and
+        # updates nothing but the batch's own mean and variance
+        m.track_running_stats = False
+    try:
+        yield module
+    finally:
+        for m, tracked in norms:
+            m.track_running_stats = tracked
+        for m, training in modes:
+            m.training = training
 
 
 def count_parameters(module: nn.Module) -> int:

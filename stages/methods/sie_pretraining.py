@@ -11,7 +11,7 @@ from typing import Any, Iterable, Mapping
 import torch
 from torch import Tensor
 
-from stages.enhance.sie import SIE, SIEConfig, enhance, sie_loss_from_config
+from stages.enhance.sie import SIE, SIEConfig, batch_statistics, enhance, sie_loss_from_config
 from stages.evaluation.metrics import DepthProtocol
 from stages.imaging import random_crop, to_gray
 from stages.methods.checkpoints import PathLike
@@ -97,13 +97,13 @@ class SIETask(NetworkTrainingTask):
     def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
         """Means over ``batches`` (weighted by images) of: "loss", "fidelity", "smooth",
         "input_mean" (grayscale input brightness, [0, 1]), "enhanced_mean" (stage-1 enhanced
-        colour brightness, [0, 1]) and "illumination_mean". Runs in eval mode (BN running
-        statistics) and restores the previous mode."""
-        was_training = self.model.training
-        self.model.eval()
+        colour brightness, [0, 1]) and "illumination_mean". BatchNorm normalises each batch by
+        its own statistics, as in training, and the running statistics are left as they are
+        (:func:`~stages.enhance.sie.batch_statistics`: in eval mode the three stages share
+        running statistics that fit none of them, and that loss did not follow training)."""
         sums: dict[str, float] = {}
         count = 0
-        try:
+        with batch_statistics(self.model):
             for batch in batches:
                 losses, gray, x, enhanced = self._losses(batch)
                 n = gray.shape[0]
@@ -118,8 +118,6 @@ class SIETask(NetworkTrainingTask):
                 for key, value in values.items():
                     sums[key] = sums.get(key, 0.0) + float(value) * n
                 count += n
-        finally:
-            self.model.train(was_training)
         if count == 0:
             raise ValueError("SIETask.validate: no validation batches")
         return {key: value / count for key, value in sums.items()}
