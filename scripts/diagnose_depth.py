@@ -24,7 +24,15 @@ and the AbsRel error map, and the mean M_uc weight per exposure region over the 
     .venv/bin/python scripts/diagnose_depth.py masks artifacts/train_night/steps/seed1024 \
         data/synthnight --split night_test --out docs/figures/steps_masks.png
 
-``errors`` and ``landscape`` need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
+``objective``: md2's multi-scale photometric loss (the training loss without smoothness) with
+the true poses, for the GT depth and for each checkpoint's median-scaled depth, on every 20th
+triplet of day_train at the checkpoint's training size: which depth map the objective prefers
+(docs/diagnostics.md section 12).
+
+    .venv/bin/python scripts/diagnose_depth.py objective artifacts/train_day/seed1024 data/synthnight \
+        /tmp/bounds/gt_depth
+
+``errors``, ``landscape`` and ``objective`` need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
 line) and, for ``errors``, the ``moving`` layer: SynthNight has all three.
 """
 from __future__ import annotations
@@ -41,10 +49,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
 from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa: E402
+from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
+from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M  # noqa: E402
 from stages.depth.losses import photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
 from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
+from stages.methods.monodepth2 import multiscale_photometric_loss  # noqa: E402
 from stages.methods.predictor import load_predictor  # noqa: E402
 
 DEPTH_BINS_M = (0.0, 5.0, 10.0, 20.0, 40.0)
@@ -137,6 +148,49 @@ def landscape(args: argparse.Namespace) -> None:
               + " ".join(f"{v:6.3f}" for v in np.nanmean(np.array(rows), axis=0)))
 
 
+@torch.no_grad()
+def objective(args: argparse.Namespace) -> None:
+    """The training objective (md2's multi-scale photometric loss, true poses, no smoothness)
+    of the GT depth and of each checkpoint's depth (median-scaled to the GT, so the metric
+    poses fit it) on triplets of the split, at the checkpoint's training size."""
+    predictors = [load_predictor(c) for c in [args.checkpoint, *args.more]]
+    height, width = predictors[0].size
+    reader = DatasetReader(args.data_dir)
+    data = TripletDataset(args.data_dir, args.split, height=height, width=width, num_scales=4, with_gt=True)
+    sizes = [(height >> s, width >> s) for s in range(4)]
+
+    def pyramid(depth: torch.Tensor) -> list[torch.Tensor]:
+        # depth (1, 1, H0, W0) metres, 0 = no GT (the sky: the far end of the range)
+        d = F.interpolate(depth, size=(height, width), mode="nearest")
+        d = torch.where(d > 0, d, torch.full_like(d, MAX_DEPTH_M)).clamp(MIN_DEPTH_M, MAX_DEPTH_M)
+        disp = (1.0 / d - 1.0 / MAX_DEPTH_M) / (1.0 / MIN_DEPTH_M - 1.0 / MAX_DEPTH_M)
+        return [F.interpolate(disp, size=size, mode="area") for size in sizes]
+
+    names = ["GT depth", *[str(c) for c in [args.checkpoint, *args.more]]]
+    totals = {(mode, n): [] for mode in ("per_scale_sfm", "full") for n in names}
+    for i in range(0, len(data), args.stride):
+        item = data[i]
+        color, gt = item["color"][None], item["depth_gt"][None]
+        target, sources = color[:, 0], [color[:, 1], color[:, 2]]
+        poses = [item["pose_gt"][None, 1], item["pose_gt"][None, 2]]
+        candidates = [pyramid(gt)]
+        batch = frame_batch(reader, item["seq"], item["frame"])
+        for predictor in predictors:
+            pred = predictor(batch)["depth"]
+            pred = F.interpolate(pred, size=gt.shape[-2:], mode="nearest")
+            valid = (gt > 0) & (gt < args.cap_m)
+            candidates.append(pyramid(pred * (gt[valid].median() / pred[valid].median())))
+        for mode in ("per_scale_sfm", "full"):
+            for name, disps in zip(names, candidates):
+                out = multiscale_photometric_loss(target, sources, disps, poses, item["K"][None], smoothness=0.0,
+                                                  resolution=mode)
+                totals[(mode, name)].append(float(out["photometric"]))
+    print(f"md2's photometric loss with the true poses, {len(totals[('full', names[0])])} triplets of {args.split} "
+          f"at {height}x{width} (lower = preferred by the objective)")
+    for (mode, name), values in totals.items():
+        print(f"{mode:<14} {name:<60} {np.mean(values):.5f}")
+
+
 def masks(args: argparse.Namespace) -> None:
     predictor, reader = load_predictor(args.checkpoint), DatasetReader(args.data_dir)
     if not predictor.with_mask:
@@ -177,18 +231,20 @@ def masks(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("errors", "landscape", "masks"))
+    parser.add_argument("what", choices=("errors", "landscape", "masks", "objective"))
     parser.add_argument("checkpoint", help="best.pt of a depth stage, or its output folder")
     parser.add_argument("data_dir")
-    parser.add_argument("--split", default="day_test")
+    parser.add_argument("more", nargs="*", help="objective: further checkpoints to compare")
+    parser.add_argument("--split", default="", help="default: day_test (objective: day_train)")
     parser.add_argument("--stride", type=int, default=0, help="every n-th frame (default: landscape 8, else 1)")
     parser.add_argument("--cap-m", type=float, default=40.0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="", help="masks: the figure to write (PNG)")
     args = parser.parse_args(argv)
-    args.stride = args.stride or (8 if args.what == "landscape" else 1)
+    args.stride = args.stride or {"landscape": 8, "objective": 20}.get(args.what, 1)
+    args.split = args.split or ("day_train" if args.what == "objective" else "day_test")
     torch.set_num_threads(args.threads)
-    {"errors": errors, "landscape": landscape, "masks": masks}[args.what](args)
+    {"errors": errors, "landscape": landscape, "masks": masks, "objective": objective}[args.what](args)
     return 0
 
 
