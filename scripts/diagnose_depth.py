@@ -175,10 +175,10 @@ def objective(args: argparse.Namespace) -> None:
         poses = [item["pose_gt"][None, 1], item["pose_gt"][None, 2]]
         candidates = [pyramid(gt)]
         batch = frame_batch(reader, item["seq"], item["frame"])
+        valid = (gt > 0) & (gt < args.cap_m)
         for predictor in predictors:
             pred = predictor(batch)["depth"]
             pred = F.interpolate(pred, size=gt.shape[-2:], mode="nearest")
-            valid = (gt > 0) & (gt < args.cap_m)
             candidates.append(pyramid(pred * (gt[valid].median() / pred[valid].median())))
         for mode in ("per_scale_sfm", "full"):
             for name, disps in zip(names, candidates):

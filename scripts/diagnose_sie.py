@@ -51,9 +51,9 @@ def main(argv: list[str] | None = None) -> int:
         h, w = cfg.data.height, cfg.data.width
         print(f"{path} (step {step})")
         for split in ("night_train", "night_val"):
+            batches = frames(args.data_dir, split, h, w, args.frames, args.batch)  # read once, both modes
             for mode in ("eval", "batch"):
                 sums = torch.zeros(3)
-                batches = frames(args.data_dir, split, h, w, args.frames, args.batch)
                 for gray in batches:
                     if mode == "eval":
                         sie.eval()
