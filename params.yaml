@@ -196,7 +196,7 @@ pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
   sie: {lr: 0.001}
-  engine: {batch_size: 8, max_steps: 200, val_every: 50, ckpt_every: 50}
+  engine: {batch_size: 8, max_steps: 800, val_every: 50, ckpt_every: 50}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}

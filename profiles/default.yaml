@@ -200,7 +200,9 @@ pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
   sie: {lr: 0.001}  # the SIE's own group; 1e-4 (as released) barely moves it in a CPU budget
-  engine: {batch_size: 8, max_steps: 200, val_every: 50, ckpt_every: 50}
+  # 800 steps: the validation loss flattens by step 650-800, and was still falling at 200
+  # (docs/diagnostics.md section 12)
+  engine: {batch_size: 8, max_steps: 800, val_every: 50, ckpt_every: 50}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}

@@ -51,7 +51,7 @@ from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
 from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa: E402
 from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
-from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M  # noqa: E402
+from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp  # noqa: E402
 from stages.depth.losses import photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
 from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
@@ -163,7 +163,7 @@ def objective(args: argparse.Namespace) -> None:
         # depth (1, 1, H0, W0) metres, 0 = no GT (the sky: the far end of the range)
         d = F.interpolate(depth, size=(height, width), mode="nearest")
         d = torch.where(d > 0, d, torch.full_like(d, MAX_DEPTH_M)).clamp(MIN_DEPTH_M, MAX_DEPTH_M)
-        disp = (1.0 / d - 1.0 / MAX_DEPTH_M) / (1.0 / MIN_DEPTH_M - 1.0 / MAX_DEPTH_M)
+        disp = depth_to_disp(d)
         return [F.interpolate(disp, size=size, mode="area") for size in sizes]
 
     names = ["GT depth", *[str(c) for c in [args.checkpoint, *args.more]]]

@@ -378,6 +378,12 @@ def test_init_depth_sets_the_untrained_prediction_and_inverts_disp_to_depth():
             assert float(disp_to_depth(disp).median()) == pytest.approx(1.5, rel=0.15)
     with pytest.raises(ValueError):
         depth_to_disp(200.0)
+    depths = torch.tensor([[0.1, 0.5], [30.0, 100.0]])
+    disps = depth_to_disp(depths)
+    assert disps.shape == depths.shape and float(disps[0, 0]) == pytest.approx(1.0) and float(disps[1, 1]) == pytest.approx(0.0)
+    assert torch.allclose(disp_to_depth(disps), depths, rtol=1e-5)
+    with pytest.raises(ValueError, match="0.05"):
+        depth_to_disp(torch.tensor([0.05, 1.0]))
 
 
 def test_init_depth_outside_the_depth_range_is_refused():

@@ -9,7 +9,7 @@ import torch
 from stages.config import build, deep_merge
 from stages.dag.train import run
 from stages.datasets.triplets import TripletDataset
-from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M
+from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp
 from stages.methods.bounds import GTDepthBoundTask, GTPoseBoundTask, log_depth_l1
 from stages.methods.config import TrainStageConfig
 from stages.methods.monodepth2 import multiscale_photometric_loss
@@ -41,17 +41,12 @@ def gt_batch(data):
     return torch.utils.data.default_collate([ds[0], ds[1]])
 
 
-def disparity_of(depth: torch.Tensor) -> torch.Tensor:
-    """The sigmoid disparity that disp_to_depth maps back to ``depth`` (metres)."""
-    return (1.0 / depth - 1.0 / MAX_DEPTH_M) / (1.0 / MIN_DEPTH_M - 1.0 / MAX_DEPTH_M)
-
-
 def test_log_depth_l1_is_zero_at_the_gt_and_grows_with_a_scale_error():
     gt = torch.rand(2, 1, 8, 12) * 30 + 2
     gt[0, 0, 0, 0] = 0.0  # unknown: ignored
-    exact = disparity_of(gt.clamp(min=1.0))
+    exact = depth_to_disp(gt.clamp(min=1.0))
     assert log_depth_l1([exact], gt, MIN_DEPTH_M, MAX_DEPTH_M).item() == pytest.approx(0.0, abs=1e-4)
-    doubled = disparity_of((gt * 2).clamp(min=1.0))
+    doubled = depth_to_disp((gt * 2).clamp(min=1.0))
     assert log_depth_l1([doubled], gt, MIN_DEPTH_M, MAX_DEPTH_M).item() == pytest.approx(torch.log(torch.tensor(2.0)).item(),
                                                                                          abs=1e-3)
     with pytest.raises(ValueError, match="no GT depth"):

@@ -72,11 +72,29 @@ def disp_to_depth(disp: torch.Tensor, min_depth: float = MIN_DEPTH_M, max_depth:
     return 1.0 / (min_disp + (max_disp - min_disp) * disp)
 
 
-def depth_to_disp(depth: float, min_depth: float = MIN_DEPTH_M, max_depth: float = MAX_DEPTH_M) -> float:
-    """The sigmoid disparity in (0, 1) that :func:`disp_to_depth` maps to ``depth`` metres
-    (its inverse), for min_depth < depth < max_depth."""
-    if not 0 < min_depth < depth < max_depth:
-        raise ValueError(f"need 0 < min_depth < depth < max_depth, got {min_depth!r}, {depth!r}, {max_depth!r}")
+def depth_to_disp(depth: float | torch.Tensor, min_depth: float = MIN_DEPTH_M,
+                  max_depth: float = MAX_DEPTH_M) -> float | torch.Tensor:
+    """The sigmoid disparity that :func:`disp_to_depth` maps to ``depth`` (its inverse).
+
+    Args:
+        depth: metres, a float or a tensor of any shape, every value in [min_depth, max_depth].
+        min_depth, max_depth: metres, 0 < min < max.
+
+    Returns:
+        disparity of the same type and shape, in [0, 1] (1 at min_depth, 0 at max_depth).
+
+    Raises:
+        ValueError: a bad range, or a depth outside it (a tensor is checked as a whole).
+    """
+    if not 0 < min_depth < max_depth:
+        raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth!r}, {max_depth!r}")
+    if isinstance(depth, torch.Tensor):
+        inside = bool(((depth >= min_depth) & (depth <= max_depth)).all())
+        shown = f"values in [{float(depth.min())!r}, {float(depth.max())!r}]" if depth.numel() else "no values"
+    else:
+        inside, shown = min_depth <= depth <= max_depth, repr(depth)
+    if not inside:
+        raise ValueError(f"depth must lie in [min_depth, max_depth] = [{min_depth!r}, {max_depth!r}], got {shown}")
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     return (1.0 / depth - min_disp) / (max_disp - min_disp)
 
@@ -94,6 +112,8 @@ def init_disparity_heads(decoder: "DepthDecoder", depth: float, min_depth: float
     gradient vanishes) and stay there. Starting at a depth consistent with the initial motion
     avoids that collapse (measured on SynthNight: docs/diagnostics.md).
     """
+    if not min_depth < depth < max_depth:  # the ends are sigmoid(+-inf)
+        raise ValueError(f"need min_depth < depth < max_depth, got {min_depth!r}, {depth!r}, {max_depth!r}")
     sigma = depth_to_disp(depth, min_depth, max_depth)
     bias = math.log(sigma / (1.0 - sigma))
     with torch.no_grad():

@@ -20,9 +20,9 @@ Run them like the day prior (``train_day``'s section, any override), e.g.::
 
 Both need a dataset with dense GT depth and poses (SynthNight has them). The checkpoints are
 ordinary md2 checkpoints: ``scripts/diagnose_depth.py errors`` and :func:`load_predictor` read
-them, and ``train_night --variant md2 --set method=md2_gt_pose --path day_checkpoint=...``
-continues one with the photometric objective (how section 12 tested whether that objective
-keeps a good depth).
+them, and ``train_day --set method=md2_gt_pose --set init=day --path day_checkpoint=...``
+continues one on the day frames with the photometric objective and the true poses (how
+docs/diagnostics.md section 12 tested whether that objective keeps a good depth).
 """
 from __future__ import annotations
 
