@@ -162,18 +162,18 @@ train_common:
     batch_size: 4
     num_workers: 0
     lr: 0.0002
-    schedule: constant
-    max_steps: 120
+    schedule: step
+    max_steps: 160
     device: auto
     deterministic: true
     ckpt_every: 40
-    val_every: 40
+    val_every: 20
     log_every: 10
     optimizer: adam
     weight_decay: 0.0
     betas: [0.9, 0.999]
-    step_at: []
-    gamma: 0.5
+    step_at: [120]
+    gamma: 0.1
     warmup_steps: 0
     min_lr_ratio: 0.0
     grad_clip: 0.0
@@ -189,18 +189,29 @@ train_day:
     max_steps: 500
     schedule: step
     step_at: [400]
-    gamma: 0.5
-    val_every: 100
+    gamma: 0.1
+    val_every: 50
     ckpt_every: 100
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
   sie: {lr: 0.001}
-  engine: {batch_size: 8, max_steps: 800, val_every: 50, ckpt_every: 50}
+  engine:
+    batch_size: 8
+    max_steps: 800
+    val_every: 50
+    ckpt_every: 50
+    schedule: step
+    step_at: [600]
+    gamma: 0.1
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}
-  engine: {batch_size: 4, max_steps: 200, val_every: 100}
+  engine:
+    batch_size: 4
+    max_steps: 200
+    val_every: 50
+    step_at: [150]
 train_night:
   md2: {method: md2}
   he: {method: md2, input_enhancement: he}

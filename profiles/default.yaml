@@ -177,9 +177,13 @@ train_common:
   denoiser: {width: 16, num_blocks: 2, channels: 3, train_stride: 5, test_stride: 2, refine_steps: 0, refine_prob: 0.16,
     crop_size: 0, lr: 0.001, weight_decay: 0.0, init_weights: '', init_weights_key: ''}
   unit: steps
-  engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: constant, max_steps: 120, device: auto,
-    deterministic: true, ckpt_every: 40, val_every: 40, log_every: 10, optimizer: adam, weight_decay: 0.0,
-    betas: [0.9, 0.999], step_at: [], gamma: 0.5, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
+  # every trained stage ends with a tenfold lr decay (Monodepth2's schedule shape: x0.1 for the last
+  # quarter) holding at least two validations, so that its last validations measure a settled net
+  # rather than one noisy iterate: at a constant lr the night runs' validation AbsRel moved by 5-25%
+  # between checkpoints 40 steps apart (docs/diagnostics.md section 14). Night runs: 160 steps, x0.1 at 120
+  engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: step, max_steps: 160, device: auto,
+    deterministic: true, ckpt_every: 40, val_every: 20, log_every: 10, optimizer: adam, weight_decay: 0.0,
+    betas: [0.9, 0.999], step_at: [120], gamma: 0.1, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
     amp: false, max_bad_steps: 5}
 train_day:
   method: md2
@@ -193,20 +197,20 @@ train_day:
     max_steps: 500
     schedule: step
     step_at: [400]
-    gamma: 0.5
-    val_every: 100
+    gamma: 0.1
+    val_every: 50
     ckpt_every: 100
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
   sie: {lr: 0.001}  # the SIE's own group; 1e-4 (as released) barely moves it in a CPU budget
   # 800 steps: the validation loss flattens by step 650-800, and was still falling at 200
-  # (docs/diagnostics.md section 12)
-  engine: {batch_size: 8, max_steps: 800, val_every: 50, ckpt_every: 50}
+  # (docs/diagnostics.md section 12); x0.1 from step 600 (the common schedule shape above)
+  engine: {batch_size: 8, max_steps: 800, val_every: 50, ckpt_every: 50, schedule: step, step_at: [600], gamma: 0.1}
 train_denoiser:
   method: denoiser
   data: {train_split: night_train, val_split: night_val}
-  engine: {batch_size: 4, max_steps: 200, val_every: 100}
+  engine: {batch_size: 4, max_steps: 200, val_every: 50, step_at: [150]}
 train_night:
   md2: {method: md2}
   he: {method: md2, input_enhancement: he}

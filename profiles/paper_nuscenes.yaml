@@ -47,12 +47,14 @@ train_day:
   engine:
     max_steps: 20
     step_at: [15]
+    gamma: 0.5
 pretrain_sie:
   method: sie
   data: {train_split: night_train, val_split: night_val}
   engine:
     max_steps: 5
     step_at: [4]
+    gamma: 0.5
     batch_size: 8
 train_denoiser:
   method: denoiser
@@ -61,6 +63,7 @@ train_denoiser:
   engine:
     max_steps: 10
     step_at: [8]
+    gamma: 0.5
     batch_size: 8
 train_night:
   md2: {method: md2}
