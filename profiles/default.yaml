@@ -179,8 +179,9 @@ train_common:
   unit: steps
   # every trained stage ends with a tenfold lr decay (Monodepth2's schedule shape: x0.1 for the last
   # quarter) holding at least two validations, so that its last validations measure a settled net
-  # rather than one noisy iterate: at a constant lr the night runs' validation AbsRel moved by 5-25%
-  # between checkpoints 40 steps apart (docs/diagnostics.md section 14). Night runs: 160 steps, x0.1 at 120
+  # rather than one noisy iterate: at a constant lr the night runs' validation AbsRel moved by 2-23%
+  # (median 7%) between checkpoints 40 steps apart (docs/diagnostics.md section 14). Night runs: 160
+  # steps, x0.1 at 120; the day prior x0.1 at 400 of 500 (its first 400 steps as before)
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: step, max_steps: 160, device: auto,
     deterministic: true, ckpt_every: 40, val_every: 20, log_every: 10, optimizer: adam, weight_decay: 0.0,
     betas: [0.9, 0.999], step_at: [120], gamma: 0.1, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
