@@ -1,5 +1,5 @@
 # The default profile: `make repro` on a laptop CPU (2 cores), the whole DAG with three seeds
-# per night method in well over an hour (README). Complete: every other profile is an overlay on this file.
+# per night method in about an hour (README). Complete: every other profile is an overlay on this file.
 data: {name: synthnight, dir: data/synthnight}
 raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
 night_methods: [md2, he, rnw, steps]
@@ -7,7 +7,7 @@ night_methods: [md2, he, rnw, steps]
 denoised_night_methods: []
 # every night variant is trained once per seed (dvc.yaml's matrix: train_night@<variant>-<seed>);
 # the report averages over them
-seeds: [1024, 1, 2]  # three seeds per night method (make repro then takes well over an hour on 2 cores); -S "seeds=[1024]" for one
+seeds: [1024, 1, 2]  # three seeds per night method (make repro then takes about an hour on 2 cores); -S "seeds=[1024]" for one
 generate:
   seed: 0
   height: 96
