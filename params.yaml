@@ -2,7 +2,7 @@
 # Edit freely (or use `dvc exp run -S key=value`); re-render to return to a profile.
 data: {name: synthnight, dir: data/synthnight}
 raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
-night_methods: [md2, he, rnw, steps]
+night_methods: [md2, he, rnw, steps, oracle_md2]
 denoised_night_methods: []
 seeds: [1024, 1, 2]
 generate:
@@ -146,6 +146,7 @@ train_common:
     augment: false
     max_val_images: 0
     train_split: night_train
+    train_views: frames
     val_split: night_val
     day_split: day_train
     val_gt: auto
@@ -214,6 +215,9 @@ train_denoiser:
     step_at: [150]
 train_night:
   md2: {method: md2}
+  oracle_md2:
+    method: md2
+    data: {train_views: day_matched, val_views: day_matched}
   he: {method: md2, input_enhancement: he}
   rnw:
     method: rnw
@@ -275,7 +279,7 @@ report:
   split: night_test
   gt_kind: dense
   extra_splits: [day_test]
-  method_order: [day, oracle_day_views, md2, he, rnw, steps]
+  method_order: [day, oracle_day_views, oracle_md2, md2, he, rnw, steps]
   figure_frames: 3
   colormap: magma
   error_max: 0.5
@@ -284,6 +288,7 @@ report:
   - [rnw, md2]
   - [steps, md2]
   - [he, md2]
+  - [md2, oracle_md2]
   ablation:
   - [RNW, rnw]
   - [separate SIE, steps_separate]
@@ -292,6 +297,7 @@ report:
   - [joint + M_uc, steps]
   - [joint + M_uc + denoise, steps_denoise]
   night_floor: md2
+  night_ceiling: oracle_md2
   region_comparisons:
   - [rnw, md2]
   - [steps_nomask, rnw]

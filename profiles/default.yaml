@@ -2,7 +2,8 @@
 # per night method in about an hour (README). Complete: every other profile is an overlay on this file.
 data: {name: synthnight, dir: data/synthnight}
 raw: {nuscenes: /datasets/nuscenes, robotcar: /datasets/robotcar, carla_epe: /datasets/carla_epe}
-night_methods: [md2, he, rnw, steps]
+# oracle_md2 is not a method but the ceiling: md2's recipe on the day renderings of the same frames
+night_methods: [md2, he, rnw, steps, oracle_md2]
 # variants with denoise: true (stage train_night_denoised, after train_denoiser); none by default
 denoised_night_methods: []
 # every night variant is trained once per seed (dvc.yaml's matrix: train_night@<variant>-<seed>);
@@ -162,6 +163,7 @@ train_common:
     # whose noise was as large as the differences between methods (docs/diagnostics.md section 11)
     max_val_images: 0
     train_split: night_train
+    train_views: frames
     val_split: night_val
     day_split: day_train
     val_gt: auto
@@ -214,6 +216,12 @@ train_denoiser:
   engine: {batch_size: 4, max_steps: 200, val_every: 50, step_at: [150]}
 train_night:
   md2: {method: md2}
+  # the oracle row (docs/diagnostics.md section 15): md2's night run (same day-prior start, steps,
+  # schedule and seed) on the matched day renderings of the night training frames, validated and
+  # scored on the day renderings of night_val / night_test: the same budget, the night taken away
+  oracle_md2:
+    method: md2
+    data: {train_views: day_matched, val_views: day_matched}
   he: {method: md2, input_enhancement: he}
   rnw:
     method: rnw
@@ -277,13 +285,15 @@ report:
   split: night_test
   gt_kind: dense
   extra_splits: [day_test]
-  method_order: [day, oracle_day_views, md2, he, rnw, steps]
+  method_order: [day, oracle_day_views, oracle_md2, md2, he, rnw, steps]
   figure_frames: 3
   colormap: magma
   error_max: 0.5
-  comparisons: [[steps, rnw], [rnw, md2], [steps, md2], [he, md2]]
+  # md2 - oracle_md2: the night penalty, with its interval
+  comparisons: [[steps, rnw], [rnw, md2], [steps, md2], [he, md2], [md2, oracle_md2]]
   ablation: [[RNW, rnw], [separate SIE, steps_separate], [joint SIE, steps_nomask], [joint + M_h, steps_mh],
     [joint + M_uc, steps], [joint + M_uc + denoise, steps_denoise]]
   night_floor: md2
+  night_ceiling: oracle_md2
   # per-region intervals (the paper's Fig. 5): RNW, joint SIE, joint + M_uc
   region_comparisons: [[rnw, md2], [steps_nomask, rnw], [steps, steps_nomask], [steps, rnw]]

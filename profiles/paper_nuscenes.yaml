@@ -108,3 +108,7 @@ train_night:
 evaluate:
   cap_m: 60.0
   splits: [night_test, day_test]
+# real footage has no matched day renderings of its night frames: no oracle_md2 row (it trains on
+# them), and the headroom table names the day prior on the day views, which it lacks as well
+night_methods: [md2, he, rnw, steps]
+report: {night_ceiling: oracle_day_views}

@@ -18,6 +18,8 @@ train_denoiser:
 train_night:
   md2:
     engine: {max_steps: 2}
+  oracle_md2:
+    engine: {max_steps: 2}
   he:
     engine: {max_steps: 2}
   rnw:
@@ -35,7 +37,7 @@ train_night:
 # one seed and three night methods keep the smoke DAG short (he is md2 on HE inputs: its
 # preprocessing is unit-tested, and the DAG adds nothing for it)
 seeds: [1024]
-night_methods: [md2, rnw, steps]
+night_methods: [md2, rnw, steps, oracle_md2]
 # the smoke DAG runs the denoised branch too (train_denoiser, train_night_denoised)
 denoised_night_methods: [steps_denoise]
 baselines: {figure_frames: 1}

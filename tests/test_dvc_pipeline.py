@@ -315,7 +315,15 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert per_image["seed"] == 1024 and {"seq", "frame", "abs_rel"} <= set(rows[0])
     assert len(rows) == metrics["night_test"]["dense"]["protocol"]["n_images"]
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
-    assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "md2", "rnw", "steps", "steps_denoise"}
+    assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "oracle_md2", "md2", "rnw", "steps",
+                                                    "steps_denoise"}
+    # the same-budget oracle: md2's night run on the matched day views, scored on the day views
+    oracle = json.loads((repo / "artifacts/metrics/synthnight/oracle_md2.json").read_text())
+    assert oracle["kind"] == "oracle" and oracle["seeds"] == [1024]
+    oracle_run = json.loads((repo / "artifacts/train_night/oracle_md2/seed1024/summary.json").read_text())
+    assert "train_day/seed1024/" in json.dumps(oracle_run)
+    assert "Night penalty: md2" in results and "against oracle_md2" in results
+    assert "| oracle_md2 | 1024 | val/abs_rel |" in results  # its learning curve
     # a seeded chain: one day prior per seed, scored per seed as the day and oracle rows
     assert (repo / "artifacts/train_day/seed1024/dvclive/plots/metrics").is_dir()
     assert "Running stage 'train_day@1024'" in out and "Running stage 'score_day@oracle_day_views-1024'" in out

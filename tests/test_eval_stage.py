@@ -167,6 +167,30 @@ def test_day_prior_is_also_scored_on_the_matched_day_views(tmp_path):
     assert oracle["day_test"]["dense"]["abs_rel"] == plain["day_test"]["dense"]["abs_rel"]  # no day view of a day frame
 
 
+def test_oracle_variants_are_scored_on_the_matched_day_views(tmp_path, monkeypatch):
+    """score() of a variant named oracle_* feeds its checkpoint the day views (kind oracle);
+    the same checkpoint under a method's name sees the night frames."""
+    import stages.methods.predictor as predictor_mod
+    from stages.dag.evaluate import score
+
+    root = make_tiny_dataset(tmp_path / "tiny")
+    seen = []
+
+    def by_brightness(batch):  # depth from the image: day views and night frames score differently
+        seen.append(float(batch["color"].mean()))
+        return batch["depth_gt"] * (1.0 + batch["color"][:, 0, :1]) + 0.5
+
+    monkeypatch.setattr(predictor_mod, "load_predictor", lambda path: by_brightness)
+    cfg = build(EvaluateConfig, {"max_images": 2, "save_predictions": 0}, "evaluate")
+    out = {}
+    for name in ("oracle_md2", "md2"):
+        score(cfg, root, tmp_path / "best.pt", tmp_path / name, name, 1)
+        out[name] = io.read_json(tmp_path / name / "metrics.json")
+    assert out["oracle_md2"]["kind"] == "oracle" and out["md2"]["kind"] == "method"
+    assert out["oracle_md2"]["night_test"]["dense"]["abs_rel"] != out["md2"]["night_test"]["dense"]["abs_rel"]
+    assert out["oracle_md2"]["day_test"]["dense"]["abs_rel"] == out["md2"]["day_test"]["dense"]["abs_rel"]
+
+
 def test_on_matched_day_views_swaps_the_frame_only_where_there_is_one():
     import torch
 

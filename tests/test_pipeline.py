@@ -159,6 +159,25 @@ def test_denoised_variants_have_their_own_list(tmp_path, plain, denoised, error)
         assert ckpts[("steps_denoise", 1024)] == "artifacts/train_night/steps_denoise/seed1024/checkpoints/best.pt"
 
 
+@pytest.mark.parametrize("name, views, error", [
+    ("oracle_md2", "day_matched", None),
+    ("oracle_md2", "frames", r"night_methods lists 'oracle_md2', whose train_night.oracle_md2.data.train_views is "
+                             r"frames: .*must be named oracle_<name>"),
+    ("md2_days", "day_matched", r"night_methods lists 'md2_days', whose .*train_views is day_matched"),
+])
+def test_variants_trained_on_day_views_are_named_oracle(tmp_path, name, views, error):
+    params = profiles.render("default")
+    params["train_night"] = {**params["train_night"], name: {"method": "md2", "data": {"train_views": views}}}
+    params["night_methods"] = ["md2", name]
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    if error:
+        with pytest.raises(ConfigError, match=error):
+            pipeline.trained_checkpoints(path)
+    else:
+        assert (name, 1024) in pipeline.trained_checkpoints(path)
+
+
 @pytest.mark.parametrize("pipeline_file", ["dvc.yaml", "prepare/dvc.yaml"])
 def test_dvc_yaml_stage_notebooks_exist(pipeline_file):
     dvc = yaml.safe_load((ROOT / pipeline_file).read_text())

@@ -43,7 +43,7 @@ def test_dataset_follows_the_schema(smoke):
         night = seq.startswith("night")
         assert meta.condition == ("night" if night else "day")
         assert meta.extra["look"] in (("nuscenes", "robotcar") if night else ("",))
-        expected = {"depth", "lidar", "regions", "moving"} | ({"day_rgb"} if seq.startswith(("night_val", "night_test")) else set())
+        expected = {"depth", "lidar", "regions", "moving"} | ({"day_rgb"} if seq.startswith("night_") else set())
         assert set(meta.layers) == expected, seq
         frame = meta.frames[2]
         assert reader.rgb(seq, frame).shape == (48, 160, 3)

@@ -90,10 +90,22 @@ def test_illumination_changes_from_frame_to_frame():
     job = next(j for j in _night_jobs(smoke_config()) if j.look == "robotcar")
     r = build_renderer(job)
     look = looks.NIGHT_LOOKS[job.look]
-    drift = [r._exposure_drift(i, look) for i in range(60)]  # a 6-second stretch
+    smooth_only = dataclasses.replace(look, ae_step=0.0)
+    drift = [r._exposure_drift(i, smooth_only) for i in range(60)]  # a 6-second stretch
     assert np.ptp(drift) > 0.3 * look.exposure_drift
     assert max(abs(a - b) for a, b in zip(drift, drift[1:])) < 0.05  # slow wander, not flicker
     assert all(np.exp(-look.exposure_drift) <= d <= np.exp(look.exposure_drift) for d in drift)
+    # the auto-exposure's discrete steps: a quarter stop away from the set point and back,
+    # about ae_step_rate_hz times a second, never further than one step
+    assert look.ae_step > 0 and look.ae_step_rate_hz > 0
+    levels = np.array([r._exposure_steps(i, look) for i in range(400)]) / look.ae_step
+    assert set(np.round(levels, 9)) <= {-1.0, 0.0, 1.0} and {-1.0, 1.0} & set(np.round(levels, 9))
+    changes = np.count_nonzero(np.diff(levels))
+    expected = 399 * look.ae_step_rate_hz / r.fps
+    assert 0.5 * expected < changes < 1.5 * expected, (changes, expected)
+    assert not np.any(np.abs(np.diff(levels)) > 1.0)  # -1 <-> +1 only through the set point
+    full = np.array([r._exposure_drift(i, look) for i in range(60)])
+    np.testing.assert_allclose(full, np.array(drift) * np.exp(levels[:60] * look.ae_step), rtol=1e-6)
     # with every lamp flickering, the lamps' intensities change between frames
     flick = dataclasses.replace(look, flicker_prob=1.0)
     gb = r.geometry(2)
@@ -129,3 +141,19 @@ def test_statistics_fall_in_the_real_ranges_per_look():
         within = realism.check_against_reference(summary, look)
         assert all(within.values()), (look, {k: (round(summary[k], 4), realism.reference_bounds(look)[k])
                                              for k, ok in within.items() if not ok})
+
+
+def test_lens_flare_ghost_lies_opposite_the_source_through_the_centre():
+    h, w = 41, 81
+    signal = np.zeros((h, w, 3), np.float32)
+    signal[10, 60] = 50.0  # a saturated point source up and right of the centre (20, 40)
+    flat = camera.Sensor(psf_sigma_px=0.0, bloom_threshold=1.0)
+    ghosted = dataclasses.replace(flat, ghosts=((-0.5, 0.0, 0.1),))
+    ghost = camera.optics(signal, ghosted) - camera.optics(signal, flat)
+    row, col = np.unravel_index(np.argmax(ghost[..., 0]), (h, w))
+    # centre offset (-10, +20) lands at -0.5 x that: (+5, -10) from the centre
+    assert (row, col) == (25, 30)
+    assert ghost[row, col, 0] == pytest.approx(0.1 * 49.0, rel=1e-5)
+    # nothing below the threshold makes a ghost
+    dim = np.full((h, w, 3), 0.5, np.float32)
+    np.testing.assert_array_equal(camera.optics(dim, ghosted), camera.optics(dim, flat))

@@ -152,6 +152,27 @@ def test_evaluation_items_and_matched_day(dataset):
     assert item["day_matched"].mean() > item["color"].mean()
 
 
+def test_day_matched_views_replace_every_frame_and_keep_the_rest(dataset):
+    frames = TripletDataset(dataset, "night_train", with_gt=True, day_split="day_train")
+    days = TripletDataset(dataset, "night_train", with_gt=True, day_split="day_train", views="day_matched")
+    a, b = frames[1], days[1]
+    reader = schema.DatasetReader(dataset)
+    seq, frame = a["seq"], a["frame"]
+    names = [days._neighbour(seq, frame, off) for off in days.frame_ids]
+    want = torch.stack([torch.from_numpy(reader.day_rgb(seq, n)).permute(2, 0, 1).float() / 255.0 for n in names])
+    torch.testing.assert_close(b["color"], want)
+    assert b["color"].mean() > 2 * a["color"].mean()  # daylight
+    for key in ("K", "pose_gt", "depth_gt", "day_color"):  # geometry, GT and the unpaired day frame unchanged
+        torch.testing.assert_close(a[key], b[key])
+
+
+def test_day_matched_views_need_the_layer(dataset):
+    with pytest.raises(schema.SchemaError, match=r"views day_matched: sequences \['day_train_000'\] of split day_train"):
+        TripletDataset(dataset, "day_train", views="day_matched")
+    with pytest.raises(ValueError, match="views must be one of"):
+        TripletDataset(dataset, "night_train", views="night")
+
+
 def test_error_deleted_frame_names_the_file(copy):
     ds = TripletDataset(copy, "night_train")
     seq, frame = ds.entries[0]

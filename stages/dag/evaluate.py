@@ -60,7 +60,11 @@ experiments with it)::
 ``abs_rel_std`` is the standard deviation over seeds (present with two seeds or more).
 
 The day prior is also scored on the matched day renderings of the night frames, as the row
-``oracle_day_views`` (kind "oracle"): the attainable ceiling of a night method of the same budget.
+``oracle_day_views`` (kind "oracle"). A night variant named ``oracle_*`` (``oracle_md2`` in the
+default profile: Monodepth2's night recipe, same start, steps and schedule, trained on the matched
+day renderings of the night training frames, ``data.train_views: day_matched``) is scored on the
+day views too (kind "oracle"): the attainable ceiling of a night method of the same budget,
+the same frames with the night taken away.
 
 Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
 ``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
@@ -86,15 +90,14 @@ from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
-from stages.tooling.pipeline import DAY_PRIOR, seeds_of, trained_checkpoints
+from stages.tooling.pipeline import DAY_PRIOR, ORACLE_DAY_VIEWS, ORACLE_PREFIX, seeds_of, trained_checkpoints
 
 METHOD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 GT_KEYS = {"dense": "depth_gt", "sparse": "lidar_gt"}
 SANITY_NAMES = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
-# DAY_PRIOR ("day"): the day prior (train_day), scored on the test frames as they are; its row
-# name lives with the stage paths in stages.tooling.pipeline, which the report reads too
-#: the day prior on the matched day renderings of the night frames: the ceiling of a night method
-ORACLE_DAY_VIEWS = "oracle_day_views"
+# DAY_PRIOR ("day"): the day prior (train_day), scored on the test frames as they are, and
+# ORACLE_DAY_VIEWS, the same on their matched day views: their row names live with the stage
+# paths in stages.tooling.pipeline, which the report reads too
 #: the rows of stage score_day, each scored once per seed from that seed's day prior
 DAY_ROWS = (DAY_PRIOR, ORACLE_DAY_VIEWS)
 
@@ -187,11 +190,14 @@ HEADLINE_METRICS = ("abs_rel", "a1")
 
 
 def _kind(name: str) -> str:
-    """"sanity" (reference predictors), "prior" (the day prior), "oracle" (the day prior on
-    day views) or "method" (a night variant, or a method given to ``evaluate``)."""
+    """"sanity" (reference predictors), "prior" (the day prior), "oracle" (a row named
+    ``oracle_*``: the day prior, or a variant trained, on the matched day views) or "method"
+    (a night variant, or a method given to ``evaluate``)."""
     if name in SANITY_NAMES:
         return "sanity"
-    return {DAY_PRIOR: "prior", ORACLE_DAY_VIEWS: "oracle"}.get(name, "method")
+    if name.startswith(ORACLE_PREFIX):
+        return "oracle"
+    return "prior" if name == DAY_PRIOR else "method"
 
 
 def _check_names(methods: Mapping[str, Any]) -> None:
@@ -305,8 +311,9 @@ def score(
 ) -> dict:
     """Stages ``score`` and ``score_day``: one trained checkpoint (one (variant, seed), or the
     day prior of one seed) on every split and GT kind; writes ``out_dir/{metrics.json,
-    per_image.json, predictions/}`` (module docstring). ``method`` ``oracle_day_views`` feeds
-    the checkpoint the matched day views (:func:`on_matched_day_views`).
+    per_image.json, predictions/}`` (module docstring). An oracle row (``method``
+    ``oracle_day_views``, or a variant ``oracle_*`` trained on the day views) feeds the
+    checkpoint the matched day views (:func:`on_matched_day_views`).
 
     Args:
         cfg: the validated ``evaluate`` section (the same protocol as ``evaluate``).
@@ -325,7 +332,7 @@ def score(
     reader = DatasetReader(data_dir)
     out_dir = Path(out_dir)
     predictor = load_predictor(checkpoint)
-    if method == ORACLE_DAY_VIEWS:
+    if method.startswith(ORACLE_PREFIX):
         predictor = on_matched_day_views(predictor)
     files, per_image, jobs, _, _ = _score_methods(
         cfg, reader, {method: predictor}, out_dir / "predictions", progress, sanity=False)

@@ -12,8 +12,9 @@ Outputs:
 * ``out_dir``: the dataset in the schema of :mod:`stages.datasets.schema` (dataset.json name
   ``synthnight``, ``depth_cap_m`` from the config). Sequences are named ``<split>_<nnn>``;
   splits are disjoint in sequences; the train split files list only frames with both
-  neighbours (-1, +1); night_val and night_test sequences carry the matched day rendering
-  (``day_rgb``) of every frame.
+  neighbours (-1, +1); every night sequence (night_train, night_val, night_test) carries the
+  matched day rendering (``day_rgb``) of every frame: night_train's train the oracle row (the
+  night recipe on the day views of the same frames), the others validate and score it.
 * ``figures_dir``: ``contact_sheet.png`` (rows of examples: day, night, dense depth, sparse
   depth, regions), ``realism.json`` and ``realism.md`` (SynthNight night statistics per look
   beside the ranges measured on real frames).
@@ -51,7 +52,7 @@ SECTION = "generate"
 # seed component per split, so adding sequences to one split leaves the others unchanged
 SPLIT_CODES = {"day_train": 1, "night_train": 2, "night_val": 3, "night_test": 4, "day_test": 5}
 TRAIN_SPLITS = ("day_train", "night_train")
-MATCHED_DAY_SPLITS = ("night_val", "night_test")
+MATCHED_DAY_SPLITS = ("night_train", "night_val", "night_test")
 
 
 @dataclass(frozen=True)

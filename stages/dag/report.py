@@ -29,7 +29,7 @@ from stages.evaluation import curves
 from stages.evaluation import report as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
 from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
-from stages.tooling.pipeline import DAY_PRIOR, day_run_dir, night_run_dir, sie_run_dir
+from stages.tooling.pipeline import DAY_PRIOR, ORACLE_DAY_VIEWS, day_run_dir, night_run_dir, sie_run_dir
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,9 @@ class ReportConfig:
                  ("joint + M_h", "steps_mh"), ("joint + M_uc", "steps"), ("joint + M_uc + denoise", "steps_denoise")),
         metadata={"help": "(label, variant) rows of the ablation table (Table II), in order; absent variants are skipped"})
     night_floor: str = field(default="md2", metadata={"help": "the night method whose gap to the oracle is the headroom"})
+    night_ceiling: str = field(default="oracle_day_views", metadata={
+        "help": "the oracle row of the headroom: oracle_day_views (the day prior on the matched day views) or a "
+                "variant trained on the day views of the night frames (oracle_md2: the same budget as the floor)"})
     region_comparisons: tuple[tuple[str, str], ...] = field(
         default=(("rnw", "md2"), ("steps_nomask", "rnw"), ("steps", "steps_nomask"), ("steps", "rnw")),
         metadata={"help": "variant pairs (A, B) whose per-region AbsRel difference A - B gets a paired interval "
@@ -145,7 +148,9 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
         if runs and all(d.is_dir() for d in runs.values()):
             prior[name] = runs
     night = {name: {int(s): Path(night_run_dir(name, int(s), runs_dir)) / "dvclive" for s in data["seeds"]}
-             for name, data in metrics.items() if data.get("seeds") and data.get("kind") == "method"}
+             for name, data in metrics.items()
+             if data.get("seeds") and (data.get("kind") == "method" or data.get("kind") == "oracle"
+                                       and name != ORACLE_DAY_VIEWS)}
     out = ["\n## Learning curves\n",
            "Validation after every `val_every` steps (AbsRel on the run's validation split for depth runs, "
            f"the SIE loss for the SIE); a run has flattened when its last two validations differ by at most "
@@ -211,10 +216,13 @@ def run(
     parts.append(rep.protocol_summary(metrics, cfg.split, cfg.gt_kind))
     parts.append(rep.metrics_table(metrics, cfg.split, cfg.gt_kind, order))
     parts.append(f"\n## Headroom on {cfg.split}: the night penalty and the share of it each method recovers\n")
-    parts.append("`oracle_day_views` is the day prior fed the matched day rendering of every night test frame "
-                 "(same camera, geometry and GT, in daylight): what a model of this budget reaches without the "
-                 "night. The share closed is (floor - method) / (floor - oracle), 0% at the floor.\n\n")
-    parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, "oracle_day_views", order))
+    parts.append("Oracle rows see the matched day rendering of every night frame (same camera, geometry and GT, "
+                 "in daylight): `oracle_day_views` is the day prior scored on them; `oracle_md2` is the night "
+                 "recipe of `md2` (the same start, steps, schedule and seed) trained on the day renderings of the "
+                 "night training frames and scored on the day views of the test frames: the same budget with the "
+                 f"night taken away. The ceiling here is `{cfg.night_ceiling}`. The share closed is "
+                 "(floor - method) / (floor - oracle), 0% at the floor.\n\n")
+    parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, cfg.night_ceiling, order))
     parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
     parts.append("Paired bootstrap over the test images (the same images for both methods) and over the "
                  "seeds. A seed names a whole chain (the night run of seed s starts from the day prior of seed s), "

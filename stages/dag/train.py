@@ -111,7 +111,7 @@ class MatchedDayViews(Dataset):
         item = dict(self.dataset[index])
         if "day_matched" not in item:
             raise SchemaError(f"data.val_views: day_matched, but split {self.split} has no matched day renderings "
-                              f"(SynthNight writes them for night_val and night_test)")
+                              f"(SynthNight writes them for its night splits)")
         item["color"] = item["day_matched"][None]
         return item
 
@@ -147,7 +147,7 @@ def build_datasets(cfg: TrainStageConfig, data_dir: str | os.PathLike) -> tuple[
     common = {"height": d.height, "width": d.width, "num_scales": cfg.model.num_scales, "seed": cfg.engine.seed}
     train = FreshDraws(TripletDataset(data_dir, d.train_split, frame_ids=frame_ids,
                                       with_gt=bool(getattr(task_class, "trains_on_gt", False)),
-                                      day_split=day_split, augment=d.augment, **common))
+                                      day_split=day_split, augment=d.augment, views=d.train_views, **common))
     val = None
     if d.val_split:
         _check_split(reader, d.val_split, f"data.val_split of method {cfg.method}")

@@ -18,6 +18,11 @@ Item layout (the project's batch convention; the DataLoader adds the batch dimen
   deterministically from (seed, index), when ``day_split`` is given;
 * ``"seq"``, ``"frame"``: strings; ``"index"``: int.
 
+``views="day_matched"`` makes ``"color"`` (every frame of the item) the matched day renderings
+(``day_rgb`` layer: the same camera, pose and scene in daylight) instead of the frames: the
+same-frames, same-budget day counterfactual of a night training run. Every sequence of the
+split must have the layer (SynthNight writes it for its night splits).
+
 Resizing uses OpenCV ``INTER_AREA``. Augmentation (``augment=True``): a horizontal flip (p = 0.5)
 and a colour jitter (brightness, contrast and saturation factors in [0.8, 1.2], a hue shift in
 [-0.1, 0.1] of the hue circle: monodepth2's ColorJitter(0.2, 0.2, 0.2, 0.1)), the same for every
@@ -71,6 +76,10 @@ def _jitter(color: torch.Tensor, b: float, c: float, s: float, h: float) -> torc
     return out
 
 
+#: what ``"color"`` shows: the split's frames, or their matched day renderings
+VIEWS = ("frames", "day_matched")
+
+
 class TripletDataset(Dataset):
     """Triplets (or single frames) of a split.
 
@@ -113,6 +122,7 @@ class TripletDataset(Dataset):
         augment: bool = False,
         seed: int = 0,
         cache_bytes: int = FRAME_CACHE_BYTES,
+        views: str = "frames",
     ):
         self.reader = schema.DatasetReader(root)
         self.root = Path(root)
@@ -126,6 +136,9 @@ class TripletDataset(Dataset):
             raise ValueError(f"height and width must be positive, got {height}x{width}")
         if num_scales < 1:
             raise ValueError(f"num_scales must be >= 1, got {num_scales}")
+        if views not in VIEWS:
+            raise ValueError(f"views must be one of {VIEWS}, got {views!r}")
+        self.views = views
         self.height, self.width = height, width
         self.num_scales = num_scales
         self.with_gt = with_gt
@@ -135,7 +148,7 @@ class TripletDataset(Dataset):
         if cache_bytes < 0:
             raise ValueError(f"cache_bytes must be >= 0, got {cache_bytes}")
         self.cache_bytes = int(cache_bytes)
-        self._rgb_cache: dict[tuple[str, str], np.ndarray] = {}
+        self._rgb_cache: dict[tuple[str, str, str], np.ndarray] = {}
         self._rgb_cache_used = 0
         self._index: dict[str, dict[str, int]] = {}
         split_path = self.root / "splits" / f"{split}.txt"
@@ -143,6 +156,12 @@ class TripletDataset(Dataset):
         if not self.entries:
             raise schema.SchemaError(f"split {split} of {self.root} is empty ({split_path})")
         self._check_entries(self.entries, split)
+        if views == "day_matched":
+            lacking = sorted({seq for seq, _ in self.entries if not self.reader.has(seq, "day_rgb")})
+            if lacking:
+                raise schema.SchemaError(
+                    f"views day_matched: sequences {lacking[:5]} of split {split} ({split_path}) have no day_rgb "
+                    f"layer (matched day renderings); {self.root / 'sequences' / lacking[0]} lacks day_rgb/")
         self.day_entries: list[tuple[str, str]] = []
         if day_split is not None:
             self.day_entries = self.reader.split(day_split)
@@ -195,13 +214,16 @@ class TripletDataset(Dataset):
             return self.height, self.width
         return self.reader.info.height, self.reader.info.width
 
-    def _rgb(self, seq: str, frame: str) -> np.ndarray:
-        """(h, w, 3) uint8 RGB of ``seq``/``frame`` at the output size, from the cache when
-        it is there (read-only: callers copy before they change it)."""
-        key = (seq, frame)
+    def _rgb(self, seq: str, frame: str, views: str | None = None) -> np.ndarray:
+        """(h, w, 3) uint8 RGB of ``seq``/``frame`` at the output size (``views``: "frames",
+        or "day_matched" for its day rendering; default this dataset's), from the cache when it
+        is there (read-only: callers copy before they change it)."""
+        views = self.views if views is None else views
+        key = (seq, frame, views)
         image = self._rgb_cache.get(key)
         if image is None:
-            image = _resize(self.reader.rgb(seq, frame), *self._size())
+            read = self.reader.day_rgb if views == "day_matched" else self.reader.rgb
+            image = _resize(read(seq, frame), *self._size())
             if self._rgb_cache_used + image.nbytes <= self.cache_bytes:
                 image.setflags(write=False)
                 self._rgb_cache[key] = image
@@ -264,5 +286,5 @@ class TripletDataset(Dataset):
                 item["day_matched"] = layer(_to_tensor(_resize(self.reader.day_rgb(seq, frame), h, w)))
         if self.day_entries:
             dseq, dframe = self.day_entries[int(rng.integers(len(self.day_entries)))]
-            item["day_color"] = _to_tensor(self._rgb(dseq, dframe))
+            item["day_color"] = _to_tensor(self._rgb(dseq, dframe, views="frames"))
         return item

@@ -132,7 +132,7 @@ def metrics_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: 
 def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor: str, ceiling: str,
                    order: Sequence[str] = (), key: str = "abs_rel") -> str:
     """The night penalty and how much of it each method recovers: ``floor`` (Monodepth2 on raw
-    night frames) against ``ceiling`` (the day prior on the matched day views), and per
+    night frames) against ``ceiling`` (an oracle row: the matched day views), and per
     method the share of the floor-to-ceiling gap it closes (:func:`gap_closed`)."""
     lo, hi = result_of(metrics.get(floor, {}), split, gt_kind), result_of(metrics.get(ceiling, {}), split, gt_kind)
     if lo is None or hi is None:

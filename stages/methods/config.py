@@ -119,6 +119,10 @@ class DataConfig:
     """Which frames a stage trains and validates on, at which resolution."""
 
     train_split: str = field(default="night_train", metadata={"help": "split the task trains on"})
+    train_views: str = field(default="frames", metadata={
+        "choices": ("frames", "day_matched"),
+        "help": "what training feeds the nets: the split's frames, or the matched day renderings of a night "
+                "split's frames (same views, poses and scene, daylight): the oracle row of a night method"})
     val_split: str = field(default="night_val", metadata={"help": "split for model selection ('' = none; never a test split for night methods)"})
     day_split: str = field(default="day_train", metadata={"help": "unpaired day frames for the GAN prior (rnw, steps)"})
     height: int = field(default=96, metadata={"gt": 0, "help": "network input height (multiple of 32)"})

@@ -173,6 +173,12 @@ def stage_arguments(stage: str) -> list[str]:
 
 #: the row name of the day prior in the evaluate stage's metrics (artifacts/metrics/<ds>/day.json)
 DAY_PRIOR = "day"
+#: rows named ``oracle_*`` see the matched day views of the night frames (kind "oracle"): the day
+#: prior scored on them (``oracle_day_views``), and night variants trained on them
+#: (``data.train_views: day_matched``, e.g. ``oracle_md2``), which are scored on them too
+ORACLE_PREFIX = "oracle_"
+#: the day prior on the matched day renderings of the night frames (stage score_day)
+ORACLE_DAY_VIEWS = "oracle_day_views"
 
 
 def day_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
@@ -247,7 +253,15 @@ def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "pa
         if unknown:
             raise ConfigError(f"{params_path}: {key} {unknown} have no section under train_night")
         for m in methods:
-            denoise = bool(deep_merge(params.get("train_common") or {}, variants[m] or {}).get("denoise", False))
+            merged = deep_merge(params.get("train_common") or {}, variants[m] or {})
+            on_day_views = (merged.get("data") or {}).get("train_views", "frames") == "day_matched"
+            if on_day_views != m.startswith(ORACLE_PREFIX):
+                raise ConfigError(
+                    f"{params_path}: {key} lists {m!r}, whose train_night.{m}.data.train_views is "
+                    f"{'day_matched' if on_day_views else 'frames'}: a variant trained on the matched day views "
+                    f"is an oracle row and must be named {ORACLE_PREFIX}<name> (it is scored on the day views), "
+                    f"and only such variants may carry that prefix")
+            denoise = bool(merged.get("denoise", False))
             if denoise != (key == "denoised_night_methods"):
                 other = "denoised_night_methods" if denoise else "night_methods"
                 raise ConfigError(f"{params_path}: {key} lists {m!r}, whose train_night.{m}.denoise is "

@@ -31,7 +31,7 @@ Ground-truth conventions (as written by ``stages.dag.generate``):
   (:mod:`stages.imaging`: luma < 0.05 under-exposed (1), > 0.90 over-exposed (2)).
 * ``moving``: 1 on the independently moving cars.
 * ``poses.txt``: camera-to-world; world x right, y forward, z up at the start of the road.
-* ``day_rgb`` (night_val, night_test): the same frame (scene, pose, moving cars) lit by day.
+* ``day_rgb`` (night_train, night_val, night_test): the same frame (scene, pose, moving cars) lit by day.
 
 Everything is deterministic: a sequence's world and every frame's noise come from generators
 seeded by (dataset seed, split, sequence index[, frame]).

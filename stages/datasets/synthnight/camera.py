@@ -6,7 +6,8 @@ Sensor pipeline (per colour channel, linear values where 1.0 is the full-well/wh
 2. optics: the lens point-spread function (a Gaussian of ``psf_sigma_px`` pixels, which also
    keeps geometric edges from aliasing), glare: every value above ``bloom_threshold`` spills
    into Gaussian halos
-   (``bloom``: pairs of (sigma as a fraction of the image width, gain)), plus veiling glare
+   (``bloom``: pairs of (sigma as a fraction of the image width, gain)), lens-flare ghosts
+   (``ghosts``: the same excess reflected through the optical centre), plus veiling glare
    (``veil`` times the frame's mean signal) and a black-level pedestal ``black``;
 3. Poisson-Gaussian noise: ``S_noisy = S + sqrt(a * S + b) * N(0, 1)``, i.e. noise
    variance ``a * signal + b`` with ``a = shot``, ``b = read`` (the Gaussian approximation
@@ -58,7 +59,13 @@ class Sensor:
         black: linear pedestal added before noise.
         veil: veiling glare, fraction of the mean linear signal added to every pixel.
         bloom: ((sigma as a fraction of image width, gain), ...) glare halos.
-        bloom_threshold: linear signal above which light spills into the halos.
+        bloom_threshold: linear signal above which light spills into the halos (and ghosts).
+        ghosts: ((magnification, sigma as a fraction of image width, gain), ...) lens-flare
+            ghosts: inter-reflections between lens surfaces image every over-threshold source
+            a second time, on the line through the optical centre, at ``magnification`` times
+            its offset from the centre (negative: on the opposite side) and defocused. A ghost
+            moves against the scene as the camera turns or a light passes, so no depth
+            explains it: one of the night phenomena that break photometric consistency.
         psf_sigma_px: standard deviation of the lens blur, pixels (0: none).
 
     The noise is per output pixel whatever the resolution: the looks reproduce the noise
@@ -73,11 +80,15 @@ class Sensor:
     veil: float = 0.0
     bloom: tuple[tuple[float, float], ...] = ()
     bloom_threshold: float = 1.0
+    ghosts: tuple[tuple[float, float, float], ...] = ()
     psf_sigma_px: float = 0.6
 
 
 def _blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Gaussian blur of an (H, W, 3) float32 image; wide kernels run on a reduced copy."""
+    """Gaussian blur of an (H, W, 3) float32 image (sigma 0: unchanged); wide kernels run on a
+    reduced copy."""
+    if sigma_px <= 0.0:
+        return image
     if sigma_px <= 3.0:
         return cv2.GaussianBlur(image, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
     h, w = image.shape[:2]
@@ -87,17 +98,32 @@ def _blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
+def ghost_image(excess: np.ndarray, magnification: float) -> np.ndarray:
+    """(H, W, 3) image of ``excess`` scaled by ``magnification`` about the image centre (the
+    principal point of :func:`intrinsics`): a pixel at centre offset d lands at
+    ``magnification * d``; what falls outside the frame is lost."""
+    h, w = excess.shape[:2]
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    m = float(magnification)
+    forward = np.float32([[m, 0.0, cx * (1.0 - m)], [0.0, m, cy * (1.0 - m)]])
+    return cv2.warpAffine(excess, forward, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0)
+
+
 def optics(signal: np.ndarray, sensor: Sensor) -> np.ndarray:
-    """Lens blur, glare halos, veiling glare and the pedestal on a linear (H, W, 3) signal."""
+    """Lens blur, glare halos, lens-flare ghosts, veiling glare and the pedestal on a linear
+    (H, W, 3) signal."""
     out = signal.astype(np.float32, copy=True)
     if sensor.psf_sigma_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), sensor.psf_sigma_px, borderType=cv2.BORDER_REFLECT)
-    if sensor.bloom:
+    if sensor.bloom or sensor.ghosts:
         excess = np.maximum(signal - sensor.bloom_threshold, 0.0).astype(np.float32)
         if excess.any():
             width = signal.shape[1]
             for sigma_frac, gain in sensor.bloom:
                 out += np.float32(gain) * _blur(excess, sigma_frac * width)
+            for magnification, sigma_frac, gain in sensor.ghosts:
+                out += np.float32(gain) * _blur(ghost_image(excess, magnification), sigma_frac * width)
     if sensor.veil:
         out += np.float32(sensor.veil * float(np.clip(signal, 0.0, 4.0).mean()))
     if sensor.black:

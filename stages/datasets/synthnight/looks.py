@@ -2,8 +2,12 @@
 
 ``nuscenes``: mostly black frames; the road ahead lit by the ego car's headlights, sparse
 dim street lights, scattered lit windows, small saturated head/tail-light blobs.
-``robotcar``: dense orange sodium street lamps with large glare halos, a brighter but noisy
-(and glossy, wet-looking) road, saturated oncoming headlights.
+``robotcar``: dense orange sodium street lamps with large glare halos and lens-flare ghosts,
+a brighter but noisy (and glossy, wet-looking) road, saturated oncoming headlights.
+
+Both looks share the phenomena that break photometric consistency between neighbouring
+frames: flickering lamps, lens-flare ghosts that move against the scene, a slowly wandering
+auto-exposure that also corrects in discrete steps (hunting), and sensor noise.
 
 Numbers are in the renderer's relative radiance units (day sun irradiance = 1). They were
 tuned so that the grayscale statistics of rendered frames fall inside the ranges measured on
@@ -60,6 +64,11 @@ class NightLook:
     exposure_drift: float  # relative amplitude of the slow auto-exposure wander
     flicker_prob: float  # share of lamps that flicker
     lamp_prob: float = 1.0  # share of lamp posts that are lit
+    # auto-exposure hunting: the camera's exposure control corrects in discrete steps of
+    # ``ae_step`` (natural log of the gain; log 1.2 = a quarter stop), on average
+    # ``ae_step_rate_hz`` times a second, stepping away from its set point and back
+    ae_step: float = 0.0
+    ae_step_rate_hz: float = 0.0
     extra: dict = field(default_factory=dict)
 
 
@@ -87,10 +96,13 @@ NUSCENES = NightLook(
     road_specular=0.0,
     road_gloss=20.0,
     sensor=Sensor(exposure=1.2, shot=1.0e-3, read=2.2e-6, gamma=1.9, black=0.0001, veil=0.01,
-                  bloom=((0.008, 0.25), (0.03, 0.04)), bloom_threshold=0.9),
+                  bloom=((0.008, 0.25), (0.03, 0.04)), bloom_threshold=0.9,
+                  ghosts=((-0.55, 0.015, 0.02), (-1.25, 0.035, 0.008))),
     exposure_drift=0.08,
     flicker_prob=0.1,
     lamp_prob=0.7,
+    ae_step=0.18,
+    ae_step_rate_hz=0.5,
 )
 
 ROBOTCAR = NightLook(
@@ -117,9 +129,12 @@ ROBOTCAR = NightLook(
     road_specular=0.6,
     road_gloss=25.0,
     sensor=Sensor(exposure=1.3, shot=2.0e-4, read=1.5e-6, gamma=1.9, black=0.0, veil=0.0,
-                  bloom=((0.012, 0.6), (0.06, 0.004)), bloom_threshold=0.8),
+                  bloom=((0.012, 0.6), (0.06, 0.004)), bloom_threshold=0.8,
+                  ghosts=((-0.6, 0.02, 0.05), (-1.3, 0.04, 0.02))),
     exposure_drift=0.06,
     flicker_prob=0.15,
+    ae_step=0.18,
+    ae_step_rate_hz=0.5,
 )
 
 NIGHT_LOOKS = {"nuscenes": NUSCENES, "robotcar": ROBOTCAR}

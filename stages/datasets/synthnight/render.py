@@ -405,8 +405,27 @@ class Renderer:
                      pose=gb.pose, day_rgb=day_rgb, lidar=sparse)
 
     def _exposure_drift(self, index: int, look: NightLook) -> float:
-        """Slow auto-exposure wander: a smooth multiplicative factor around 1."""
+        """Auto-exposure gain of frame ``index`` (a multiplicative factor around 1): a slow
+        smooth wander of relative amplitude ``look.exposure_drift`` times the discrete steps
+        of :meth:`_exposure_steps`."""
         w = self.world.wobble
         t = self.time(index)
         x = np.sin(0.7 * t + 3.0 * w[4]) + 0.5 * np.sin(1.9 * t + 2.0 * w[5])
-        return float(np.exp(look.exposure_drift * x / 1.5))
+        return float(np.exp(look.exposure_drift * x / 1.5 + self._exposure_steps(index, look)))
+
+    def _exposure_steps(self, index: int, look: NightLook) -> float:
+        """Log gain, in {-1, 0, +1} x ``look.ae_step``, of the auto-exposure's discrete
+        corrections up to frame ``index``. Between two frames a step happens with probability
+        ``ae_step_rate_hz / fps``: from the set point (0) up or down at random, from either side
+        back to the set point, so the gain hunts around its target and stays bounded. The steps
+        come from a hash of (frame, sequence seed): every frame is rendered on its own."""
+        if look.ae_step <= 0.0 or look.ae_step_rate_hz <= 0.0 or index <= 0:
+            return 0.0
+        frames = np.arange(1, index + 1)
+        steps = hash01(frames, 91, self.world.seed) < min(1.0, look.ae_step_rate_hz / self.fps)
+        up = hash01(frames, 92, self.world.seed) < 0.5
+        level = 0
+        for stepped, goes_up in zip(steps, up):
+            if stepped:
+                level = 0 if level else (1 if goes_up else -1)
+        return float(level * look.ae_step)
