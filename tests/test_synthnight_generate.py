@@ -137,8 +137,10 @@ def test_plan_spreads_the_looks_and_seeds_per_split():
     # adding day_train sequences leaves the night sequences' jobs unchanged
     more = plan(build(GenerateConfig, {"day_train_sequences": 9}, "generate"))
     assert [j for j in more if j.split != "day_train"] == [j for j in jobs if j.split != "day_train"]
-    # the default profile's size (the brief: ~1500-2500 frames)
-    assert 1500 <= sum(j.frames * (2 if j.with_day else 1) for j in jobs) <= 2500
+    # the default profile's size (the brief: ~1500-2500 frames); every night frame also has its
+    # matched day rendering (the oracle rows train and score on them)
+    assert 1500 <= sum(j.frames for j in jobs) <= 2500
+    assert all(j.with_day == (j.condition == "night") for j in jobs)
 
 
 @pytest.mark.parametrize("key, value, message", [
