@@ -138,6 +138,17 @@ def test_yaml_exponent_without_dot_is_a_float(tmp_path):
     assert pipeline.load_stage_config("train_night", params, variant="md2").engine.lr == 1e-3
 
 
+def _checkpoints_or_error(tmp_path, params, error):
+    """trained_checkpoints of ``params`` written to a file; None after checking ``error``."""
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    if error is None:
+        return pipeline.trained_checkpoints(path, "artifacts")
+    with pytest.raises(ConfigError, match=error):
+        pipeline.trained_checkpoints(path)
+    return None
+
+
 @pytest.mark.parametrize("plain, denoised, error", [
     (["md2", "steps"], ["steps_denoise"], None),
     (["md2", "steps_denoise"], [], r"night_methods lists 'steps_denoise', whose train_night.steps_denoise.denoise is "
@@ -148,13 +159,8 @@ def test_yaml_exponent_without_dot_is_a_float(tmp_path):
 def test_denoised_variants_have_their_own_list(tmp_path, plain, denoised, error):
     params = profiles.render("default")
     params["night_methods"], params["denoised_night_methods"] = plain, denoised
-    path = tmp_path / "params.yaml"
-    path.write_text(yaml.safe_dump(params))
-    if error:
-        with pytest.raises(ConfigError, match=error):
-            pipeline.trained_checkpoints(path)
-    else:
-        ckpts = pipeline.trained_checkpoints(path, "artifacts")
+    ckpts = _checkpoints_or_error(tmp_path, params, error)
+    if ckpts is not None:
         assert list(ckpts) == [(m, s) for m in [*plain, *denoised] for s in params["seeds"]]
         assert ckpts[("steps_denoise", 1024)] == "artifacts/train_night/steps_denoise/seed1024/checkpoints/best.pt"
 
@@ -169,13 +175,8 @@ def test_variants_trained_on_day_views_are_named_oracle(tmp_path, name, views, e
     params = profiles.render("default")
     params["train_night"] = {**params["train_night"], name: {"method": "md2", "data": {"train_views": views}}}
     params["night_methods"] = ["md2", name]
-    path = tmp_path / "params.yaml"
-    path.write_text(yaml.safe_dump(params))
-    if error:
-        with pytest.raises(ConfigError, match=error):
-            pipeline.trained_checkpoints(path)
-    else:
-        assert (name, 1024) in pipeline.trained_checkpoints(path)
+    ckpts = _checkpoints_or_error(tmp_path, params, error)
+    assert ckpts is None or (name, 1024) in ckpts
 
 
 @pytest.mark.parametrize("pipeline_file", ["dvc.yaml", "prepare/dvc.yaml"])
