@@ -157,3 +157,42 @@ def test_lens_flare_ghost_lies_opposite_the_source_through_the_centre():
     # nothing below the threshold makes a ghost
     dim = np.full((h, w, 3), 0.5, np.float32)
     np.testing.assert_array_equal(camera.optics(dim, ghosted), camera.optics(dim, flat))
+
+
+def test_motion_blur_smears_along_the_ego_motion():
+    job = next(j for j in _night_jobs(smoke_config()) if j.look == "robotcar")
+    r = build_renderer(job)
+    look = looks.NIGHT_LOOKS[job.look]
+    assert look.shutter_s > 0 and looks.NIGHT_LOOKS["nuscenes"].shutter_s > 0
+    gb = r.geometry(3)
+    # the middle of an odd number of instants is the frame's own time: no displacement there
+    offsets = r.shutter_offsets(gb, 3, look.shutter_s, 3)
+    assert np.abs(offsets[1]).max() < 1e-3
+    # the two halves of the shutter move a pixel in opposite directions, by about the same
+    # amount (the ego motion is smooth; near points move faster as they approach), and twice the shutter smears about twice as far
+    np.testing.assert_allclose(offsets[0], -offsets[2], rtol=0.1, atol=0.05)
+    double = r.shutter_offsets(gb, 3, 2 * look.shutter_s, 3)
+    np.testing.assert_allclose(double[2], 2 * offsets[2], rtol=0.1, atol=0.05)
+    # forward motion: near surfaces smear further than far ones, the sky hardly at all
+    smear = np.hypot(*(offsets[2] - offsets[0]).transpose(2, 0, 1))
+    near, far = (gb.t < 8.0) & gb.hit, (gb.t > 40.0) & gb.hit
+    assert near.any() and far.any() and (~gb.hit).any()
+    assert np.median(smear[near]) > 3 * np.median(smear[far])
+    assert np.median(smear[~gb.hit]) < 0.5
+    # the blur averages the frame over the shutter: a uniform image stays uniform, a zero
+    # shutter changes nothing, and a blurred frame keeps its depth and exposure while its
+    # detail (the image's gradient energy) drops
+    flat = np.full((r.height, r.width, 3), 0.3, np.float32)
+    np.testing.assert_allclose(r.motion_blur(gb, 3, flat, look.shutter_s), flat, atol=1e-6)
+    radiance = np.random.default_rng(0).random((r.height, r.width, 3), dtype=np.float32)
+    assert np.array_equal(r.motion_blur(gb, 3, radiance, 0.0), radiance)
+    blurred = r.motion_blur(gb, 3, radiance, look.shutter_s)
+    assert blurred.mean() == pytest.approx(radiance.mean(), rel=0.02)
+    assert np.abs(np.diff(blurred, axis=1)).mean() < 0.8 * np.abs(np.diff(radiance, axis=1)).mean()
+    sharp = r.render(3, "night", dataclasses.replace(look, shutter_s=0.0), looks.DAY, np.random.default_rng(1),
+                     with_day=True)
+    moving = r.render(3, "night", look, looks.DAY, np.random.default_rng(1), with_day=True)
+    assert np.array_equal(sharp.depth, moving.depth) and np.array_equal(sharp.pose, moving.pose)
+    assert not np.array_equal(sharp.rgb, moving.rgb)
+    # the matched day rendering has a short shutter: the same with or without the night's blur
+    assert np.array_equal(sharp.day_rgb, moving.day_rgb)

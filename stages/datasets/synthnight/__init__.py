@@ -18,7 +18,8 @@ Modules:
   Poisson-Gaussian noise (variance a * signal + b), gamma, 8-bit rounding.
 * :mod:`.looks` - the day look and the ``nuscenes`` / ``robotcar`` night looks.
 * :mod:`.lidar` - a 32-beam spinning LiDAR projected into the camera.
-* :mod:`.render` - one frame: G-buffer, shading, splatted point emitters, sensor, GT.
+* :mod:`.render` - one frame: G-buffer, shading, splatted point emitters, night motion blur
+  (the shutter integrated along the ego motion), sensor, GT.
 * :mod:`.sequence` - one sequence written to disk in the dataset schema.
 
 Ground-truth conventions (as written by ``stages.dag.generate``):

@@ -7,7 +7,9 @@ a brighter but noisy (and glossy, wet-looking) road, saturated oncoming headligh
 
 Both looks share the phenomena that break photometric consistency between neighbouring
 frames: flickering lamps, lens-flare ghosts that move against the scene, a slowly wandering
-auto-exposure that also corrects in discrete steps (hunting), and sensor noise.
+auto-exposure that also corrects in discrete steps (hunting), motion blur from the long night
+shutter (20 ms nuScenes, 40 ms RobotCar: a point's smear grows as it nears the camera, so two
+frames show it smeared differently), and sensor noise.
 
 Numbers are in the renderer's relative radiance units (day sun irradiance = 1). They were
 tuned so that the grayscale statistics of rendered frames fall inside the ranges measured on
@@ -69,6 +71,10 @@ class NightLook:
     # ``ae_step_rate_hz`` times a second, stepping away from its set point and back
     ae_step: float = 0.0
     ae_step_rate_hz: float = 0.0
+    # shutter time, seconds: at night the exposure control runs the shutter long, so the
+    # camera's own motion during it smears the image along the optical flow (motion blur;
+    # day frames, a few milliseconds at most, are rendered sharp)
+    shutter_s: float = 0.0
     extra: dict = field(default_factory=dict)
 
 
@@ -103,6 +109,7 @@ NUSCENES = NightLook(
     lamp_prob=0.7,
     ae_step=0.18,
     ae_step_rate_hz=0.5,
+    shutter_s=0.02,
 )
 
 ROBOTCAR = NightLook(
@@ -135,6 +142,7 @@ ROBOTCAR = NightLook(
     flicker_prob=0.15,
     ae_step=0.18,
     ae_step_rate_hz=0.5,
+    shutter_s=0.04,
 )
 
 NIGHT_LOOKS = {"nuscenes": NUSCENES, "robotcar": ROBOTCAR}

@@ -1,4 +1,5 @@
-"""Rendering one frame: ray cast into a G-buffer, shade by day or night, run the sensor.
+"""Rendering one frame: ray cast into a G-buffer, shade by day or night, blur a night frame
+over its shutter, run the sensor.
 
 A :class:`Renderer` is built once per sequence (world + camera) and renders frames by index.
 The geometry pass is shared between the night frame and its matched day frame, so the two
@@ -6,12 +7,14 @@ show exactly the same scene, pose and moving-object positions.
 
 Ground truth per frame (see :class:`Frame`): dense depth (camera z, metres; 0 where the ray
 meets nothing, i.e. sky, or lies beyond ``max_depth_m``), moving-object mask, exposure regions
-from the noise-free image, and the camera-to-world pose.
+from the noise-free image, and the camera-to-world pose, all at the frame's time (the middle
+of a night frame's shutter).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from stages.imaging import regions_from_intensity
@@ -31,6 +34,7 @@ BEHIND_M, AHEAD_M = 3.0, 140.0
 SKY_T = 1e4  # ray parameter at which sky pixels are placed in the G-buffer
 MAX_CAR_LIGHTS = 4  # other cars whose headlights illuminate the scene (nearest first)
 LAMP_LIGHT_AHEAD_M = 85.0  # street lamps farther ahead are drawn as glowing cores only
+MAX_BLUR_TAPS = 16  # sub-frame samples of the motion blur (one per pixel of smear, at most)
 
 
 @dataclass
@@ -390,7 +394,8 @@ class Renderer:
         else:
             assert look is not None, "night frames need a look"
             drift = self._exposure_drift(index, look)
-            rgb, clean = cam.expose(self.radiance_night(gb, surf, index, look), look.sensor, rng, drift)
+            radiance = self.motion_blur(gb, index, self.radiance_night(gb, surf, index, look), look.shutter_s)
+            rgb, clean = cam.expose(radiance, look.sensor, rng, drift)
             if with_day:
                 day_rgb, _ = cam.expose(self.radiance_day(gb, surf, day), day.sensor, rng)
         regions = regions_from_intensity(clean)
@@ -403,6 +408,49 @@ class Renderer:
                                     depth, self.lidar, rng, self.lidar_pattern)
         return Frame(rgb=rgb, clean=clean, depth=depth, regions=regions, moving=gb.moving_map.astype(np.uint8),
                      pose=gb.pose, day_rgb=day_rgb, lidar=sparse)
+
+    def shutter_offsets(self, gb: GBuffer, index: int, shutter_s: float, taps: int) -> np.ndarray:
+        """(taps, H, W, 2) float32 image displacement (pixels, (du, dv)) of the point each pixel of
+        frame ``index`` sees, at ``taps`` instants spread evenly over a shutter of ``shutter_s``
+        seconds centred on the frame's time (midpoint rule), relative to where it is at that
+        time. The camera moves along its path (:meth:`World.ego_pose`); the scene is held still
+        (moving cars smear by the ego motion only) and sky pixels sit ``SKY_T`` away, so they
+        move by the camera's rotation alone."""
+        t0 = self.time(index)
+        point = gb.point.astype(np.float64)
+
+        def project(pose: np.ndarray) -> np.ndarray:
+            w2c = np.linalg.inv(pose)
+            pc = w2c[:3, :3] @ point + w2c[:3, 3:4]
+            z = np.maximum(pc[2], 0.05)  # a point the camera reaches within the shutter stays in front
+            return np.stack([self.K[0, 0] * pc[0] / z + self.K[0, 2], self.K[1, 1] * pc[1] / z + self.K[1, 2]], axis=-1)
+
+        centre = project(gb.pose)
+        instants = shutter_s * ((np.arange(taps) + 0.5) / taps - 0.5)
+        out = np.stack([project(self.world.ego_pose(t0 + dt)) - centre for dt in instants])
+        return out.reshape(taps, self.height, self.width, 2).astype(np.float32)
+
+    def motion_blur(self, gb: GBuffer, index: int, radiance: np.ndarray, shutter_s: float) -> np.ndarray:
+        """(H, W, 3) linear radiance integrated over a shutter of ``shutter_s`` seconds (0: the
+        frame unchanged): the mean over sub-frame instants of the frame resampled at each pixel's
+        position minus its displacement (:meth:`shutter_offsets`), i.e. what the pixel saw at that
+        instant under the flow at the pixel (first order; at an occlusion edge the near surface
+        smears over the far one, not the reverse). One tap per pixel of the longest smear, at
+        most ``MAX_BLUR_TAPS``. The depth, masks and pose of the frame stay those of its centre."""
+        if shutter_s <= 0.0:
+            return radiance
+        quarters = self.shutter_offsets(gb, index, shutter_s, 2)  # at -1/4 and +1/4 of the shutter
+        span = quarters[1] - quarters[0]
+        smear = 2.0 * float(np.sqrt((span * span).sum(axis=-1)).max())  # the whole shutter's, pixels
+        taps = int(np.clip(np.ceil(smear) + 1, 2, MAX_BLUR_TAPS))
+        offsets = self.shutter_offsets(gb, index, shutter_s, taps)
+        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float32)
+        src = np.ascontiguousarray(radiance, dtype=np.float32)
+        total = np.zeros_like(src)
+        for d in offsets:
+            total += cv2.remap(src, u - d[..., 0], v - d[..., 1], interpolation=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+        return total / np.float32(taps)
 
     def _exposure_drift(self, index: int, look: NightLook) -> float:
         """Auto-exposure gain of frame ``index`` (a multiplicative factor around 1): a slow
