@@ -19,6 +19,8 @@ stay comparable.
     .venv/bin/python bench/bench_train.py --device cuda       # on a GPU when available
     .venv/bin/python bench/bench_train.py --height 64 --width 192 --batch 8
     .venv/bin/python bench/bench_train.py --variants md2,steps --before --op-profile 25
+    .venv/bin/python bench/bench_train.py --profile profiles/paper_nuscenes.yaml --height 96 --width 320 \
+        --batch 4 --variants steps --set sie.train_frames=all          # issue 9's paper-size step
 
 Beside each figure: FLOP per step (``torch.utils.flop_counter`` over one whole step: forward
 and backward of every network, G and D), executed GFLOP/s (FLOP / step time) and its share of
@@ -68,6 +70,13 @@ sys.path.insert(0, str(ROOT / "tests"))
 ISSUE9_HOST_MATMUL = 126.0
 ISSUE9_REFERENCE = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (36.3e9, 2.68),
                     ("steps", "paper"): (363e9, 12.8)}
+# The authors' release, its official training_step at the paper size (96x320, batch 4, ResNet-50,
+# every frame through the SIE), timed by issue 9 on the same host: FLOP per step and the range of
+# seconds per step. The release is not on these machines, so a run here can only compare against
+# this figure scaled by the two hosts' matmul baselines (a rough transfer: a step's small ops do
+# not scale with matmul throughput).
+ISSUE9_RELEASE = {("steps", "paper"): (475e9, 13.4, 15.5)}
+RELEASE_TARGET = 0.5  # issue 9: at most half the release's step time
 
 VARIANTS = ("md2", "he", "rnw", "steps", "pretrain_sie", "train_denoiser")
 STAGE_SECTIONS = ("pretrain_sie", "train_denoiser")  # variants that are whole stages
@@ -128,9 +137,25 @@ def variant_config(params: dict, variant: str, args: argparse.Namespace) -> Trai
     if args.width:
         data["width"] = args.width
     merged = deep_merge(merged, {"init": "scratch", "sie_init": "scratch", "engine": engine, "data": data})
+    for item in args.set:
+        merged = deep_merge(merged, dotted_override(item))
     if merged.get("denoise"):
         merged["denoise"] = False
     return build(TrainStageConfig, merged, f"train_night.{variant}")
+
+
+def dotted_override(item: str) -> dict:
+    """``"sie.train_frames=all"`` -> ``{"sie": {"train_frames": "all"}}`` (the value parsed as YAML)."""
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--set wants KEY=VALUE with a dotted KEY of the stage config, got {item!r}")
+    out: dict = {}
+    node = out
+    *parents, leaf = key.split(".")
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[leaf] = yaml.safe_load(value)
+    return out
 
 
 def build_task_for(cfg: TrainStageConfig):
@@ -230,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="print torch.profiler's top N ops (self CPU time) of one step per variant")
     parser.add_argument("--engine", action="append", default=[], metavar="KEY=VALUE",
                         help="override an engine key for every variant, e.g. deterministic=false")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any key of every variant's stage config, dotted, e.g. sie.train_frames=all")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one extra step each)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -274,6 +301,15 @@ def main(argv: list[str] | None = None) -> int:
                    f"{ref[0] / ref[1] / 1e9 / ISSUE9_HOST_MATMUL:.2f} of matmul") if ref else ""
         print(f"{variant:<26}{cfg.engine.batch_size:>6}{flops / 1e9:>12.2f}{t * 1e3:>10.0f}"
               f"{cfg.engine.batch_size / t:>11.2f}{rate:>9.1f}{rate / peak:>11.3f}{t / base:>8.2f}   {ref_txt}")
+    for variant, cfg, t, flops in rows:
+        release = ISSUE9_RELEASE.get((variant, size)) if size else None
+        if release:
+            fl, lo, hi = release
+            scale = ISSUE9_HOST_MATMUL / peak  # the release's seconds moved to this run's matmul speed
+            print(f"{variant} against the authors' release (issue 9: {fl / 1e9:.0f} G, {lo:.1f}-{hi:.1f} s per step "
+                  f"on a host with matmul {ISSUE9_HOST_MATMUL:.0f}; scaled to this run's {peak:.0f}: "
+                  f"{lo * scale:.1f}-{hi * scale:.1f} s): ours / release {t / (hi * scale):.2f}-{t / (lo * scale):.2f} "
+                  f"(target <= {RELEASE_TARGET}; scaled reference, not a same-run measurement)")
     print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
           "and, with crop_size, crops; '(before)' rows use the pre-batching objective and share the FLOP "
           "count of their variant)")

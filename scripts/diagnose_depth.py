@@ -7,7 +7,9 @@
 ``errors``: AbsRel of the checkpoint on a split (dense GT, 40 m cap, median scaling, the
 evaluate stage's protocol), broken down by GT depth bin, by image-row quarter (top first) and
 into static / independently moving pixels (SynthNight's ``moving`` layer), with the mean
-scaled prediction / GT per depth bin (> 1: predicted too far).
+scaled prediction / GT per depth bin (> 1: predicted too far), and by local texture (the
+luma's gradient at the net's input size, in four equal-count bins): is the error where the
+frames have nothing for the photometric loss to match?
 
 ``landscape``: on the frames where the checkpoint fails on near static surfaces (GT < 5 m,
 AbsRel > 0.5; "near_bad") and on the pixels it gets right (AbsRel < 0.3; "good"), the
@@ -61,6 +63,7 @@ from stages.methods.predictor import load_predictor  # noqa: E402
 DEPTH_BINS_M = (0.0, 5.0, 10.0, 20.0, 40.0)
 SCALES = (0.5, 0.7, 0.85, 1.0, 1.2, 1.4, 1.7, 2.0, 2.5, 3.0, 4.0)
 NEAR_M, BAD, GOOD = 5.0, 0.5, 0.3
+TEXTURE_BINS = 4
 
 
 def scaled_prediction(predictor, reader: DatasetReader, seq: str, frame: str, cap_m: float):
@@ -84,10 +87,13 @@ def errors(args: argparse.Namespace) -> None:
         acc[2] += float(ratio[sel].sum())
 
     per_image = []
+    texture_rel: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (texture, rel, GT < NEAR_M)
     for seq, frame in entries:
-        _, gt, pred, valid, rel = scaled_prediction(predictor, reader, seq, frame, args.cap_m)
+        batch, gt, pred, valid, rel = scaled_prediction(predictor, reader, seq, frame, args.cap_m)
         ratio = pred / np.maximum(gt, 1e-6)
         per_image.append(float(rel[valid].mean()))
+        tex = local_texture(batch["gray"][0, 0, 0].numpy(), predictor.size)
+        texture_rel.append((tex[valid], rel[valid], gt[valid] < NEAR_M))
         for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:]):
             add(f"GT {lo:g}-{hi:g} m", valid & (gt >= lo) & (gt < hi), rel, ratio)
         rows = np.arange(gt.shape[0])[:, None] * 4 // gt.shape[0]
@@ -103,6 +109,39 @@ def errors(args: argparse.Namespace) -> None:
     print(f"{'pixels':<28} {'share':>6} {'AbsRel':>7} {'pred/GT':>8}")
     for name, (s, n, r) in sums.items():
         print(f"{name:<28} {n / total:6.3f} {s / max(n, 1):7.3f} {r / max(n, 1):8.2f}")
+    tex, rel, near = (np.concatenate(parts) for parts in zip(*texture_rel))
+    edges = np.quantile(tex, np.linspace(0.0, 1.0, TEXTURE_BINS + 1))
+    print(f"by local texture at the net's input size {predictor.size[0]}x{predictor.size[1]} (mean |Sobel| "
+          f"of the luma over 3x3 px; {TEXTURE_BINS} equal-count bins of the split's valid pixels, flattest first)")
+    print(f"{'texture bin':<28} {'range':>15} {'AbsRel':>7} {'near share':>11} {'AbsRel near':>12}")
+    for b in range(TEXTURE_BINS):
+        sel = (tex >= edges[b]) & ((tex < edges[b + 1]) | (b == TEXTURE_BINS - 1))
+        near_sel = sel & near
+        near_rel = f"{rel[near_sel].mean():12.3f}" if near_sel.any() else f"{'-':>12}"
+        print(f"{'bin ' + str(b):<28} {edges[b]:7.4f}-{edges[b + 1]:.4f} {rel[sel].mean():7.3f} "
+              f"{near_sel.sum() / max(sel.sum(), 1):11.3f} {near_rel}")
+
+
+def local_texture(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Local texture strength of a frame as the depth net sees it.
+
+    Args:
+        gray: (H, W) float luma in [0, 1] at the stored resolution.
+        size: (h, w) of the network input; the frame is area-resized to it first, because
+            the photometric loss compares frames at that size (and coarser).
+
+    Returns:
+        (H, W) float32: mean Sobel gradient magnitude (luma per pixel of the net's input) over
+        3x3 pixels of the net's input, resized back to (H, W) by nearest neighbour.
+    """
+    import cv2
+
+    H, W = gray.shape
+    small = cv2.resize(gray.astype(np.float32), (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(small, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    mag = cv2.blur(np.sqrt(gx * gx + gy * gy), (3, 3))
+    return cv2.resize(mag, (W, H), interpolation=cv2.INTER_NEAREST)
 
 
 def landscape(args: argparse.Namespace) -> None:

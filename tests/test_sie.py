@@ -62,6 +62,37 @@ def test_forward_shapes_and_ranges():
     assert enhanced.min() >= 0 and enhanced.max() <= 1
 
 
+def test_channels_last_weights_compute_the_layout_free_function():
+    """The SIE keeps its conv weights channels-last (a CPU speed choice); the outputs and the
+    gradients are those of the same weights in the default layout, up to float rounding, and a
+    checkpoint written in either layout loads into the other."""
+    torch.manual_seed(0)
+    sie = SIE(SIEConfig())
+    convs = [m for m in sie.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
+    plain = SIE(SIEConfig()).to(memory_format=torch.contiguous_format)
+    plain.load_state_dict(sie.state_dict())
+    assert all(m.weight.is_contiguous() for m in plain.modules() if isinstance(m, torch.nn.Conv2d))
+    gray = dark_image(batch=3, size=20)
+    outs = [net(gray) for net in (sie, plain)]
+    for a, b in zip(outs[0].illumination + [outs[0].mask_illumination], outs[1].illumination + [outs[1].mask_illumination]):
+        assert a.shape == b.shape == (3, 1, 20, 20)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    for out in outs:
+        sum(x.square().sum() for x in out.illumination).backward()
+    # atol on the scale of the largest gradient: the biases of the convs before a BatchNorm have
+    # a true gradient of zero, so theirs are rounding noise of that scale in either layout
+    scale = max(float(q.grad.abs().max()) for q in plain.parameters())
+    for (name, p), q in zip(sie.named_parameters(), plain.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-5 * scale, msg=name)
+    # a default-layout state dict (earlier checkpoints) loads and keeps the channels-last weights
+    fresh = SIE(SIEConfig())
+    fresh.load_state_dict(plain.state_dict())
+    assert all(m.weight.is_contiguous(memory_format=torch.channels_last)
+               for m in fresh.modules() if isinstance(m, torch.nn.Conv2d))
+    torch.testing.assert_close(fresh(gray).illumination[0], outs[1].illumination[0], rtol=1e-5, atol=1e-6)
+
+
 def test_mask_illumination_is_last_stage_without_upper_clamp():
     sie = SIE()
     with torch.no_grad():

@@ -300,6 +300,12 @@ class SIE(nn.Module):
             # A small offset starts x near the input, the fidelity optimum.
             with torch.no_grad():
                 self.illumination_net.out_conv.bias.fill_(math.log(cfg.init_offset / (1.0 - cfg.init_offset)))
+        # Channels-last weights make every convolution run channels-last (the suggested layout
+        # follows the weight), which oneDNN computes faster for these 16-channel full-resolution
+        # maps: the SIE's forward + backward took 0.84x the time on CPU (docs/performance.md,
+        # session 17). Inputs and outputs have one channel, for which both layouts are the same
+        # memory, so callers see no difference; load_state_dict copies into these tensors.
+        self.to(memory_format=torch.channels_last)
 
     @staticmethod
     def _check(gray: Tensor) -> None:
