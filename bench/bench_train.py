@@ -128,16 +128,14 @@ def variant_config(params: dict, variant: str, args: argparse.Namespace) -> Trai
               "val_every": 0, "device": args.device, "num_workers": 0}
     if args.batch:
         engine["batch_size"] = args.batch
-    for item in args.engine:
-        key, _, value = item.partition("=")
-        engine[key] = yaml.safe_load(value)
     data = {}
     if args.height:
         data["height"] = args.height
     if args.width:
         data["width"] = args.width
     merged = deep_merge(merged, {"init": "scratch", "sie_init": "scratch", "engine": engine, "data": data})
-    for item in args.set:
+    # --engine K=V is --set engine.K=V; both are applied last, so they win over the bench's defaults
+    for item in [f"engine.{e}" for e in args.engine] + args.set:
         merged = deep_merge(merged, dotted_override(item))
     if merged.get("denoise"):
         merged["denoise"] = False

@@ -43,6 +43,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -134,8 +135,6 @@ def local_texture(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         (H, W) float32: mean Sobel gradient magnitude (luma per pixel of the net's input) over
         3x3 pixels of the net's input, resized back to (H, W) by nearest neighbour.
     """
-    import cv2
-
     H, W = gray.shape
     small = cv2.resize(gray.astype(np.float32), (size[1], size[0]), interpolation=cv2.INTER_AREA)
     gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
