@@ -73,18 +73,15 @@ profile: $(STAMP)
 notebooks: $(STAMP)
 	$(PY) -m stages.tooling.notebooks
 
-# A queued sweep of DVC experiments, e.g.
+# A sweep of DVC experiments, e.g.
 #   make sweep SET='train_night.steps.mask=mh,none'
-# queues one experiment per value (comma-separated values make a grid; SET may hold several
-# -S arguments: SET="a=1,2 -S b=3"), runs the queue with one worker, waits for it, and prints
-# the comparison table. DVC's queue worker runs `dvc` from PATH, hence the venv on PATH here.
+# runs one experiment per value (comma-separated values make a grid; SET may hold several
+# -S arguments: SET="a=1,2 -S b=3"), one after the other, each `dvc exp run --temp` in its own
+# copy of the repository (stages/tooling/sweep.py: DVC's celery queue proved unreliable here),
+# and prints the comparison table.
 sweep: $(STAMP)
 	@test -n "$(SET)" || { echo "usage: make sweep SET='section.key=value1,value2'" >&2; exit 2; }
-	$(VENV)/bin/dvc exp run --queue -S $(SET)
-	PATH="$(CURDIR)/$(VENV)/bin:$$PATH" $(VENV)/bin/dvc queue start --jobs 1
-	@while $(VENV)/bin/dvc queue status | grep -Eq '(Queued|Running)'; do sleep 10; done
-	$(VENV)/bin/dvc queue status
-	$(VENV)/bin/dvc exp show --md --only-changed --drop '.*/'
+	$(PY) -m stages.tooling.sweep -S $(SET)
 
 clean-venv:
 	rm -rf $(VENV)

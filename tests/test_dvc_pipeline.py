@@ -363,36 +363,31 @@ def test_smoke_dag_end_to_end(smoke_repo):
 
 @pytest.mark.slow
 def test_documented_sweep_commands(smoke_repo):
-    """README's sweep (but for the venv path, and one value where README queues two, which
-    only doubles the time): queue, run the queue, compare the experiments in a table and
-    their curves. Thanks to the run-cache, the queued experiment re-runs only train_night
+    """README's sweep (`make sweep`'s driver, with one value where README sweeps two, which only
+    doubles the time): each point a `dvc exp run --temp` in the foreground, then the comparison
+    table and the curves. Thanks to the run-cache, the experiment re-runs only train_night
     steps and what follows it."""
     repo, _, _ = smoke_repo
     _git(repo, "add", "-A")
     _git(repo, "commit", "-qm", "baseline run")
     dvc = str(BIN / "dvc")
-    _run([dvc, "exp", "run", "--queue", "-S", "train_night.steps.mask=mh"], repo)
-    # DVC's queue worker runs `dvc` from PATH (README says so): the one command that needs it
-    subprocess.run([dvc, "queue", "start", "--jobs", "1"], cwd=repo, check=True, capture_output=True,
-                   env={**_env(), "PATH": f"{BIN}{os.pathsep}{_env()['PATH']}"})
-    deadline = time.time() + 900
-    while re.search(r"Queued|Running", status := _run([dvc, "queue", "status"], repo)):
-        assert time.time() < deadline, status
-        time.sleep(1)
-    assert "Failed" not in status, status + _run([dvc, "queue", "logs", status.split()[0]], repo, check=False)
+    log = _run([sys.executable, "-m", "stages.tooling.sweep", "-S", "train_night.steps.mask=mh"], repo)
+    assert "[1/1] dvc exp run --temp -S train_night.steps.mask=mh" in log, log[-3000:]
+    assert "Running stage 'train_night@steps-1024'" in log and "Running stage 'train_day" not in log, log[-3000:]
+    # the driver ends with the table; `dvc exp show` gives the same
     table = _run([dvc, "exp", "show", "--md", "--only-changed", "--drop", ".*/"], repo)
     rows = [ln for ln in table.splitlines() if ln.startswith("|") and "---" not in ln]
     header, body = rows[0], rows[1:]
+    assert header in log, log[-3000:]
     assert "train_night.steps.mask" in header and "steps.abs_rel" in header and "/" not in header, table
     column = header.split("|").index(next(c for c in header.split("|") if "train_night.steps.mask" in c))
     values = {ln.split("|")[column].strip() for ln in body}
     assert {"mh", "muc"} <= values, table
     exps = _run([dvc, "exp", "ls", "--name-only"], repo).split()
     assert len(exps) == 1, exps
-    log = _run([dvc, "queue", "logs", exps[0]], repo, check=False)
-    assert "Running stage 'train_night@steps-1024'" in log and "Running stage 'train_day'" not in log, log[-3000:]
     plots = _run([dvc, "plots", "diff", "HEAD", exps[0], "--json"], repo)
     assert "train_night/steps/seed1024/dvclive/plots/metrics" in plots, plots[:2000]
+    assert not _git(repo, "status", "--porcelain", "params.yaml"), "the workspace's params.yaml is untouched"
 
 
 def test_stage_commands_run_without_the_venv_on_path(tmp_path):
