@@ -62,3 +62,19 @@ def test_report_section_reads_the_runs_of_the_metrics_files(tmp_path):
     write_history(runs / "pretrain_sie" / "seed1" / "dvclive", "val/loss", [(50, 0.4), (100, 0.39)])
     text = learning_curves(metrics, runs, tmp_path / "figures")
     assert "figures/curves_sie.png" in text and "| sie | 1024 | val/loss |" in text and "| sie | 1 | val/loss |" in text
+
+
+def test_learning_rate_drops_are_found_and_drawn(tmp_path):
+    live = write_history(tmp_path / "night", "lr/G/depth_pose", [(10, 2e-4), (150, 2e-4), (160, 2e-4), (170, 2e-5)])
+    write_history(live, "lr/D", [(10, 1e-4), (170, 1e-6)])  # not the rate the figure follows
+    assert curves.lr_drops(live) == [(160, pytest.approx(0.1))]
+    warm = write_history(tmp_path / "day", "lr/G", [(10, 1e-5), (20, 5e-4), (400, 5e-4), (410, 5e-5), (450, 5e-5)])
+    assert curves.lr_drops(warm) == [(400, pytest.approx(0.1))]  # the warm-up rise is no drop
+    assert curves.lr_drops(tmp_path / "missing") == []
+    write_history(live, "val/abs_rel", [(80, 0.3), (160, 0.29), (240, 0.28)])
+    write_history(warm, "val/abs_rel", [(200, 0.3), (400, 0.29), (500, 0.28)])
+    fig = curves.draw_curves({"steps": {1024: live}, "day": {None: warm}}, tmp_path / "c.png")
+    ax = fig.axes[0]
+    vertical = sorted(line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":")
+    assert vertical == [160, 400]
+    assert sorted(t.get_text() for t in ax.texts) == ["lr x0.1", "lr x0.1"]

@@ -213,16 +213,19 @@ def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
     assert steps["best"]["metric"] == "abs_rel"
 
 
-def test_matched_day_views_feed_the_day_rendering_and_name_a_split_without_it():
-    import torch
-
+def test_day_matched_validation_feeds_the_day_rendering_and_names_a_split_without_it(data):
+    """data.val_views: day_matched (the day prior's selection): validation items are the matched
+    day renderings of the night split, with its GT; a split without them is refused by name."""
+    from stages.dag.train import build_datasets
     from stages.datasets.schema import SchemaError
-    from stages.dag.train import MatchedDayViews
 
-    night, day = torch.zeros(1, 3, 4, 6), torch.ones(3, 4, 6)
-    views = MatchedDayViews([{"color": night, "day_matched": day, "depth_gt": torch.ones(1, 4, 6)}], "night_val")
-    item = views[0]
-    assert len(views) == 1 and item["color"].shape == (1, 3, 4, 6) and bool((item["color"] == 1).all())
-    assert "depth_gt" in item
-    with pytest.raises(SchemaError, match="day_test has no matched day renderings"):
-        MatchedDayViews([{"color": night}], "day_test")[0]
+    night = cfg({"data": {"val_split": "night_val", "max_val_images": 3}})
+    _, frames = build_datasets(night, data)
+    _, day_views = build_datasets(cfg({"data": {"val_split": "night_val", "max_val_images": 3, "val_views": "day_matched"}}), data)
+    assert len(frames) == len(day_views) == 3
+    for a, b in zip(frames, day_views):
+        assert b["color"].shape == a["color"].shape == (1, *a["day_matched"].shape)
+        assert torch.equal(b["color"][0], a["day_matched"]) and not torch.equal(b["color"], a["color"])
+        assert torch.equal(b["depth_gt"], a["depth_gt"]) and (a["seq"], a["frame"]) == (b["seq"], b["frame"])
+    with pytest.raises(SchemaError, match="views day_matched: sequences .* of split day_test .* have no day_rgb"):
+        build_datasets(cfg({"data": {"val_split": "day_test", "val_views": "day_matched"}}), data)

@@ -96,26 +96,6 @@ class FreshDraws(Dataset):
         return self.dataset[index]
 
 
-class MatchedDayViews(Dataset):
-    """Validation items whose frame 0 is replaced by its matched day rendering (``data.val_views:
-    day_matched``): the same camera, geometry and GT in daylight. Items: as the wrapped
-    dataset's, ``"color"`` (1, 3, H, W) being the day view."""
-
-    def __init__(self, dataset: Dataset, split: str):
-        self.dataset, self.split = dataset, split
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, index: int) -> dict:
-        item = dict(self.dataset[index])
-        if "day_matched" not in item:
-            raise SchemaError(f"data.val_views: day_matched, but split {self.split} has no matched day renderings "
-                              f"(SynthNight writes them for its night splits)")
-        item["color"] = item["day_matched"][None]
-        return item
-
-
 def _check_split(reader: DatasetReader, split: str, why: str) -> None:
     try:
         entries = reader.split(split)
@@ -151,10 +131,11 @@ def build_datasets(cfg: TrainStageConfig, data_dir: str | os.PathLike) -> tuple[
     val = None
     if d.val_split:
         _check_split(reader, d.val_split, f"data.val_split of method {cfg.method}")
-        full = TripletDataset(data_dir, d.val_split, frame_ids=(0,), with_gt=cfg.is_depth, augment=False, **common)
+        # val_views day_matched: the dataset itself reads the matched day renderings (and refuses
+        # a split without them, naming it)
+        full = TripletDataset(data_dir, d.val_split, frame_ids=(0,), with_gt=cfg.is_depth, augment=False,
+                              views=d.val_views, **common)
         val = Subset(full, val_indices(len(full), d.max_val_images))
-        if d.val_views == "day_matched":
-            val = MatchedDayViews(val, d.val_split)
         val.name, val.split = str(data_dir), d.val_split  # type: ignore[attr-defined]  # for messages
     return train, val
 

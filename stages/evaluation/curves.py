@@ -18,6 +18,9 @@ from stages.training.tracking import read_history
 CURVE_METRICS = ("val/abs_rel", "val/loss", "train/loss")
 #: a curve has flattened when its last two validations differ by at most this share
 FLAT_TOLERANCE = 0.02
+#: the learning rate whose drops the figure marks: the depth and pose nets' group of a night run,
+#: else the generator's (the only group of the day prior, the SIE and the denoiser)
+LR_METRICS = ("lr/G/depth_pose", "lr/G")
 
 
 def first_history(live_dir: str | os.PathLike, metrics: tuple[str, ...] = CURVE_METRICS
@@ -31,10 +34,25 @@ def first_history(live_dir: str | os.PathLike, metrics: tuple[str, ...] = CURVE_
     return None
 
 
+def lr_drops(live_dir: str | os.PathLike, metrics: tuple[str, ...] = LR_METRICS) -> list[tuple[int, float]]:
+    """Where the run's learning rate fell (the first of ``metrics`` it logged), as
+    ``[(step, new / old), ...]``: ``step`` is the last logged step at the old rate, which is the
+    schedule's milestone when ``log_every`` divides it (the default profile's); [] when the run
+    logged no rate or the rate never fell (warm-up rises are not drops)."""
+    for metric in metrics:
+        try:
+            history = read_history(live_dir, metric)
+        except FileNotFoundError:
+            continue
+        return [(s0, v1 / v0) for (s0, v0), (_, v1) in zip(history, history[1:]) if 0 < v1 < v0]
+    return []
+
+
 def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.PathLike, title: str = "",
                 metrics: tuple[str, ...] = CURVE_METRICS):
     """One panel: each run's first logged metric of ``metrics`` against the step, one colour
-    per variant and one line per seed (the first seed solid). Saves ``path`` (PNG,
+    per variant and one line per seed (the first seed solid), and a dotted grey line where a
+    run's learning rate fell (:func:`lr_drops`, labelled with the factor). Saves ``path`` (PNG,
     atomically) and returns the figure."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -43,6 +61,7 @@ def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.Path
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     drawn = set()
+    drops: dict[int, set[float]] = {}  # step -> the factors of the runs whose rate fell there
     for i, (variant, by_seed) in enumerate(live_dirs.items()):
         for j, (seed, live) in enumerate(by_seed.items()):
             found = first_history(live, metrics)
@@ -53,6 +72,14 @@ def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.Path
             ax.plot(steps, values, color=f"C{i % 10}", alpha=0.9 if j == 0 else 0.45, marker="o", ms=2.5,
                     label=f"{variant} ({metric})" if j == 0 else None)
             drawn.add(metric)
+            for step, factor in lr_drops(live):
+                drops.setdefault(step, set()).add(round(factor, 3))
+    for step, factors in sorted(drops.items()):
+        ax.axvline(step, color="0.55", ls=":", lw=1.0, zorder=0)
+        # at the foot of the line: the legend takes the top corners
+        ax.annotate("lr x" + "/".join(f"{f:g}" for f in sorted(factors)), (step, 0.0), xycoords=("data", "axes fraction"),
+                    xytext=(2, 2), textcoords="offset points", ha="left", va="bottom", fontsize=7, color="0.3",
+                    bbox={"boxstyle": "square,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.8})
     ax.set_xlabel("step")
     ax.set_ylabel(" / ".join(sorted(drawn)) or "nothing logged")
     if title:

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 from stages.config import ConfigError, build, to_dict
+from stages.datasets.triplets import VIEWS
 from stages.depth.nets import MAX_SCALES
 from stages.enhance.denoiser import DenoiserConfig
 from stages.enhance.sie import SIEConfig
@@ -120,7 +121,7 @@ class DataConfig:
 
     train_split: str = field(default="night_train", metadata={"help": "split the task trains on"})
     train_views: str = field(default="frames", metadata={
-        "choices": ("frames", "day_matched"),
+        "choices": VIEWS,
         "help": "what training feeds the nets: the split's frames, or the matched day renderings of a night "
                 "split's frames (same views, poses and scene, daylight): the oracle row of a night method"})
     val_split: str = field(default="night_val", metadata={"help": "split for model selection ('' = none; never a test split for night methods)"})
@@ -133,7 +134,7 @@ class DataConfig:
     val_gt: str = field(default="auto", metadata={"choices": ("auto", "dense", "sparse"),
                                                   "help": "GT for validation abs_rel (auto: dense when present)"})
     val_views: str = field(default="frames", metadata={
-        "choices": ("frames", "day_matched"),
+        "choices": VIEWS,
         "help": "what validation feeds the net: the split's frames, or (day prior) the matched day renderings of "
                 "a night split's frames (same view and GT, daylight): a day validation set without a test split"})
 

@@ -180,7 +180,9 @@ SPECS: tuple[NotebookSpec, ...] = (
         purpose="One trained night checkpoint (one variant, one seed of the DAG's `seeds` matrix), or "
         "the day prior of one seed as `method` `day` (the frames) or `oracle_day_views` (their matched "
         "day views; stage score_day), under the protocol of section `evaluate`: the 7 standard metrics against dense and sparse "
-        "GT, per exposure region, and image by image so that methods pair frame by frame.",
+        "GT, per exposure region, and image by image so that methods pair frame by frame. A variant named "
+        "`oracle_*` (trained on the matched day views, `data.train_views: day_matched`, e.g. `oracle_md2`) is scored "
+        "on the matched day views too: an oracle row, the ceiling beside the methods, never a method.",
         inputs="the dataset, one `best.pt`, section `evaluate`",
         outputs="`artifacts/scores/<dataset>/<variant>/seed<seed>/{metrics.json,per_image.json,predictions/}`",
         section="evaluate",
