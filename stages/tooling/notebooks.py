@@ -302,7 +302,7 @@ def build_ablation_notebook() -> nbformat.NotebookNode:
             "    bin/run-notebook notebooks/ablation.ipynb artifacts/notebooks/ablation.ipynb \\\n"
             "        -y '{variants: [steps, steps_mh], seeds: [1024, 1]}'\n\n"
             "after `make repro` (it needs the DAG's day prior and SIE). The DVC way to the same "
-            "comparison is a queued sweep (README, Profiles and experiments)."),
+            "comparison is a sweep of DVC experiments (`make sweep`; README, Profiles and experiments)."),
         params,
         nbformat.v4.new_code_cell(
             "from stages.dag.ablation import run\n\n"
