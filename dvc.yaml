@@ -55,6 +55,7 @@ stages:
       - stages/config.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
+      - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
@@ -301,6 +302,7 @@ stages:
       - stages/config.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
+      - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
@@ -336,6 +338,7 @@ stages:
       - stages/config.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
+      - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
@@ -373,6 +376,7 @@ stages:
       - stages/config.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
+      - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
@@ -408,6 +412,7 @@ stages:
       - stages/config.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
+      - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
