@@ -31,7 +31,6 @@ from typing import Sequence
 
 from stages.tooling.repro import dvc_executable
 
-PARAMS_FILE = "params.yaml"
 SHOW = ["exp", "show", "--md", "--only-changed", "--drop", ".*/"]
 
 
@@ -55,6 +54,7 @@ def expand(set_params: Sequence[str]) -> list[list[str]]:
     """
     if not set_params:
         raise SweepError("no -S values: give at least one, e.g. -S 'train_night.steps.mask=mh,none'")
+    from dvc.dependency.param import ParamsDependency
     from dvc.utils.cli_parse import to_path_overrides
     from dvc.utils.hydra import get_hydra_sweeps
 
@@ -65,7 +65,7 @@ def expand(set_params: Sequence[str]) -> list[list[str]]:
         sweeps = get_hydra_sweeps(to_path_overrides(set_params))
     except Exception as exc:  # Hydra's parser and DVC raise their own types; both name the value
         raise SweepError(f"-S {' '.join(map(repr, set_params))}: {exc}") from exc
-    return [[override if path == PARAMS_FILE else f"{path}:{override}"
+    return [[override if path == ParamsDependency.DEFAULT_PARAMS_FILE else f"{path}:{override}"
              for path, overrides in point.items() for override in overrides] for point in sweeps]
 
 
