@@ -8,6 +8,7 @@ from stages.depth.losses import (
     SSIM_C2,
     StaticMask,
     batch_quantile,
+    edge_aware_second_order_smoothness,
     edge_aware_smoothness,
     min_reprojection_loss,
     photometric_error,
@@ -218,3 +219,33 @@ def test_smoothness_exceptions_and_gradcheck():
     disp = (torch.rand(1, 1, 4, 5, dtype=torch.float64) + 0.1).requires_grad_(True)
     img = torch.rand(1, 3, 4, 5, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(edge_aware_smoothness, (disp, img))
+
+
+def test_second_order_smoothness_is_zero_on_planes_and_not_on_kinks():
+    # the inverse depth of any plane is affine in (u, v): a slanted plane costs nothing here,
+    # but first-order smoothness charges its gradient
+    v, u = torch.meshgrid(torch.arange(6.0), torch.arange(8.0), indexing="ij")
+    plane = (0.2 + 0.05 * u + 0.03 * v).view(1, 1, 6, 8)
+    img = torch.rand(1, 3, 6, 8)
+    assert float(edge_aware_second_order_smoothness(plane, img)) == pytest.approx(0.0, abs=1e-6)
+    assert float(edge_aware_smoothness(plane, img)) > 0.01
+    # a kink along x: d = 1, 1, 1, 3, 5 (mean 2.2); |d_xx| = 0, 2, 0 / 2.2 -> mean 2 / 6.6 in x, 0 in y
+    kink = torch.tensor([1.0, 1.0, 1.0, 3.0, 5.0]).view(1, 1, 1, 5).expand(1, 1, 3, 5).contiguous()
+    flat = torch.full((1, 3, 3, 5), 0.5)
+    assert float(edge_aware_second_order_smoothness(kink, flat)) == pytest.approx(2 / 6.6, rel=1e-5)
+    # an image edge of 0.5 between u = 2 and u = 3: the kink's centre (u = 2) sees it on one side
+    edge = flat.clone()
+    edge[..., 3:] = 1.0
+    expected = 2 / 6.6 * float(torch.exp(torch.tensor(-0.25)))
+    assert float(edge_aware_second_order_smoothness(kink, edge)) == pytest.approx(expected, rel=1e-5)
+    assert float(edge_aware_second_order_smoothness(kink, flat, normalise=False)) == pytest.approx(2 / 3, rel=1e-5)
+
+
+def test_second_order_smoothness_exceptions_and_gradcheck():
+    with pytest.raises(ValueError, match="H, W >= 3"):
+        edge_aware_second_order_smoothness(torch.rand(1, 1, 2, 5), torch.rand(1, 3, 2, 5))
+    with pytest.raises(ValueError, match="must share B, H, W"):
+        edge_aware_second_order_smoothness(torch.rand(1, 1, 4, 4), torch.rand(1, 3, 4, 5))
+    disp = (torch.rand(1, 1, 4, 5, dtype=torch.float64) + 0.1).requires_grad_(True)
+    img = torch.rand(1, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(edge_aware_second_order_smoothness, (disp, img))

@@ -108,6 +108,49 @@ def test_smoothness_is_weighted_by_scale():
     assert float(out["smoothness"]) == pytest.approx(float(expected), rel=1e-5)
 
 
+def test_second_order_smoothness_option():
+    target, K, _, eye = _identity_setup()
+    ramp = torch.linspace(0.1, 0.9, 32).view(1, 1, 1, 32).expand(1, 1, 32, 32).contiguous()
+    disps = [ramp, torch.nn.functional.interpolate(ramp, size=(16, 16), mode="area")]
+    first = multiscale_photometric_loss(target, [target.clone()], disps, [eye], K, smoothness=1.0)
+    second = multiscale_photometric_loss(target, [target.clone()], disps, [eye], K, smoothness=1.0,
+                                         smoothness_order=2)
+    assert float(first["smoothness"]) > 1e-3
+    assert float(second["smoothness"]) == pytest.approx(0.0, abs=1e-6)  # a ramp is a plane
+    assert float(second["photometric"]) == float(first["photometric"])
+    with pytest.raises(ValueError, match="smoothness_order"):
+        multiscale_photometric_loss(target, [target.clone()], disps, [eye], K, smoothness_order=3)
+
+
+@pytest.mark.parametrize("resolution", ["full", "per_scale_sfm"])
+def test_out_of_view_terms_lose_the_minimum(resolution):
+    from stages.methods.monodepth2 import OUT_OF_VIEW_ERROR
+
+    torch.manual_seed(0)
+    target, K, disps, eye = _identity_setup()
+    K = K[:, None].expand(1, 2, 3, 3).clone()
+    K[:, 1, :2] /= 2
+    # source 0 is shifted 4 m sideways at a depth of ~1/0.3: most of it lands outside the image;
+    # source 1 is the target itself (identity pose), in view everywhere
+    far = pose_from_axis_angle(torch.zeros(1, 3), torch.tensor([[4.0, 0.0, 0.0]]))
+    noise = torch.rand(1, 3, 32, 32)
+    kwargs = dict(automask=False, smoothness=0.0, resolution=resolution)
+    keep = multiscale_photometric_loss(target, [noise], disps, [far], K, **kwargs)
+    masked = multiscale_photometric_loss(target, [noise], disps, [far], K, mask_out_of_view=True, **kwargs)
+    # one source, every pixel out of view and no identity term: every pixel costs the constant
+    assert float(masked["photometric"]) == pytest.approx(OUT_OF_VIEW_ERROR)
+    assert float(keep["photometric"]) < 1.0
+    # with an in-view second source, the masked loss is that source's alone
+    both = multiscale_photometric_loss(target, [noise, target.clone()], disps, [far, eye], K,
+                                       mask_out_of_view=True, **kwargs)
+    alone = multiscale_photometric_loss(target, [target.clone()], disps, [eye], K, **kwargs)
+    assert float(both["photometric"]) == pytest.approx(float(alone["photometric"]), rel=1e-6)
+    # in view everywhere (identity pose): the option changes nothing
+    same = [multiscale_photometric_loss(target, [noise], disps, [eye], K, mask_out_of_view=m, **kwargs)
+            for m in (False, True)]
+    assert float(same[0]["photometric"]) == float(same[1]["photometric"])
+
+
 def test_photometric_loss_gradcheck():
     torch.manual_seed(0)
     target = torch.rand(1, 3, 8, 8, dtype=torch.float64)

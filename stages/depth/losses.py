@@ -317,3 +317,40 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, normalise: bo
     iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
     return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
 
+
+def edge_aware_second_order_smoothness(disp: torch.Tensor, image: torch.Tensor, normalise: bool = True) -> torch.Tensor:
+    """Edge-aware second-order smoothness of a disparity map (SfMLearner's order, edge-aware).
+
+    ``mean|d_xx d| * w_x + mean|d_yy d| * w_y`` with ``d_xx d = d(u-1) - 2 d(u) + d(u+1)`` and
+    ``w_x = exp(-(|d_x I|(u-1/2) + |d_x I|(u+1/2)) / 2)`` (the channel-mean image gradients on
+    both sides of the centre pixel), likewise in y. Why second order: the inverse depth of a
+    plane is an affine function of the pixel coordinates, so this term is 0 on every plane,
+    slanted ones included (the road, facades and car sides seen obliquely), while the
+    first-order term (:func:`edge_aware_smoothness`) pulls them towards constant disparity,
+    i.e. towards fronto-parallel planes; it decides where the photometric loss is flat
+    (textureless surfaces, docs/diagnostics.md section 17).
+
+    Args:
+        disp: (B, 1, H, W) disparity (> 0), H, W >= 3.
+        image: (B, C, H, W) image in [0, 1] at the same resolution.
+        normalise: divide ``disp`` by its per-image mean (+1e-7) first.
+
+    Returns:
+        scalar loss >= 0; 0 for any disparity affine in (u, v).
+    """
+    if disp.dim() != 4 or disp.shape[1] != 1 or image.dim() != 4 or disp.shape[-2:] != image.shape[-2:] \
+            or disp.shape[0] != image.shape[0] or min(disp.shape[-2:]) < 3:
+        raise ValueError(
+            f"edge_aware_second_order_smoothness: disp (B, 1, H, W) and image (B, C, H, W) must share B, H, W "
+            f"(H, W >= 3); got {tuple(disp.shape)} and {tuple(image.shape)}"
+        )
+    if normalise:
+        disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
+    dxx = (disp[..., :, :-2] - 2 * disp[..., :, 1:-1] + disp[..., :, 2:]).abs()
+    dyy = (disp[..., :-2, :] - 2 * disp[..., 1:-1, :] + disp[..., 2:, :]).abs()
+    ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, keepdim=True)
+    iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
+    wx = torch.exp(-0.5 * (ix[..., :, :-1] + ix[..., :, 1:]))
+    wy = torch.exp(-0.5 * (iy[..., :-1, :] + iy[..., 1:, :]))
+    return (dxx * wx).mean() + (dyy * wy).mean()
+

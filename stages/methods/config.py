@@ -46,6 +46,8 @@ from stages.training import TrainConfig
 #: ``loss.photometric_resolution``: where the photometric terms of scale s are computed
 #: (stages/methods/monodepth2.py, multiscale_photometric_loss).
 PHOTOMETRIC_RESOLUTIONS = ("full", "per_scale", "per_scale_grid", "per_scale_sfm")
+#: edge-aware smoothness of the first (Monodepth2) or the second differences of the disparity
+SMOOTHNESS_ORDERS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,12 @@ class LossConfig:
 
     ssim_alpha: float = field(default=0.85, metadata={"min": 0, "max": 1, "help": "SSIM share of the photometric error"})
     smoothness: float = field(default=1e-3, metadata={"min": 0, "help": "edge-aware smoothness weight (divided by 2^s)"})
+    smoothness_order: int = field(default=1, metadata={
+        "choices": SMOOTHNESS_ORDERS,
+        "help": "edge-aware smoothness of the disparity's first (Monodepth2) or second differences (0 on planes)"})
+    mask_out_of_view: bool = field(default=False, metadata={
+        "help": "warped terms sampling outside their source lose the per-pixel minimum (Monodepth2: compared "
+                "with the repeated border)"})
     automask: bool = field(default=True, metadata={"help": "Monodepth2 identity automasking"})
     photometric_resolution: str = field(default="full", metadata={
         "choices": PHOTOMETRIC_RESOLUTIONS,

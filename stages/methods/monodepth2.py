@@ -29,16 +29,25 @@ from torch import nn
 
 from stages.depth.geometry import (batched_matrix, pose_from_axis_angle, stride_grid_downsample, stride_grid_factor,
                                    stride_grid_intrinsics, warp)
-from stages.depth.losses import StaticMask, edge_aware_smoothness, min_reprojection_loss, photometric_error
+from stages.depth.losses import (StaticMask, edge_aware_second_order_smoothness, edge_aware_smoothness,
+                                 min_reprojection_loss, photometric_error)
 from stages.config import ConfigError
 from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError, aggregate, evaluate_image
 from stages.methods.checkpoints import PathLike, load_denoiser, resolve_checkpoint
 from stages.methods.common import (build_denoiser, build_depth_net, build_pose_net, depth_prediction, frame0_input,
                                    frames_of, preprocess)
-from stages.methods.config import PHOTOMETRIC_RESOLUTIONS, TrainStageConfig, task_hparams
+from stages.methods.config import PHOTOMETRIC_RESOLUTIONS, SMOOTHNESS_ORDERS, TrainStageConfig, task_hparams
 from stages.methods.registry import register
 from stages.training import CheckpointError, TaskBase, load_weights
+
+
+#: The photometric error given to a warped term that samples outside its source image when
+#: ``loss.mask_out_of_view`` is on: above any photometric error (those are <= 1 + 1e-3 for
+#: frames in [0, 1]) and any identity term, so such a term loses every per-pixel minimum it is
+#: not alone in. Where every term of a pixel is out of view (automask off), the pixel adds
+#: this constant to the loss without a gradient.
+OUT_OF_VIEW_ERROR = 2.0
 
 
 def pose_pairs(target: torch.Tensor, sources: Sequence[torch.Tensor], frame_ids: Sequence[int]) -> torch.Tensor:
@@ -70,7 +79,7 @@ def poses_from_output(axisangle: torch.Tensor, translation: torch.Tensor,
 
 
 def _photometric_terms(target: torch.Tensor, src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor,
-                       K: torch.Tensor, n: int, alpha: float, automask: bool
+                       K: torch.Tensor, n: int, alpha: float, automask: bool, mask_out_of_view: bool = False
                        ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The per-pixel errors of G depth maps at the target's size, in one warp and one
     :func:`photometric_error` call: on a CPU the step is bound by per-op overhead on small
@@ -81,6 +90,10 @@ def _photometric_terms(target: torch.Tensor, src: torch.Tensor, depth: torch.Ten
         target: (B, 3, h, w) frame 0; src: (N*B, 3, h, w) the N sources, source-major.
         depth: (G*B, 1, h, w) metres, G maps stacked scale-major.
         T: (N*B, 4, 4) ``T_target_to_source``; K: (B, 3, 3) intrinsics at (h, w), pixels.
+        mask_out_of_view: a warped term whose point lands outside the source image (or behind
+            its camera) becomes :data:`OUT_OF_VIEW_ERROR`, larger than any photometric error, so
+            it never wins the per-pixel minimum over another term and carries no gradient
+            (otherwise it compares the border pixels that grid_sample repeats).
 
     Returns:
         reprojection (G*B, N, h, w) and identity (G*B, N, h, w), the latter None without
@@ -91,12 +104,15 @@ def _photometric_terms(target: torch.Tensor, src: torch.Tensor, depth: torch.Ten
     inv_K = torch.linalg.inv(K.float()).to(target.dtype)
     # stacking order on the batch dim: map (scale), then source, then batch item
     depth = depth.view(g, 1, b, 1, h, w).expand(g, n, b, 1, h, w).reshape(g * n * b, 1, h, w)
-    warped, _ = warp(src.repeat(g, 1, 1, 1), depth, T.repeat(g, 1, 1), K.repeat(n * g, 1, 1),
-                     padding="border", inv_K=inv_K.repeat(n * g, 1, 1))
+    warped, valid = warp(src.repeat(g, 1, 1, 1), depth, T.repeat(g, 1, 1), K.repeat(n * g, 1, 1),
+                         padding="border", inv_K=inv_K.repeat(n * g, 1, 1))
     pred = torch.cat([warped, src]) if automask else warped  # identity terms last, once
     groups = g + 1 if automask else g
     pe = photometric_error(pred, target, alpha).view(groups, n, b, h, w).transpose(1, 2)  # (groups, B, N, h, w)
     reprojection = pe[:g].reshape(g * b, n, h, w)
+    if mask_out_of_view:
+        inside = valid.view(g, n, b, h, w).transpose(1, 2).reshape(g * b, n, h, w) > 0
+        reprojection = torch.where(inside, reprojection, reprojection.new_tensor(OUT_OF_VIEW_ERROR))
     identity = pe[g:].expand(g, b, n, h, w).reshape(g * b, n, h, w) if automask else None
     return reprojection, identity
 
@@ -116,6 +132,8 @@ def multiscale_photometric_loss(
     pixel_weight: torch.Tensor | None = None,
     identity_mask: torch.Tensor | None = None,
     resolution: str = "full",
+    smoothness_order: int = 1,
+    mask_out_of_view: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Monodepth2's self-supervised objective over all scales (see the module docstring).
 
@@ -147,6 +165,11 @@ def multiscale_photometric_loss(
             (2^s - 1) / 2 full pixels). In the per-scale modes the pixel weight is
             downsampled like the frames and the static mask by picking pixels.
             docs/diagnostics.md section 7 compares the four.
+        smoothness_order: 1, Monodepth2's first-order edge-aware smoothness; 2, its second-order
+            form (:func:`~stages.depth.losses.edge_aware_second_order_smoothness`, 0 on planes).
+        mask_out_of_view: warped terms that sample outside their source lose the per-pixel
+            minimum (:func:`_photometric_terms`); False (Monodepth2, the release) compares them
+            with the repeated border pixels.
 
     Returns:
         "loss" (scalar, the mean over scales of photometric + weighted smoothness),
@@ -169,8 +192,12 @@ def multiscale_photometric_loss(
         raise ValueError("multiscale_photometric_loss: resolution per_scale needs K per scale, (B, S, 3, 3)")
     T = torch.cat([batched_matrix(p, b, (4, 4), f"poses[{i}]") for i, p in enumerate(poses)])  # (N*B, 4, 4)
     src = torch.cat(list(sources))  # (N*B, 3, H, W)
+    if smoothness_order not in SMOOTHNESS_ORDERS:
+        raise ValueError(f"multiscale_photometric_loss: smoothness_order must be one of {SMOOTHNESS_ORDERS}, "
+                         f"got {smoothness_order!r}")
+    smooth = edge_aware_smoothness if smoothness_order == 1 else edge_aware_second_order_smoothness
     terms = dict(n=n, alpha=alpha, automask=automask, min_depth=min_depth, max_depth=max_depth,
-                 pixel_weight=pixel_weight, identity_mask=identity_mask)
+                 pixel_weight=pixel_weight, identity_mask=identity_mask, mask_out_of_view=mask_out_of_view)
     K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")  # (B, 3, 3) at (H, W)
     if resolution == "full":
         photo, auto = _full_size_photometric(target, src, disps, T, K0, **terms)
@@ -179,7 +206,7 @@ def multiscale_photometric_loss(
     smooth_sum = target.new_zeros(())
     for s, disp in enumerate(disps):
         down = _downsampler(resolution, (h, w), disp.shape[-2:])
-        smooth_sum = smooth_sum + smoothness / (2 ** s) * edge_aware_smoothness(disp, down(target))
+        smooth_sum = smooth_sum + smoothness / (2 ** s) * smooth(disp, down(target))
     return {"loss": photo + smooth_sum / n_scales, "photometric": photo.detach(),
             "smoothness": smooth_sum.detach() / n_scales, "automask": auto.mean().detach()}
 
@@ -204,7 +231,8 @@ def _downsampler(resolution: str, full_size: tuple[int, int], size: tuple[int, i
 def _full_size_photometric(target: torch.Tensor, src: torch.Tensor, disps: Sequence[torch.Tensor], T: torch.Tensor,
                            K0: torch.Tensor, *, n: int, alpha: float, automask: bool, min_depth: float,
                            max_depth: float, pixel_weight: torch.Tensor | None,
-                           identity_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+                           identity_mask: torch.Tensor | None, mask_out_of_view: bool
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """Monodepth2's photometric term: every disparity upsampled (bilinear) to the frames' (H, W)
     and all S scales warped in one :func:`_photometric_terms` call with K0 (B, 3, 3).
 
@@ -215,7 +243,7 @@ def _full_size_photometric(target: torch.Tensor, src: torch.Tensor, disps: Seque
     depth = torch.cat([disp_to_depth(d if d.shape[-2:] == (h, w) else
                                      F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
                                      min_depth, max_depth) for d in disps])  # (S*B, 1, H, W)
-    reprojection, identity = _photometric_terms(target, src, depth, T, K0, n, alpha, automask)
+    reprojection, identity = _photometric_terms(target, src, depth, T, K0, n, alpha, automask, mask_out_of_view)
 
     def stacked(m: torch.Tensor | None) -> torch.Tensor | None:
         return None if m is None else m.repeat(n_scales, 1, 1, 1)
@@ -229,7 +257,8 @@ def _full_size_photometric(target: torch.Tensor, src: torch.Tensor, disps: Seque
 def _per_scale_photometric(target: torch.Tensor, src: torch.Tensor, disps: Sequence[torch.Tensor], T: torch.Tensor,
                            K: torch.Tensor, K0: torch.Tensor, resolution: str, *, n: int, alpha: float, automask: bool,
                            min_depth: float, max_depth: float, pixel_weight: torch.Tensor | None,
-                           identity_mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+                           identity_mask: torch.Tensor | None, mask_out_of_view: bool
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """The photometric term of each scale at its disparity's size (``per_scale`` with K[:, s],
     the grid modes with K0, (B, 3, 3) at full size, on the stride grid; :func:`_downsampler` resizes the frames,
     the pixel weight and the static mask). Returns what :func:`_full_size_photometric` does."""
@@ -243,7 +272,7 @@ def _per_scale_photometric(target: torch.Tensor, src: torch.Tensor, disps: Seque
         else:  # per_scale_grid, per_scale_sfm
             Ks = stride_grid_intrinsics(K0, stride_grid_factor((h, w), size))
         rep, ident = _photometric_terms(down(target), down(src), disp_to_depth(disp, min_depth, max_depth),
-                                        T, Ks, n, alpha, automask)
+                                        T, Ks, n, alpha, automask, mask_out_of_view)
         photo_s, auto_s = min_reprojection_loss(
             rep, ident, None if pixel_weight is None else down(pixel_weight),
             None if identity_mask is None else down(identity_mask, mask=True))
@@ -453,7 +482,8 @@ class Monodepth2Task(TaskBase):
             alpha=loss.ssim_alpha, smoothness=loss.smoothness, automask=loss.automask,
             min_depth=self.cfg.model.min_depth, max_depth=self.cfg.model.max_depth,
             pixel_weight=self.pixel_weight(prep), identity_mask=identity_mask,
-            resolution=loss.photometric_resolution)
+            resolution=loss.photometric_resolution, smoothness_order=loss.smoothness_order,
+            mask_out_of_view=loss.mask_out_of_view)
         out["disps"] = disps  # type: ignore[assignment]
         if identity_mask is not None:
             out["static_share"] = identity_mask.mean().detach()
