@@ -295,6 +295,76 @@ def test_validation_does_not_change_the_training_trajectory(tmp_path):
         assert torch.equal(v, states(b)[k]), k
 
 
+# ----------------------------------------------------------------------------- weight average
+
+def test_ema_decay_warms_up_to_its_target():
+    from stages.training.engine import ema_decay_at
+
+    assert ema_decay_at(0.99, 1) == pytest.approx(0.1)
+    assert ema_decay_at(0.99, 11) == pytest.approx(11 / 20)
+    assert ema_decay_at(0.99, 10_000) == 0.99
+
+
+def test_weight_average_known_values_and_swap_restores_bit_for_bit():
+    from stages.training.engine import WeightAverage
+
+    net = nn.Sequential(nn.Linear(2, 2), nn.BatchNorm1d(2))
+    with torch.no_grad():
+        net[0].weight.fill_(1.0)
+    ema = WeightAverage({"net": net}, 0.5)
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+    with torch.no_grad():
+        net[0].weight.fill_(3.0)
+    net[1].num_batches_tracked.fill_(7)
+    ema.update()  # decay min(0.5, 1 / 10) = 0.1: 0.1 * 1 + 0.9 * 3
+    assert torch.allclose(ema.shadow["net"]["0.weight"], torch.full((2, 2), 2.8))
+    assert int(ema.shadow["net"]["1.num_batches_tracked"]) == 7  # integer buffers are copied
+    assert torch.equal(ema.shadow["net"]["0.bias"], start["0.bias"])  # unchanged parameters stay
+    trained = {k: v.clone() for k, v in net.state_dict().items()}
+    with ema.swapped_in():
+        assert torch.allclose(net[0].weight, torch.full((2, 2), 2.8))
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, trained[k]), k
+    with pytest.raises(ValueError, match="ema decay"):
+        WeightAverage({"net": net}, 1.0)
+
+
+def test_ema_best_checkpoint_holds_the_averaged_weights_and_resume_is_exact(tmp_path):
+    cfg = make_cfg(val_every=2, ckpt_every=4, ema_decay=0.9)
+    val = ToyData(4, name="toy_val")
+    full = new_task(dropout=0.0)
+    Trainer(full, cfg, tmp_path / "full", ToyData(), val, logger="none", progress=False).fit()
+    last = load_checkpoint(tmp_path / "full/checkpoints/last.pt")
+    assert last["ema"]["updates"] == 8 and set(last["ema"]["shadow"]) == {"gen", "disc"}  # not the frozen teacher
+    # last.pt keeps both: the trained weights (to go on training) and their average
+    assert not torch.equal(last["modules"]["gen"]["0.weight"], last["ema"]["shadow"]["gen"]["0.weight"])
+    # one validation, at the end: best.pt is the average at that step, not the trained weights
+    Trainer(new_task(dropout=0.0), make_cfg(max_steps=4, val_every=4, ema_decay=0.9), tmp_path / "once",
+            ToyData(), val, logger="none", progress=False).fit()
+    once_best = load_checkpoint(tmp_path / "once/checkpoints/best.pt")
+    once_last = load_checkpoint(tmp_path / "once/checkpoints/last.pt")
+    assert once_best["step"] == 4
+    for n in ("gen", "disc"):
+        for k, v in once_last["ema"]["shadow"][n].items():
+            assert torch.equal(once_best["modules"][n][k], v), (n, k)
+    assert not torch.equal(once_best["modules"]["gen"]["0.weight"], once_last["modules"]["gen"]["0.weight"])
+
+    killed = new_task(dropout=0.0, crash_at=6)
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        Trainer(killed, cfg, tmp_path / "split", ToyData(), val, logger="none", progress=False).fit()
+    resumed = new_task(dropout=0.0)
+    Trainer(resumed, cfg, tmp_path / "split", ToyData(), val, resume=True, logger="none", progress=False).fit()
+    split = load_checkpoint(tmp_path / "split/checkpoints/last.pt")
+    for n in ("gen", "disc"):
+        for k, v in last["ema"]["shadow"][n].items():
+            assert torch.equal(split["ema"]["shadow"][n][k], v), (n, k)
+    assert split["best"] == last["best"]
+    # a run with another ema_decay (here none) cannot resume it: the continuation would differ
+    with pytest.raises(CheckpointError, match="ema_decay"):
+        Trainer(new_task(dropout=0.0), make_cfg(val_every=2, ckpt_every=4, max_steps=10), tmp_path / "split",
+                ToyData(), val, resume=True, logger="none", progress=False).fit()
+
+
 # ----------------------------------------------------------------------------- schedules, config
 
 def test_lr_factor_known_values():

@@ -133,11 +133,13 @@ class TrainConfig:
     deterministic: bool = field(default=True, metadata={"help": "deterministic torch algorithms"})
     max_bad_steps: int = field(default=5, metadata={"gt": 0, "help": "consecutive non-finite steps "
                                                     "before failing"})
+    ema_decay: float = field(default=0.0, metadata={"min": 0, "max": 0.9999, "help": "exponential moving "
+                             "average of the trained weights, validated and saved as best.pt; 0 = off"})
 
     # keys whose change would make a resumed run differ from an uninterrupted one
     RESUME_KEYS: ClassVar[tuple[str, ...]] = (
         "seed", "batch_size", "optimizer", "lr", "weight_decay", "betas", "schedule", "step_at",
-        "gamma", "warmup_steps", "min_lr_ratio", "grad_clip", "amp")
+        "gamma", "warmup_steps", "min_lr_ratio", "grad_clip", "amp", "ema_decay")
 
     def validate(self, section: str) -> None:
         if list(self.step_at) != sorted(set(self.step_at)):
@@ -171,6 +173,77 @@ def lr_factor(cfg: TrainConfig, step: int) -> float:
         progress = min(max((step - cfg.warmup_steps) / span, 0.0), 1.0)
         f = cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
     return warm * f
+
+
+def ema_decay_at(decay: float, updates: int) -> float:
+    """The EMA's decay for its ``updates``-th update (1-based): ``min(decay, (1 + t) / (10 + t))``
+    with t = updates - 1, the warm-up of TensorFlow's ExponentialMovingAverage with
+    num_updates, so the first averages follow the net instead of its random start."""
+    t = updates - 1
+    return min(decay, (1.0 + t) / (10.0 + t))
+
+
+class WeightAverage:
+    """An exponential moving average of modules' weights (parameters and floating buffers such
+    as BatchNorm's running statistics; integer buffers are copied).
+
+    After each optimiser step, ``shadow = d * shadow + (1 - d) * current`` with
+    d = :func:`ema_decay_at`. Why: at the default budget the depth nets' validation AbsRel
+    jumps by up to 0.09 between validations 50 steps apart (docs/diagnostics.md section 19);
+    the average of the iterates is a smoother, usually better, point than any one of them.
+
+    Args:
+        modules: {name: module} to average (the trained ones).
+        decay: the target decay in (0, 1).
+    """
+
+    def __init__(self, modules: Mapping[str, nn.Module], decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"ema decay must be in (0, 1), got {decay!r}")
+        self.modules, self.decay, self.updates = dict(modules), float(decay), 0
+        self.shadow = {n: {k: v.detach().clone() for k, v in m.state_dict().items()}
+                       for n, m in self.modules.items()}
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.updates += 1
+        weight = 1.0 - ema_decay_at(self.decay, self.updates)
+        for name, m in self.modules.items():
+            shadow = self.shadow[name]
+            floats, currents = [], []
+            for k, v in m.state_dict().items():
+                if v.is_floating_point():
+                    floats.append(shadow[k])
+                    currents.append(v.detach())
+                else:
+                    shadow[k].copy_(v)
+            if floats:
+                torch._foreach_lerp_(floats, currents, weight)
+
+    @contextlib.contextmanager
+    def swapped_in(self):
+        """Run the block with the averaged weights loaded into the modules, then put the
+        trained weights back (bit for bit)."""
+        saved = {n: {k: v.detach().clone() for k, v in m.state_dict().items()} for n, m in self.modules.items()}
+        try:
+            for n, m in self.modules.items():
+                m.load_state_dict(self.shadow[n])
+            yield
+        finally:
+            for n, m in self.modules.items():
+                m.load_state_dict(saved[n])
+
+    def state_dict(self) -> dict:
+        return {"updates": self.updates, "shadow": self.shadow}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if set(state["shadow"]) != set(self.shadow):
+            raise CheckpointError(f"the checkpoint's weight average covers {sorted(state['shadow'])}, "
+                                  f"this run trains {sorted(self.shadow)}")
+        self.updates = int(state["updates"])
+        for n, tensors in state["shadow"].items():
+            for k, v in tensors.items():
+                self.shadow[n][k].copy_(v)
 
 
 def seed_everything(seed: int) -> None:
@@ -428,17 +501,19 @@ class Trainer:
                 self.task.bind(self.modules)
                 loader = build_eval_loader(self.val_dataset, self.cfg.val_batch_size or self.cfg.batch_size,
                                            self.cfg.num_workers, self.cfg.seed, self.collate_fn)
+                average = self.ema.swapped_in() if self.ema is not None else contextlib.nullcontext()
                 try:
-                    with torch.no_grad():
+                    with torch.no_grad(), average:
                         metrics = self.task.validate(to_device(b, self.device) for b in loader)
+                        if metrics is not None:
+                            metrics = {k: float(v) for k, v in metrics.items()}
+                            # inside the swap: with an average, best.pt holds the weights validated
+                            self._update_best(metrics, step)
                 finally:
                     self.task.bind(self.nets)
                     self._train_mode()
             np.random.set_state(np_state)
             random.setstate(py_state)
-            if metrics is not None:
-                metrics = {k: float(v) for k, v in metrics.items()}
-                self._update_best(metrics, step)
         dist_utils.barrier()
         return metrics
 
@@ -482,6 +557,7 @@ class Trainer:
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None,
                 "ranks": rank_states, "log_window": self.window, "best": self.best,
                 "bad_steps_total": self.bad_total,
+                "ema": self.ema.state_dict() if self.ema is not None else None,
                 "config": to_dict(self.cfg), "task": self.task.hparams(),
                 "world_size": self.info.world_size})
         dist_utils.barrier()
@@ -506,6 +582,11 @@ class Trainer:
         self.bad_total = int(state.get("bad_steps_total", 0))
         self.window = state.get("log_window") or {"sums": {}, "count": 0}
         self.best = state.get("best")
+        if self.ema is not None:
+            if not state.get("ema"):
+                raise CheckpointError(f"cannot resume from {path}: it has no weight average (ema_decay "
+                                      f"{self.cfg.ema_decay} here)")
+            self.ema.load_state_dict(state["ema"])
         log.info("resumed from %s at step %d", path, state["step"])
         return int(state["step"])
 
@@ -556,6 +637,9 @@ class Trainer:
         self.bad_streak, self.bad_total = 0, 0
         self.window: dict = {"sums": {}, "count": 0}
         self.best: dict | None = None
+        trained = {n: m for n, m in self.modules.items()
+                   if n not in self.frozen and any(p.requires_grad for p in m.parameters())}
+        self.ema = WeightAverage(trained, cfg.ema_decay) if cfg.ema_decay > 0 and trained else None
 
         ckpt = self._resolve_resume()
         if ckpt is not None:
@@ -608,6 +692,8 @@ class Trainer:
                 done = step + 1
                 if ok:
                     self.bad_streak = 0
+                    if self.ema is not None:
+                        self.ema.update()
                     for k, v in values.items():
                         self.window["sums"][k] = self.window["sums"].get(k, 0.0) + v
                     self.window["count"] += 1
