@@ -145,6 +145,8 @@ train_common:
     init_depth: 1.5
     disc_width: 0.5
     pool_size: 50
+  # smoothness_order 2 (second-order smoothness, 0 on planes) and mask_out_of_view (warped samples outside
+  # the source lose the minimum) did not pass section 7's rule on three day-prior seeds (section 19).
   # photometric_resolution per_scale_sfm: each scale's loss on the frames area-downsampled to its
   # disparity, K divided by 2^s (SfMLearner's and Monodepth's convention), not Monodepth2's
   # full-size upsampling; 0.8x the step time. Three seeds of train_day against `full`: day_test
@@ -153,7 +155,8 @@ train_common:
   # (per_scale_grid) did not pass (docs/diagnostics.md section 7). The paper profiles keep `full`.
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9, mask_p: 5.0,
     mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, photometric_resolution: per_scale_sfm,
-    mask_lb_floor: 0.92, mh_low: 20.0, mh_high: 200.0, static_mask: false}
+    mask_lb_floor: 0.92, mh_low: 20.0, mh_high: 200.0, static_mask: false, smoothness_order: 1,
+    mask_out_of_view: false}
   data:
     height: 64
     width: 192
@@ -183,11 +186,12 @@ train_common:
   # quarter) holding at least two validations, so that its last validations measure a settled net
   # rather than one noisy iterate: at a constant lr the night runs' validation AbsRel moved by 2-23%
   # (median 7%) between checkpoints 40 steps apart (docs/diagnostics.md section 14). Night runs: 160
-  # steps, x0.1 at 120; the day prior x0.1 at 400 of 500 (its first 400 steps as before)
+  # steps, x0.1 at 120; the day prior x0.1 at 400 of 500 (its first 400 steps as before).
+  # ema_decay 0: an average of the weights (0.99) left the day prior where it was (section 19).
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: step, max_steps: 160, device: auto,
     deterministic: true, ckpt_every: 40, val_every: 20, log_every: 10, optimizer: adam, weight_decay: 0.0,
     betas: [0.9, 0.999], step_at: [120], gamma: 0.1, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
-    amp: false, max_bad_steps: 5}
+    amp: false, max_bad_steps: 5, ema_decay: 0.0}
 train_day:
   method: md2
   init: scratch
