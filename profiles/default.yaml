@@ -160,6 +160,7 @@ train_common:
   data:
     height: 64
     width: 192
+    # two more sources (-2, +2) made the day prior worse on three seeds (docs/diagnostics.md section 20)
     frame_ids: [0, -1, 1]
     augment: false
     # 0 = every night_val frame (100): best.pt of a night run is picked on all of them, not on 24,
@@ -187,7 +188,8 @@ train_common:
   # rather than one noisy iterate: at a constant lr the night runs' validation AbsRel moved by 2-23%
   # (median 7%) between checkpoints 40 steps apart (docs/diagnostics.md section 14). Night runs: 160
   # steps, x0.1 at 120; the day prior x0.1 at 400 of 500 (its first 400 steps as before).
-  # ema_decay 0: an average of the weights (0.99) left the day prior where it was (section 19).
+  # ema_decay 0: an average of the weights (0.99) left the day prior where it was (section 19) and
+  # made RNW's night runs worse on night_test while flattening their curves (section 20).
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: step, max_steps: 160, device: auto,
     deterministic: true, ckpt_every: 40, val_every: 20, log_every: 10, optimizer: adam, weight_decay: 0.0,
     betas: [0.9, 0.999], step_at: [120], gamma: 0.1, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
