@@ -18,6 +18,10 @@ candidate against the same baseline scores only the candidate (use another ``<ou
 retraining a run in place). The decision rule of docs/diagnostics.md section 7 reads off the
 printed table: adopt when day_test improves with an interval that excludes zero and the day
 views of night_test are not significantly worse.
+
+Any training output folder works, not only train_day's: for two arms of a night method (e.g.
+``train_night --variant rnw`` with and without an option, docs/diagnostics.md section 20) the
+last row, night_test's night frames, is the night method's own test.
 """
 from __future__ import annotations
 
