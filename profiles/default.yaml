@@ -162,6 +162,8 @@ train_common:
     width: 192
     # two more sources (-2, +2) made the day prior worse on three seeds (docs/diagnostics.md section 20)
     frame_ids: [0, -1, 1]
+    # augment (flip + colour jitter) for the day prior: -0.021 [-0.040, +0.004] on day_test over six
+    # seeds, not significant; the protocol of its next test is in docs/diagnostics.md section 20
     augment: false
     # 0 = every night_val frame (100): best.pt of a night run is picked on all of them, not on 24,
     # whose noise was as large as the differences between methods (docs/diagnostics.md section 11)
