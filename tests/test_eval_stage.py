@@ -134,7 +134,8 @@ def test_per_image_rows_pair_and_seeds_average(tmp_path):
     avg = mean_over_seeds([one, two])
     r1, r2, r = one["night_test"]["dense"], two["night_test"]["dense"], avg["night_test"]["dense"]
     assert avg["seeds"] == [1, 2] and np.isclose(r["abs_rel"], (r1["abs_rel"] + r2["abs_rel"]) / 2)
-    assert np.isclose(r["seed_std"]["abs_rel"], abs(r1["abs_rel"] - r2["abs_rel"]) / 2)
+    # the sample std (ddof 1) of two values is their distance over sqrt(2)
+    assert np.isclose(r["seed_std"]["abs_rel"], abs(r1["abs_rel"] - r2["abs_rel"]) / np.sqrt(2))
     top = headline({"far": avg}, "night_test", "dense")["night_test"]["dense"]["far"]
     assert set(top) == {"abs_rel", "abs_rel_std", "a1"}
 

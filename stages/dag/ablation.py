@@ -21,11 +21,10 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import numpy as np
-
 from stages import io
 from stages.config import ConfigError, read_params
 from stages.evaluation.curves import draw_curves
+from stages.evaluation.statistics import seed_summary
 from stages.tooling.pipeline import check_top_level, day_checkpoint, load_stage_config, run_stage, sie_checkpoint
 
 
@@ -103,7 +102,8 @@ def run(
 
 
 def ablation_table(runs: Mapping[str, Mapping[int, Mapping[str, Any]]], metrics: Sequence[str] = ("abs_rel", "rmse", "a1")) -> str:
-    """Markdown: one row per variant, mean ± std over its seeds (ddof 0) of ``metrics`` on
+    """Markdown: one row per variant, mean ± sample std over its seeds (ddof 1,
+    :func:`~stages.evaluation.statistics.seed_summary`) of ``metrics`` on
     every (split, GT kind) the runs scored; ``runs`` is variant -> seed -> score metrics.json."""
     first = next(iter(next(iter(runs.values())).values()))
     blocks = [(split, kind) for split, v in first.items() if isinstance(v, Mapping) and split != "skipped" for kind in v]
@@ -114,8 +114,7 @@ def ablation_table(runs: Mapping[str, Mapping[int, Mapping[str, Any]]], metrics:
         for variant, by_seed in runs.items():
             cells = []
             for m in metrics:
-                vals = np.array([r[split][kind][m] for r in by_seed.values()], dtype=np.float64)
-                cells.append(f"{vals.mean():.3f} ± {vals.std():.3f}" if len(vals) > 1 else f"{vals.mean():.3f}")
+                cells.append(seed_summary([r[split][kind][m] for r in by_seed.values()]).format())
             out.append(f"| {variant} | {len(by_seed)} | " + " | ".join(cells) + " |\n")
         out.append("\n")
     return "".join(out)

@@ -35,8 +35,8 @@ Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
 where ``<result>`` is :func:`stages.evaluation.protocol.evaluate_predictions`'s dict (the 7
 metrics, median-ratio statistics, per-region figures and the protocol record). For a variant
 every number of ``<result>`` is the mean over its seeds and ``<result>["seed_std"]`` holds the
-standard deviation over seeds (population, ddof = 0) of the 7 metrics. The current report reads
-these files unchanged.
+sample standard deviation over seeds (ddof 1, :func:`stages.evaluation.statistics.seed_summary`;
+0.0 for one seed) of the 7 metrics. The current report reads these files unchanged.
 
 ``per_image.json`` (one run, or one row of ``per_image/``)::
 
@@ -57,7 +57,8 @@ experiments with it)::
     {"<first split>": {"<first GT kind>": {"day": {"abs_rel", "a1"},
                                           "<variant>": {"abs_rel", "abs_rel_std", "a1"}}}}
 
-``abs_rel_std`` is the standard deviation over seeds (present with two seeds or more).
+``abs_rel_std`` is the sample standard deviation over seeds (ddof 1; present with two seeds or
+more).
 
 The day prior is also scored on the matched day renderings of the night frames, as the row
 ``oracle_day_views`` (kind "oracle"). A night variant named ``oracle_*`` (``oracle_md2`` in the
@@ -90,6 +91,7 @@ from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
+from stages.evaluation.statistics import seed_summary
 from stages.tooling.pipeline import DAY_PRIOR, ORACLE_DAY_VIEWS, ORACLE_PREFIX, seeds_of, trained_checkpoints
 
 METHOD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
@@ -346,8 +348,8 @@ def score(
 
 def mean_over_seeds(runs: Sequence[Mapping[str, Any]]) -> dict:
     """One variant's ``<method>.json`` from its runs' ``metrics.json`` (same splits and GT
-    kinds): every number of each ``<result>`` averaged over the runs, ``seed_std`` (ddof 0) of
-    the 7 metrics, other values from the first run; a region scored in only some runs keeps the
+    kinds): every number of each ``<result>`` averaged over the runs, ``seed_std`` (the sample
+    std, ddof 1, of :func:`~stages.evaluation.statistics.seed_summary`) of the 7 metrics, other values from the first run; a region scored in only some runs keeps the
     runs that have it (its ``None`` figures stay ``None`` when no run has them).
 
     Raises:
@@ -380,7 +382,7 @@ def mean_over_seeds(runs: Sequence[Mapping[str, Any]]) -> dict:
             results = [r[split][kind] for r in runs]
             merged = mean(results)
             merged["protocol"] = dict(results[0]["protocol"])
-            merged["seed_std"] = {m: float(np.std([r[m] for r in results])) for m in METRIC_NAMES}
+            merged["seed_std"] = {m: seed_summary([r[m] for r in results]).std for m in METRIC_NAMES}
             out[split][kind] = merged
     if "skipped" in first:
         out["skipped"] = dict(first["skipped"])

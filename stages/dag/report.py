@@ -214,6 +214,8 @@ def run(
              "(one depth everywhere: the ceiling). A method worth reporting sits between them.\n"]
     parts.append(f"## Depth on {cfg.split}, {cfg.gt_kind} GT (Table I)\n")
     parts.append(rep.protocol_summary(metrics, cfg.split, cfg.gt_kind))
+    parts.append("Rows trained with several seeds show mean ± sample standard deviation (ddof 1) over "
+                 "their seeds.\n\n")
     parts.append(rep.metrics_table(metrics, cfg.split, cfg.gt_kind, order))
     parts.append(f"\n## Headroom on {cfg.split}: the night penalty and the share of it each method recovers\n")
     parts.append("Oracle rows see the matched day rendering of every night frame (same camera, geometry and GT, "

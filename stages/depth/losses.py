@@ -288,6 +288,15 @@ class StaticMask(nn.Module):
         return static_mask(source, target, self.threshold)
 
 
+def _image_gradients(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Channel-mean absolute image differences of neighbouring pixels, the edge weights' input
+    of both smoothness terms: ``(|d_x I|, |d_y I|)`` of shapes (B, 1, H, W-1) and (B, 1, H-1, W)
+    for an image (B, C, H, W)."""
+    ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, keepdim=True)
+    iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
+    return ix, iy
+
+
 def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, normalise: bool = True) -> torch.Tensor:
     """Edge-aware first-order smoothness of a disparity map.
 
@@ -313,8 +322,7 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor, normalise: bo
         disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
     dx = (disp[..., :, :-1] - disp[..., :, 1:]).abs()
     dy = (disp[..., :-1, :] - disp[..., 1:, :]).abs()
-    ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, keepdim=True)
-    iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
+    ix, iy = _image_gradients(image)
     return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
 
 
@@ -348,8 +356,7 @@ def edge_aware_second_order_smoothness(disp: torch.Tensor, image: torch.Tensor, 
         disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
     dxx = (disp[..., :, :-2] - 2 * disp[..., :, 1:-1] + disp[..., :, 2:]).abs()
     dyy = (disp[..., :-2, :] - 2 * disp[..., 1:-1, :] + disp[..., 2:, :]).abs()
-    ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, keepdim=True)
-    iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
+    ix, iy = _image_gradients(image)
     wx = torch.exp(-0.5 * (ix[..., :, :-1] + ix[..., :, 1:]))
     wy = torch.exp(-0.5 * (iy[..., :-1, :] + iy[..., 1:, :]))
     return (dxx * wx).mean() + (dyy * wy).mean()

@@ -105,8 +105,8 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
 
 
 def metric_cell(result: Mapping, key: str, seeds: int = 1) -> str:
-    """``"0.123"``, or ``"0.123 ± 0.004"`` (mean ± std over seeds) for a variant trained with
-    several seeds (``result["seed_std"]``, written by the evaluate stage)."""
+    """``"0.123"``, or ``"0.123 ± 0.004"`` (mean ± sample std over seeds, ddof 1) for a variant
+    trained with several seeds (``result["seed_std"]``, written by the evaluate stage)."""
     std = (result.get("seed_std") or {}).get(key)
     return fmt(result.get(key)) if std is None or seeds < 2 else f"{fmt(result.get(key))} ± {fmt(std)}"
 
