@@ -310,6 +310,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
@@ -346,6 +347,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
@@ -384,6 +386,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
@@ -420,6 +423,7 @@ stages:
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods

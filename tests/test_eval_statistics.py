@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from stages.evaluation.statistics import align_images, compare_methods, gap_closed, paired_bootstrap, seed_summary
+from stages.evaluation.statistics import (align_images, compare_methods, gap_closed, paired_bootstrap, seed_summary,
+                                         seed_t_interval)
 
 
 def test_seed_summary_mean_and_sample_std():
@@ -137,3 +138,36 @@ def test_sequence_differences_show_a_gain_that_one_scene_carries():
     assert np.allclose([v for _, v in d.sequences], [-0.1, 0.01, 0.01])
     assert d.format_sequences() == "A lower in 1 of 3: -0.100, +0.010, +0.010"
     assert paired_bootstrap(a, b).format_sequences() == "-"
+
+
+def test_seed_t_interval_is_wider_than_the_bootstrap_with_three_seeds():
+    rng = np.random.default_rng(3)
+    base = rng.uniform(0.1, 0.6, size=200)
+    # the difference is +0.01, +0.02, +0.03 in the three seeds (paired), images add little noise
+    a = np.stack([base + shift + rng.normal(0, 0.001, 200) for shift in (0.01, 0.02, 0.03)])
+    b = np.stack([base + rng.normal(0, 0.001, 200) for _ in range(3)])
+    d = (a - b).mean(axis=1)
+    low, high = seed_t_interval(a, b)
+    half = 4.302653 * d.std(ddof=1) / np.sqrt(3)  # t_{0.975, 2} = 4.302653
+    assert (low, high) == pytest.approx((d.mean() - half, d.mean() + half))
+    boot = paired_bootstrap(a, b, paired_seeds=True)
+    assert boot.significant and boot.difference == pytest.approx(d.mean())
+    assert low < 0 < high  # the seed-level interval does not call three seeds certain
+    assert (high - low) > 2.5 * (boot.high - boot.low)
+    with pytest.raises(ValueError, match="two or more paired seeds"):
+        seed_t_interval(a[:1], b[:1])
+    with pytest.raises(ValueError, match="same seeds and images"):
+        seed_t_interval(a, b[:2])
+    with pytest.raises(ValueError, match="seed_t_interval: a has non-finite"):
+        seed_t_interval(np.full((2, 3), np.nan), np.zeros((2, 3)))
+
+
+def test_compare_methods_gives_the_seed_t_interval_only_for_paired_seeds():
+    images = {f"s/{i:03d}": 0.2 + 0.01 * i for i in range(20)}
+    shifted = {seed: {k: v + shift for k, v in images.items()} for seed, shift in (("1", 0.01), ("2", 0.03))}
+    runs = {"a": shifted, "b": {"1": images, "2": images}, "c": {"7": images, "8": images}}
+    (_, _, paired), (_, _, unpaired) = compare_methods(runs, [("a", "b"), ("a", "c")])
+    assert paired.paired_seeds and paired.seed_t is not None
+    assert paired.seed_t[0] < 0.02 < paired.seed_t[1]
+    assert paired.format_seed_t().endswith("not significant")  # two seeds: t_{0.975, 1} = 12.7
+    assert not unpaired.paired_seeds and unpaired.seed_t is None and unpaired.format_seed_t() == "-"

@@ -100,13 +100,14 @@ def test_seed_spread_headroom_and_significance_tables():
 
     per_image = {"md2": runs(0.05, [1, 2]), "steps": runs(0.0, [1, 2]), "day": {"method": "day", "night_test": {}}}
     sig = rep.significance_table(per_image, "night_test", "dense", [("steps", "md2"), ("rnw", "md2")])
-    assert "| steps - md2 | -0.050 [-0.050, -0.050] | 2 | 2 | 40 | A lower in 1 of 1: -0.050 |" in sig
+    assert "| steps - md2 | -0.050 [-0.050, -0.050] | [-0.050, -0.050] | 2 | 2 | 40 | A lower in 1 of 1: -0.050 |" in sig
     assert "rnw" not in sig
     assert "No per-image" in rep.significance_table(per_image, "day_test", "dense", [("steps", "md2")])
     abl = rep.ablation_table(metrics, per_image, "night_test", "dense",
                              [("MD2", "md2"), ("missing", "steps_mh"), ("STEPS", "steps")]).splitlines()
-    assert abl[2] == "| MD2 | md2 | 0.300 | - | - |"
-    assert abl[3] == "| STEPS | steps | 0.200 ± 0.010 | -0.050 [-0.050, -0.050] | A lower in 1 of 1: -0.050 |"
+    assert abl[2] == "| MD2 | md2 | 0.300 | - | - | - |"
+    assert abl[3] == ("| STEPS | steps | 0.200 ± 0.010 | -0.050 [-0.050, -0.050] | [-0.050, -0.050] | "
+                      "A lower in 1 of 1: -0.050 |")
 
 
 def test_region_significance_table_pairs_each_region_on_its_images():
@@ -122,10 +123,11 @@ def test_region_significance_table_pairs_each_region_on_its_images():
     per_image = {"rnw": runs(0.04, [1, 2]), "steps": runs(0.0, [1, 2])}
     table = rep.region_significance_table(per_image, "night_test", "dense", [("steps", "rnw"), ("steps", "steps_nomask")])
     # under-exposed GT only in the even frames, i.e. in sequences s0 and s2
-    assert "| steps - rnw | under | -0.040 [-0.040, -0.040] | 20 | A lower in 2 of 2: -0.040, -0.040 |" in table
-    assert ("| steps - rnw | normal | +0.000 [+0.000, +0.000] not significant | 40 | "
+    assert ("| steps - rnw | under | -0.040 [-0.040, -0.040] | [-0.040, -0.040] | 20 | "
+            "A lower in 2 of 2: -0.040, -0.040 |") in table
+    assert ("| steps - rnw | normal | +0.000 [+0.000, +0.000] not significant | [+0.000, +0.000] not significant | 40 | "
             "A lower in 0 of 4: +0.000, +0.000, +0.000, +0.000 |") in table
-    assert "over" not in table and "steps_nomask" not in table
+    assert "| over |" not in table and "steps_nomask" not in table
     assert "No per-image region" in rep.region_significance_table(per_image, "night_test", "dense", [("rnw", "md2")])
 
 

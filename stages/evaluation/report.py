@@ -153,8 +153,8 @@ def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor:
 def ablation_table(metrics: Mapping[str, dict], per_image: Mapping[str, Mapping], split: str, gt_kind: str,
                    steps: Sequence[tuple[str, str]], key: str = "abs_rel") -> str:
     """Table II shape: each ablation step (label, variant) with its mean ± std over seeds, the
-    paired bootstrap interval of its difference to the previous present step, and that
-    difference per sequence (:meth:`PairedDifference.format_sequences`)."""
+    paired bootstrap interval of its difference to the previous present step, the t interval
+    over the paired seeds, and that difference per sequence (:meth:`PairedDifference.format_sequences`)."""
     runs = seeded_runs(per_image, split, gt_kind, key)
     rows, previous = [], None
     for label, variant in steps:
@@ -162,13 +162,14 @@ def ablation_table(metrics: Mapping[str, dict], per_image: Mapping[str, Mapping]
         if r is None:
             continue
         found = compare_methods(runs, [(variant, previous)]) if previous is not None else []
-        change, per_sequence = (found[0][2].format(), found[0][2].format_sequences()) if found else ("-", "-")
-        rows.append([label, variant, metric_cell(r, key, _seeds(metrics[variant])), change, per_sequence])
+        d = found[0][2] if found else None
+        change, seed_t, per_sequence = (d.format(), d.format_seed_t(), d.format_sequences()) if d else ("-", "-", "-")
+        rows.append([label, variant, metric_cell(r, key, _seeds(metrics[variant])), change, seed_t, per_sequence])
         previous = variant
     if not rows:
         return f"_None of the ablation variants was scored on {split} / {gt_kind} GT._\n"
     return markdown_table(["Step", "Variant", METRIC_HEADERS[key], "change to the row above [95% interval]",
-                           "change per sequence"], rows)
+                           "t over the seeds [95%]", "change per sequence"], rows)
 
 
 def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key: str = "abs_rel"
@@ -193,14 +194,15 @@ def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key:
 def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,
                        pairs: Sequence[Sequence[str]], key: str = "abs_rel") -> str:
     """Paired bootstrap 95% intervals of ``key`` differences A - B over images and seeds
-    (:func:`stages.evaluation.statistics.compare_methods`) for the ``pairs`` present."""
+    (:func:`stages.evaluation.statistics.compare_methods`) for the ``pairs`` present, beside
+    the Student-t interval over the paired seeds' differences (``seed_t``; "-" without it)."""
     found = compare_methods(seeded_runs(per_image, split, gt_kind, key), [tuple(p) for p in pairs])
     if not found:
         return f"_No per-image results of the compared variants on {split} / {gt_kind} GT._\n"
-    rows = [[f"{a} - {b}", d.format(), str(d.seeds_a), str(d.seeds_b), str(d.images), d.format_sequences()]
-            for a, b, d in found]
-    return markdown_table([f"{METRIC_HEADERS[key]} difference", "mean [95% interval]", "seeds A", "seeds B", "images",
-                           "per sequence"], rows)
+    rows = [[f"{a} - {b}", d.format(), d.format_seed_t(), str(d.seeds_a), str(d.seeds_b), str(d.images),
+             d.format_sequences()] for a, b, d in found]
+    return markdown_table([f"{METRIC_HEADERS[key]} difference", "mean [95% interval]", "t over the seeds [95%]",
+                           "seeds A", "seeds B", "images", "per sequence"], rows)
 
 
 def dense_sparse_table(metrics: Mapping[str, dict], split: str, order: Sequence[str] = ()) -> str:
@@ -241,17 +243,17 @@ def region_significance_table(per_image: Mapping[str, Mapping], split: str, gt_k
     """Where a method's gain sits (the paper's Fig. 5 as intervals): for each pair (A, B)
     present and each exposure region, the mean per-image difference of the region's ``key``,
     A - B, with its paired bootstrap 95% interval over the images in which the region has GT
-    and over seeds, and the difference per sequence."""
+    and over seeds, the t interval over the paired seeds, and the difference per sequence."""
     by_region = {region: seeded_runs(per_image, split, gt_kind, f"regions.{region}.{key}") for region in REGIONS}
     rows = []
     for a, b in (tuple(p) for p in pairs):
         for region in REGIONS:
             for _, _, d in compare_methods(by_region[region], [(a, b)]):
-                rows.append([f"{a} - {b}", region, d.format(), str(d.images), d.format_sequences()])
+                rows.append([f"{a} - {b}", region, d.format(), d.format_seed_t(), str(d.images), d.format_sequences()])
     if not rows:
         return f"_No per-image region results of the compared variants on {split} / {gt_kind} GT._\n"
-    return markdown_table([f"{METRIC_HEADERS[key]} difference", "region", "mean [95% interval]", "images",
-                           "per sequence"], rows)
+    return markdown_table([f"{METRIC_HEADERS[key]} difference", "region", "mean [95% interval]",
+                           "t over the seeds [95%]", "images", "per sequence"], rows)
 
 
 def enhancement_table(enhancement: Mapping) -> str:

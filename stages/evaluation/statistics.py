@@ -18,6 +18,15 @@ images)``. The percentile interval of those replicates is reported; a difference
 contains 0 is "not significant". With one seed per method the interval is over images only (and
 says so).
 
+Why a second, seed-level interval beside it: with three seeds the bootstrap's seed level is too
+narrow. Resampling three values with replacement gives their mean a spread of sqrt(2/3) of its
+standard error, and the percentile interval takes normal-like quantiles where a mean of three
+values needs Student's t with 2 degrees of freedom (4.30 instead of 1.96 standard errors). For
+methods trained with the same seeds, :func:`seed_t_interval` averages each seed's per-image
+differences and gives the t interval of the mean of those S seed-level differences: the seed is
+the unit of replication, and the images, averaged within a seed, enter only through it
+(docs/diagnostics.md section 21 simulates both intervals' coverage on SynthNight's variances).
+
 Arrays are (S, N): S seeds (rows) by N images (columns, in the same image order for both
 methods); values are per-image metrics such as AbsRel (dimensionless, lower is better).
 """
@@ -27,6 +36,7 @@ from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
+from scipy import stats
 
 #: bootstrap replicates and the seed of their generator (fixed: the report is deterministic)
 N_BOOTSTRAP = 2000
@@ -87,6 +97,8 @@ class PairedDifference:
     sequences: tuple[tuple[str, float], ...] = ()
     #: the seeds were resampled in pairs (both methods ran the same seeds)
     paired_seeds: bool = False
+    #: :func:`seed_t_interval` of the same difference (paired seeds, two or more), else None
+    seed_t: tuple[float, float] | None = None
 
     @property
     def significant(self) -> bool:
@@ -98,6 +110,15 @@ class PairedDifference:
         text = f"{self.difference:+.{decimals}f} [{self.low:+.{decimals}f}, {self.high:+.{decimals}f}]"
         return text if self.significant else text + " not significant"
 
+    def format_seed_t(self, decimals: int = 3) -> str:
+        """``"[-0.034, +0.035] not significant"`` (the seed-level t interval, marked like
+        :meth:`format`), or ``"-"`` when there is none (one seed, or unpaired seeds)."""
+        if self.seed_t is None:
+            return "-"
+        low, high = self.seed_t
+        text = f"[{low:+.{decimals}f}, {high:+.{decimals}f}]"
+        return text if low > 0.0 or high < 0.0 else text + " not significant"
+
     def format_sequences(self, decimals: int = 3) -> str:
         """``"A lower in 3 of 4: -0.021, -0.010, +0.004, -0.015"`` (the per-sequence
         differences), or ``"-"`` when they are not known."""
@@ -108,14 +129,14 @@ class PairedDifference:
         return f"A lower in {lower} of {len(self.sequences)}: {values}"
 
 
-def _as_seed_image_matrix(values, name: str) -> np.ndarray:
+def _as_seed_image_matrix(values, name: str, caller: str = "paired_bootstrap") -> np.ndarray:
     a = np.asarray(values, dtype=np.float64)
     if a.ndim == 1:
         a = a[None, :]
     if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
-        raise ValueError(f"paired_bootstrap: {name} must be (seeds, images), got shape {a.shape}")
+        raise ValueError(f"{caller}: {name} must be (seeds, images), got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"paired_bootstrap: {name} has non-finite values")
+        raise ValueError(f"{caller}: {name} has non-finite values")
     return a
 
 
@@ -162,6 +183,37 @@ def paired_bootstrap(a, b, *, level: float = 0.95, n_boot: int = N_BOOTSTRAP,
     low, high = np.quantile(diffs, [tail, 1.0 - tail])
     return PairedDifference(float(a.mean() - b.mean()), float(low), float(high), level,
                             a.shape[0], b.shape[0], n, paired_seeds=paired_seeds)
+
+
+def seed_t_interval(a, b, *, level: float = 0.95) -> tuple[float, float]:
+    """Student-t interval of ``mean(a) - mean(b)`` over paired seeds.
+
+    Each seed's difference is the mean over images of its per-image differences, d_s =
+    mean_i(a[s, i] - b[s, i]); the interval is mean(d) +- t_{(1 + level) / 2, S - 1} *
+    std(d, ddof 1) / sqrt(S). Its centre equals :func:`paired_bootstrap`'s observed difference.
+
+    Args:
+        a, b: (S, N) per-image values of methods A and B, row k of both from the same seed,
+            columns the same images; S >= 2.
+        level: coverage, in (0, 1).
+
+    Returns:
+        (low, high), in the metric's units.
+
+    Raises:
+        ValueError: shapes that do not pair, fewer than two seeds, a non-finite value, a bad level.
+    """
+    a = _as_seed_image_matrix(a, "a", "seed_t_interval")
+    b = _as_seed_image_matrix(b, "b", "seed_t_interval")
+    if a.shape != b.shape:
+        raise ValueError(f"seed_t_interval: a {a.shape} and b {b.shape} must be the same seeds and images")
+    if a.shape[0] < 2:
+        raise ValueError(f"seed_t_interval: needs two or more paired seeds, got {a.shape[0]}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"seed_t_interval: level must be in (0, 1), got {level}")
+    d = (a - b).mean(axis=1)
+    half = float(stats.t.ppf((1.0 + level) / 2.0, d.size - 1)) * float(d.std(ddof=1)) / np.sqrt(d.size)
+    return float(d.mean() - half), float(d.mean() + half)
 
 
 def align_images(per_image: Mapping[str, Mapping[str, float]], keys: Sequence[str] | None = None
@@ -233,7 +285,8 @@ def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs
 
     Returns:
         (A, B, difference) for every pair present, on the images all seeds of both share;
-        the seeds are paired when A and B ran the same seed names (one chain per seed).
+        the seeds are paired when A and B ran the same seed names (one chain per seed), and
+        then the difference also carries :func:`seed_t_interval` (``seed_t``).
     """
     out = []
     for a, b in pairs:
@@ -246,7 +299,8 @@ def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs
         # with paired seeds, B's rows in A's seed order
         _, mb = align_images({k: runs[b][k] for k in runs[a]} if paired else runs[b], keys)
         found = paired_bootstrap(ma, mb, paired_seeds=paired, **bootstrap)
-        out.append((a, b, replace(found, sequences=sequence_differences(ma, mb, keys))))
+        seed_t = seed_t_interval(ma, mb, level=found.level) if paired else None
+        out.append((a, b, replace(found, sequences=sequence_differences(ma, mb, keys), seed_t=seed_t)))
     return out
 
 
