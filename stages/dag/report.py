@@ -234,10 +234,13 @@ def run(
                  "The frames of a sequence are consecutive views of one scene, not independent samples, so "
                  "the interval is optimistic when a split has few sequences: the last column gives the "
                  "difference in each sequence (mean over its frames and the seeds), to show whether it "
-                 "holds scene by scene. With few seeds the bootstrap's interval is too narrow (three values "
-                 "resampled with replacement, normal-like quantiles where a mean of three needs Student's t): "
-                 "the column `t over the seeds` is the t interval of the mean of the per-seed differences "
-                 "(images averaged within each seed; methods with the same seeds only), the stricter test.\n\n")
+                 "holds scene by scene. With few seeds the bootstrap's seed level is too narrow (three values "
+                 "resampled with replacement, normal-like quantiles where a mean of three needs Student's t). "
+                 "The column `t over the seeds` is the t interval of the mean of the per-seed differences "
+                 "(images averaged within each seed; methods with the same seeds only): it takes the seeds as "
+                 "the sample and these test images as given. A difference that both intervals exclude from 0 "
+                 "holds on both counts (scripts/seed_interval_coverage.py measures how often each covers a "
+                 "zero difference on null benchmarks shaped like this run).\n\n")
     per_image = rep.load_per_image(metrics_dir)
     parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons))
     parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")

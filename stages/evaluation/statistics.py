@@ -24,8 +24,10 @@ standard error, and the percentile interval takes normal-like quantiles where a 
 values needs Student's t with 2 degrees of freedom (4.30 instead of 1.96 standard errors). For
 methods trained with the same seeds, :func:`seed_t_interval` averages each seed's per-image
 differences and gives the t interval of the mean of those S seed-level differences: the seed is
-the unit of replication, and the images, averaged within a seed, enter only through it
-(docs/diagnostics.md section 21 simulates both intervals' coverage on SynthNight's variances).
+the unit of replication and the test images are taken as given (their sampling error shared by
+all seeds is not in it, which is the bootstrap's image level). Neither interval holds its 95%
+on both counts; docs/diagnostics.md section 21 simulates their coverage on SynthNight's
+variances (scripts/seed_interval_coverage.py).
 
 Arrays are (S, N): S seeds (rows) by N images (columns, in the same image order for both
 methods); values are per-image metrics such as AbsRel (dimensionless, lower is better).
