@@ -15,8 +15,9 @@ with ``--seeds`` seeds (default: as many as the runs have), the images j resampl
 observed ones and the residual rows R taken from the observed seeds in turn. Each synthetic
 benchmark gets both intervals at 95%; the printed coverage is the share that contains 0 (a
 correct 95% interval covers 95% of the time; the share that excludes 0 is the rate of
-false "significant" differences). The seed effect is the variance that decides it: the
-images, averaged within a seed, add little.
+false "significant" differences). Each trial draws new images as well as new seed effects, so
+the t interval, which takes the test images as given, covers less where the seed-level spread
+is small beside the images' sampling error, and the bootstrap covers less where it is large.
 
     .venv/bin/python scripts/seed_interval_coverage.py artifacts/metrics/synthnight steps rnw
     .venv/bin/python scripts/seed_interval_coverage.py artifacts/metrics/synthnight steps rnw --seeds 6
