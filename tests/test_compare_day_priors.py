@@ -2,22 +2,18 @@
 written scores and the errors that name what is wrong."""
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "compare_day_priors.py"
+from fixtures_scripts import load_script
 
 
 @pytest.fixture(scope="module")
 def compare():
-    spec = importlib.util.spec_from_file_location("compare_day_priors", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("compare_day_priors")
 
 
 def _write_scores(out: Path, arm: str, k: int, offset: float) -> None:

@@ -1,20 +1,16 @@
 """scripts/seed_interval_coverage.py: the null benchmarks it draws and the coverage it prints."""
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "seed_interval_coverage.py"
+from fixtures_scripts import load_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("seed_interval_coverage", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("seed_interval_coverage")
 
 
 def write_per_image(folder: Path, method: str, values: np.ndarray, seeds) -> None:
