@@ -36,7 +36,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stages.evaluation.report import load_per_image, seeded_runs  # noqa: E402
-from stages.evaluation.statistics import align_images, paired_bootstrap, seed_t_interval  # noqa: E402
+from stages.evaluation.statistics import paired_bootstrap, seed_image_matrices, seed_t_interval  # noqa: E402
 
 
 def paired_differences(metrics_dir: Path, a: str, b: str, split: str = "night_test", gt_kind: str = "dense",
@@ -53,11 +53,10 @@ def paired_differences(metrics_dir: Path, a: str, b: str, split: str = "night_te
         if m not in runs:
             raise ValueError(f"{metrics_dir}/per_image/{m}.json: no seeded per-image {key} on {split} / {gt_kind}"
                              f" (methods with seeds there: {sorted(runs)})")
-    if set(runs[a]) != set(runs[b]):
-        raise ValueError(f"{a} ran seeds {sorted(runs[a])} and {b} {sorted(runs[b])}: they must be the same seeds")
-    keys, _ = align_images({**runs[a], **{f"b{k}": v for k, v in runs[b].items()}})
-    _, ma = align_images(runs[a], keys)
-    _, mb = align_images({k: runs[b][k] for k in runs[a]}, keys)
+    _, ma, mb, paired = seed_image_matrices(runs[a], runs[b])
+    if not paired:
+        raise ValueError(f"{a} ran seeds {sorted(runs[a])} and {b} {sorted(runs[b])}: they must be the same seeds"
+                         " (two or more)")
     return ma - mb
 
 

@@ -104,22 +104,19 @@ class PairedDifference:
 
     @property
     def significant(self) -> bool:
-        return self.low > 0.0 or self.high < 0.0
+        return _excludes_zero(self.low, self.high)
 
     def format(self, decimals: int = 3) -> str:
         """``"+0.012 [+0.004, +0.020]"`` followed by ``" not significant"`` when the interval
         contains 0."""
-        text = f"{self.difference:+.{decimals}f} [{self.low:+.{decimals}f}, {self.high:+.{decimals}f}]"
-        return text if self.significant else text + " not significant"
+        return f"{self.difference:+.{decimals}f} " + _interval_text(self.low, self.high, decimals)
 
     def format_seed_t(self, decimals: int = 3) -> str:
         """``"[-0.034, +0.035] not significant"`` (the seed-level t interval, marked like
         :meth:`format`), or ``"-"`` when there is none (one seed, or unpaired seeds)."""
         if self.seed_t is None:
             return "-"
-        low, high = self.seed_t
-        text = f"[{low:+.{decimals}f}, {high:+.{decimals}f}]"
-        return text if low > 0.0 or high < 0.0 else text + " not significant"
+        return _interval_text(*self.seed_t, decimals)
 
     def format_sequences(self, decimals: int = 3) -> str:
         """``"A lower in 3 of 4: -0.021, -0.010, +0.004, -0.015"`` (the per-sequence
@@ -129,6 +126,16 @@ class PairedDifference:
         lower = sum(d < 0 for _, d in self.sequences)
         values = ", ".join(f"{d:+.{decimals}f}" for _, d in self.sequences)
         return f"A lower in {lower} of {len(self.sequences)}: {values}"
+
+
+def _excludes_zero(low: float, high: float) -> bool:
+    return low > 0.0 or high < 0.0
+
+
+def _interval_text(low: float, high: float, decimals: int) -> str:
+    """``"[-0.010, +0.020] not significant"``: an interval, marked when it contains 0."""
+    text = f"[{low:+.{decimals}f}, {high:+.{decimals}f}]"
+    return text if _excludes_zero(low, high) else text + " not significant"
 
 
 def _as_seed_image_matrix(values, name: str, caller: str = "paired_bootstrap") -> np.ndarray:
@@ -294,16 +301,29 @@ def compare_methods(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs
     for a, b in pairs:
         if a not in runs or b not in runs:
             continue
-        keys, _ = align_images({**{f"a{k}": v for k, v in runs[a].items()},
-                                **{f"b{k}": v for k, v in runs[b].items()}})
-        paired = len(runs[a]) > 1 and set(runs[a]) == set(runs[b])
-        _, ma = align_images(runs[a], keys)
-        # with paired seeds, B's rows in A's seed order
-        _, mb = align_images({k: runs[b][k] for k in runs[a]} if paired else runs[b], keys)
+        keys, ma, mb, paired = seed_image_matrices(runs[a], runs[b])
         found = paired_bootstrap(ma, mb, paired_seeds=paired, **bootstrap)
         seed_t = seed_t_interval(ma, mb, level=found.level) if paired else None
         out.append((a, b, replace(found, sequences=sequence_differences(ma, mb, keys), seed_t=seed_t)))
     return out
+
+
+def seed_image_matrices(a: Mapping[str, Mapping[str, float]], b: Mapping[str, Mapping[str, float]]
+                        ) -> tuple[list[str], np.ndarray, np.ndarray, bool]:
+    """Two methods' per-image values on the images every seed of both scored.
+
+    Args:
+        a, b: seed name -> {image key -> value} of methods A and B (:func:`per_image_values`).
+
+    Returns:
+        (image keys, (S_a, N) values of A, (S_b, N) values of B, paired): ``paired`` when both
+        ran the same two or more seed names, and then B's rows are in A's seed order.
+    """
+    keys, _ = align_images({**{f"a{k}": v for k, v in a.items()}, **{f"b{k}": v for k, v in b.items()}})
+    paired = len(a) > 1 and set(a) == set(b)
+    _, ma = align_images(a, keys)
+    _, mb = align_images({k: b[k] for k in a} if paired else b, keys)
+    return keys, ma, mb, paired
 
 
 def sequence_differences(a: np.ndarray, b: np.ndarray, keys: Sequence[str]) -> tuple[tuple[str, float], ...]:
