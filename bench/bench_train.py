@@ -18,7 +18,7 @@ stay comparable.
     .venv/bin/python bench/bench_train.py                     # CPU, 2 threads, default profile
     .venv/bin/python bench/bench_train.py --device cuda       # on a GPU when available
     .venv/bin/python bench/bench_train.py --height 64 --width 192 --batch 8
-    .venv/bin/python bench/bench_train.py --variants md2,steps --before --op-profile 25
+    .venv/bin/python bench/bench_train.py --variants md2,steps --before --set loss.photometric_resolution=full
     .venv/bin/python bench/bench_train.py --profile profiles/paper_nuscenes.yaml --height 96 --width 320 \
         --batch 4 --variants steps --set sie.train_frames=all          # issue 9's paper-size step
 
@@ -30,7 +30,9 @@ matmul baseline was 126 GFLOP/s (compare shares, not times).
 
 ``--before`` also times each variant with the photometric objective as it was before the
 batched implementation (``tests/test_depth_loss_reference.py``: the per-scale, per-source
-loops and kornia's box_blur SSIM), so the speed-up is a ratio within one run.
+loops and kornia's box_blur SSIM), so the speed-up is a ratio within one run. That code has the
+full-size loss only: with the default profile (``per_scale_sfm``) add ``--set
+loss.photometric_resolution=full``. bench/bench_before_after.py times a whole earlier commit instead.
 ``--op-profile N`` prints torch.profiler's top-N ops by CPU time (with input shapes and FLOPs)
 of one step per variant; ``--profile`` is the params profile, as in every bench script.
 """
@@ -179,6 +181,18 @@ def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
     return 2 * n**3 / best / 1e9
 
 
+def pre_batching_mismatch(resolution: str, smoothness_order: int, mask_out_of_view: bool) -> str | None:
+    """Why the pre-batching objective cannot stand in for this loss config, or None if it can.
+
+    That code (tests/test_depth_loss_reference.py) is the full-size, first-order objective as it
+    was before the batching; the options added since have no pre-batching version."""
+    if (resolution, smoothness_order, mask_out_of_view) == ("full", 1, False):
+        return None
+    return ("--before: the pre-batching objective has only loss.photometric_resolution=full, loss.smoothness_order=1 "
+            f"and loss.mask_out_of_view=false; this config has {resolution}, {smoothness_order}, {mask_out_of_view} "
+            "(e.g. add --set loss.photometric_resolution=full)")
+
+
 @contextlib.contextmanager
 def reference_objective(enabled: bool):
     """Swap in the pre-batching photometric objective (tests/test_depth_loss_reference.py)."""
@@ -186,8 +200,17 @@ def reference_objective(enabled: bool):
         yield
         return
     from test_depth_loss_reference import reference_loss
+
+    def pre_batching_loss(target, sources, disps, poses, K, *, resolution="full", smoothness_order=1,
+                          mask_out_of_view=False, **kwargs):
+        problem = pre_batching_mismatch(resolution, smoothness_order, mask_out_of_view)
+        if problem:
+            raise ValueError(problem)
+        full_size_K = K[:, 0] if K.ndim == 4 else K  # the dataset's per-scale K: scale 0 is the full size
+        return reference_loss(target, sources, disps, poses, full_size_K, **kwargs)
+
     saved = md2_module.multiscale_photometric_loss
-    md2_module.multiscale_photometric_loss = reference_loss
+    md2_module.multiscale_photometric_loss = pre_batching_loss
     try:
         yield
     finally:
@@ -265,8 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     peak_before = matmul_gflops()
     print(f"  fp32 matmul 2048^2 before: {peak_before:.0f} GFLOP/s", flush=True)
     rows = []
-    for variant in args.variants.split(","):
-        cfg = variant_config(params, variant, args)
+    configs = {variant: variant_config(params, variant, args) for variant in args.variants.split(",")}
+    if args.before:
+        for variant, cfg in configs.items():
+            problem = variant not in STAGE_SECTIONS and pre_batching_mismatch(
+                cfg.loss.photometric_resolution, cfg.loss.smoothness_order, cfg.loss.mask_out_of_view)
+            if problem:
+                parser.error(f"{variant}: {problem}")
+    for variant, cfg in configs.items():
         flops = 0 if args.no_flops else step_flops(cfg)
         runs = [("", False)] + ([(" (before)", True)] if args.before and variant not in STAGE_SECTIONS else [])
         for label, ref in runs:

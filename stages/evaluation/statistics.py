@@ -38,7 +38,6 @@ from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy import stats
 
 #: bootstrap replicates and the seed of their generator (fixed: the report is deterministic)
 N_BOOTSTRAP = 2000
@@ -220,6 +219,11 @@ def seed_t_interval(a, b, *, level: float = 0.95) -> tuple[float, float]:
         raise ValueError(f"seed_t_interval: needs two or more paired seeds, got {a.shape[0]}")
     if not 0.0 < level < 1.0:
         raise ValueError(f"seed_t_interval: level must be in (0, 1), got {level}")
+    # imported here: scipy.stats takes 0.8 s to import, and most processes that import this
+    # module never call this function (every scoring stage: stages/dag/evaluate.py imports
+    # seed_summary)
+    from scipy import stats
+
     d = (a - b).mean(axis=1)
     half = float(stats.t.ppf((1.0 + level) / 2.0, d.size - 1)) * float(d.std(ddof=1)) / np.sqrt(d.size)
     return float(d.mean() - half), float(d.mean() + half)

@@ -1,0 +1,66 @@
+"""bench/bench_train.py's --before and bench/bench_before_after.py, on tiny sizes: they run and
+print the lines their readers rely on (the figures themselves are for `make bench`, never asserted)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+
+import bench_before_after  # noqa: E402
+import bench_train  # noqa: E402
+
+TINY = ["--threads", "1", "--steps", "1", "--warmup", "0", "--batch", "1", "--height", "64", "--width", "64"]
+
+
+def test_before_times_the_pre_batching_objective_beside_the_batched_one(capsys):
+    assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--before",
+                             "--set", "loss.photometric_resolution=full"]) == 0
+    out = capsys.readouterr().out
+    assert "measured md2:" in out and "measured md2 (before):" in out
+    # bench_before_after.py reads these lines (its own, and an earlier commit's without the GFLOP)
+    assert bench_before_after.MEASURED.search(out).group(1) == "md2"
+    assert bench_before_after.MEASURED.search("  measured steps: 980 ms/step\n").groups() == ("steps", "980", None)
+
+
+def test_before_refuses_a_loss_the_pre_batching_code_never_had(capsys):
+    # the default profile's per-scale loss has no pre-batching version: refused before any timing
+    with pytest.raises(SystemExit):
+        bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--before"])
+    err = capsys.readouterr().err
+    assert "loss.photometric_resolution" in err and "per_scale_sfm" in err
+    assert bench_train.pre_batching_mismatch("full", 1, False) is None
+    assert "mask_out_of_view" in bench_train.pre_batching_mismatch("full", 1, True)
+
+
+def test_before_after_alternates_the_arms_and_divides_by_the_ref(capsys, monkeypatch):
+    """The processes replaced by fixed figures (each real one takes seconds): the arms run round by
+    round in their order, and the table's speed-ups are the ref's median over each arm's."""
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    figures = {"ref": 300.0, "now": 150.0, "now, full loss": 200.0}
+    calls = []
+
+    def fake_arm(tree, args, extra):
+        arm = "ref" if tree != bench_before_after.ROOT else ("now, full loss" if extra else "now")
+        assert (tree / "bench" / "bench_train.py").is_file()
+        calls.append(arm)
+        return {"md2": (figures[arm] + len(calls), 2.0 if arm != "ref" else None)}  # the ref prints no FLOP
+
+    monkeypatch.setattr(bench_before_after, "run_arm", fake_arm)
+    monkeypatch.setattr(bench_before_after, "matmul_gflops", lambda: 100.0)
+    assert bench_before_after.main(["--ref", head, "--rounds", "2", "--variants", "md2"]) == 0
+    assert calls == ["ref", "now", "now, full loss"] * 2
+    out = capsys.readouterr().out
+    rows = {line[:16].strip(): line.split() for line in out[out.index("arm "):].splitlines()[1:]}
+    assert set(rows) == set(figures)
+    # ref 301/304 ms -> median 302.5; now 152/155 -> 153.5; the full-loss arm's FLOP count stands for the ref's
+    assert rows["now"][-1] == f"{302.5 / 153.5:.2f}x" and rows["ref"][-1] == "1.00x"
+    assert rows["ref"][-4] == "2.00" and rows["ref"][-2] == f"{2.0 / 0.3025 / 100:.3f}"  # GFLOP/step, share of matmul
+
+
+def test_before_after_names_a_commit_it_cannot_unpack():
+    with pytest.raises(SystemExit, match="no-such-commit"):
+        bench_before_after.main(["--ref", "no-such-commit", "--rounds", "1"])
