@@ -27,3 +27,14 @@ def _seed():
     torch.manual_seed(0)
     np.random.seed(0)
     yield
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Back to one thread after every test: a script's main() run in-process (the bench tests) sets
+    torch's thread count for the whole worker, and a worker left at two threads spins against the
+    other worker's processes for the rest of the suite (two later unit tests once ran 5-12x
+    slower)."""
+    yield
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)

@@ -51,7 +51,7 @@ def test_before_after_alternates_the_arms_and_divides_by_the_ref(capsys, monkeyp
 
     monkeypatch.setattr(bench_before_after, "run_arm", fake_arm)
     monkeypatch.setattr(bench_before_after, "matmul_gflops", lambda: 100.0)
-    assert bench_before_after.main(["--ref", head, "--rounds", "2", "--variants", "md2"]) == 0
+    assert bench_before_after.main(["--ref", head, "--rounds", "2", "--variants", "md2", "--threads", "1"]) == 0
     assert calls == ["ref", "now", "now, full loss"] * 2
     out = capsys.readouterr().out
     rows = {line[:16].strip(): line.split() for line in out[out.index("arm "):].splitlines()[1:]}
@@ -63,4 +63,4 @@ def test_before_after_alternates_the_arms_and_divides_by_the_ref(capsys, monkeyp
 
 def test_before_after_names_a_commit_it_cannot_unpack():
     with pytest.raises(SystemExit, match="no-such-commit"):
-        bench_before_after.main(["--ref", "no-such-commit", "--rounds", "1"])
+        bench_before_after.main(["--ref", "no-such-commit", "--rounds", "1", "--threads", "1"])
