@@ -25,6 +25,11 @@ measured between the arms, and the speed-up over ``ref``.
     .venv/bin/python bench/bench_before_after.py                       # 2 threads, 3 rounds
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python bench/bench_before_after.py --threads 1
     .venv/bin/python bench/bench_before_after.py --ref 8f5cc10 --rounds 5 --variants md2
+    .venv/bin/python bench/bench_before_after.py --profile profiles/paper_nuscenes.yaml --height 96 --width 320 \
+        --variants steps --set sie.train_frames=all --rounds 2 --steps 3 --warmup 1   # issue 9's paper-size step
+
+``--set`` applies to the ``now`` arms only: at 8c0daf8 the paper profile ran the SIE on every frame
+(``sie.train_frames: all``, the release's own work), which today's profile leaves to that override.
 """
 from __future__ import annotations
 
@@ -69,7 +74,8 @@ def run_arm(tree: Path, args: argparse.Namespace, extra: list[str]) -> dict[str,
     """One bench_train.py process in ``tree``: {variant: (ms per step, GFLOP per step or None)}."""
     cmd = [sys.executable, str(tree / "bench" / "bench_train.py"), "--threads", str(args.threads),
            "--variants", args.variants, "--steps", str(args.steps), "--warmup", str(args.warmup),
-           "--batch", str(args.batch), "--height", str(args.height), "--width", str(args.width), *extra]
+           "--batch", str(args.batch), "--height", str(args.height), "--width", str(args.width),
+           "--profile", str(tree / args.profile), *extra]
     proc = subprocess.run(cmd, cwd=tree, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(tree)})
     if proc.returncode != 0:
         raise SystemExit(f"bench_before_after: {' '.join(cmd)} failed in {tree}:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
@@ -91,11 +97,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=4, help="batch of every arm (both default profiles: 4)")
     parser.add_argument("--height", type=int, default=64, help="frame height of every arm (both default profiles: 64)")
     parser.add_argument("--width", type=int, default=192, help="frame width of every arm (both default profiles: 192)")
+    parser.add_argument("--profile", default="profiles/default.yaml",
+                        help="params profile, relative to each tree (each side reads its own version of it)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override for the two 'now' arms (bench_train.py --set; the ref's bench may predate it)")
     args = parser.parse_args(argv)
     if min(args.rounds, args.steps, args.batch, args.height, args.width) < 1:
         parser.error("--rounds, --steps, --batch, --height and --width must be at least 1")
     torch.set_num_threads(args.threads)
-    arms = {"ref": [], "now": [], "now, full loss": ["--set", "loss.photometric_resolution=full"]}
+    now_sets = [arg for item in args.set for arg in ("--set", item)]
+    arms = {"ref": [], "now": now_sets, "now, full loss": [*now_sets, "--set", "loss.photometric_resolution=full"]}
     times: dict[str, dict[str, list[float]]] = {arm: {} for arm in arms}
     flops: dict[str, dict[str, float]] = {arm: {} for arm in arms}
     baselines = [matmul_gflops()]

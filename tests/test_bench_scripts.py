@@ -44,14 +44,17 @@ def test_before_after_alternates_the_arms_and_divides_by_the_ref(capsys, monkeyp
     calls = []
 
     def fake_arm(tree, args, extra):
-        arm = "ref" if tree != bench_before_after.ROOT else ("now, full loss" if extra else "now")
-        assert (tree / "bench" / "bench_train.py").is_file()
+        arm = "ref" if tree != bench_before_after.ROOT else (
+            "now, full loss" if "loss.photometric_resolution=full" in extra else "now")
+        assert (tree / "bench" / "bench_train.py").is_file() and (tree / args.profile).is_file()
+        assert ("sie.train_frames=all" in extra) == (arm != "ref")  # --set reaches the now arms only
         calls.append(arm)
         return {"md2": (figures[arm] + len(calls), 2.0 if arm != "ref" else None)}  # the ref prints no FLOP
 
     monkeypatch.setattr(bench_before_after, "run_arm", fake_arm)
     monkeypatch.setattr(bench_before_after, "matmul_gflops", lambda: 100.0)
-    assert bench_before_after.main(["--ref", head, "--rounds", "2", "--variants", "md2", "--threads", "1"]) == 0
+    assert bench_before_after.main(["--ref", head, "--rounds", "2", "--variants", "md2", "--threads", "1",
+                                    "--set", "sie.train_frames=all"]) == 0
     assert calls == ["ref", "now", "now, full loss"] * 2
     out = capsys.readouterr().out
     rows = {line[:16].strip(): line.split() for line in out[out.index("arm "):].splitlines()[1:]}
