@@ -76,7 +76,7 @@ ISSUE9_REFERENCE = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (3
 # every frame through the SIE), timed by issue 9 on the same host: FLOP per step and the range of
 # seconds per step. The release is not on these machines, so a run here can only compare against
 # this figure scaled by the two hosts' matmul baselines (a rough transfer: a step's small ops do
-# not scale with matmul throughput).
+# not scale with matmul throughput; docs/performance.md, session 22, measured how rough).
 ISSUE9_RELEASE = {("steps", "paper"): (475e9, 13.4, 15.5)}
 RELEASE_TARGET = 0.5  # issue 9: at most half the release's step time
 
@@ -336,7 +336,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{variant} against the authors' release (issue 9: {fl / 1e9:.0f} G, {lo:.1f}-{hi:.1f} s per step "
                   f"on a host with matmul {ISSUE9_HOST_MATMUL:.0f}; scaled to this run's {peak:.0f}: "
                   f"{lo * scale:.1f}-{hi * scale:.1f} s): ours / release {t / (hi * scale):.2f}-{t / (lo * scale):.2f} "
-                  f"(target <= {RELEASE_TARGET}; scaled reference, not a same-run measurement)")
+                  f"(target <= {RELEASE_TARGET}; scaled reference, not a same-run measurement, and a poor one: "
+                  f"issue 9's host ran 8c0daf8's steps 1.6-2.2x slower than its matmul predicts. The better "
+                  f"transfer is issue 9's same-host ratio at 8c0daf8, {ISSUE9_REFERENCE[(variant, size)][1] / hi:.2f}-"
+                  f"{ISSUE9_REFERENCE[(variant, size)][1] / lo:.2f}, times today's step over 8c0daf8's in one run: "
+                  f"bench/bench_before_after.py)")
     print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
           "and, with crop_size, crops; '(before)' rows use the pre-batching objective and share the FLOP "
           "count of their variant)")
