@@ -50,10 +50,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from bench_train import matmul_gflops  # noqa: E402
+from bench_train import ISSUE9_COMMIT, matmul_gflops  # noqa: E402
 
-#: the commit issue 9's figures describe (issue 12 names it as the code of the committed dvc.lock)
-DEFAULT_REF = "8c0daf8"
 MEASURED = re.compile(r"measured (\S+): (\d+) ms/step(?:, ([\d.]+) GFLOP)?")
 
 
@@ -88,7 +86,7 @@ def run_arm(tree: Path, args: argparse.Namespace, extra: list[str]) -> dict[str,
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ref", default=DEFAULT_REF, help="the earlier commit (default: %(default)s)")
+    parser.add_argument("--ref", default=ISSUE9_COMMIT, help="the earlier commit (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=2, help="threads of every arm (issue 9 measured 2)")
     parser.add_argument("--rounds", type=int, default=3, help="alternations of the three arms")
     parser.add_argument("--variants", default="md2,steps")

@@ -70,6 +70,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 # Issue 9's figures (2 threads, fp32, a host whose 2048^2 fp32 matmul ran 126 GFLOP/s):
 # (FLOP per step, seconds per step) of the step before this work, keyed by (variant, size).
 ISSUE9_HOST_MATMUL = 126.0
+#: the code those figures describe (issue 12 names it as the code of its dvc.lock); bench_before_after.py's default ref
+ISSUE9_COMMIT = "8c0daf8"
 ISSUE9_REFERENCE = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (36.3e9, 2.68),
                     ("steps", "paper"): (363e9, 12.8)}
 # The authors' release, its official training_step at the paper size (96x320, batch 4, ResNet-50,
@@ -333,14 +335,14 @@ def main(argv: list[str] | None = None) -> int:
         if release:
             fl, lo, hi = release
             scale = ISSUE9_HOST_MATMUL / peak  # the release's seconds moved to this run's matmul speed
+            ours_then = ISSUE9_REFERENCE[(variant, size)][1]  # our step at ISSUE9_COMMIT on the release's host, s
             print(f"{variant} against the authors' release (issue 9: {fl / 1e9:.0f} G, {lo:.1f}-{hi:.1f} s per step "
                   f"on a host with matmul {ISSUE9_HOST_MATMUL:.0f}; scaled to this run's {peak:.0f}: "
                   f"{lo * scale:.1f}-{hi * scale:.1f} s): ours / release {t / (hi * scale):.2f}-{t / (lo * scale):.2f} "
                   f"(target <= {RELEASE_TARGET}; scaled reference, not a same-run measurement, and a poor one: "
-                  f"issue 9's host ran 8c0daf8's steps 1.6-2.2x slower than its matmul predicts. The better "
-                  f"transfer is issue 9's same-host ratio at 8c0daf8, {ISSUE9_REFERENCE[(variant, size)][1] / hi:.2f}-"
-                  f"{ISSUE9_REFERENCE[(variant, size)][1] / lo:.2f}, times today's step over 8c0daf8's in one run: "
-                  f"bench/bench_before_after.py)")
+                  f"issue 9's host ran {ISSUE9_COMMIT}'s steps 1.6-2.2x slower than its matmul predicts. The better "
+                  f"transfer is issue 9's same-host ratio at {ISSUE9_COMMIT}, {ours_then / hi:.2f}-{ours_then / lo:.2f}, times "
+                  f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py)")
     print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
           "and, with crop_size, crops; '(before)' rows use the pre-batching objective and share the FLOP "
           "count of their variant)")
