@@ -29,7 +29,10 @@ and the AbsRel error map, and the mean M_uc weight per exposure region over the 
 ``objective``: md2's multi-scale photometric loss (the training loss without smoothness) with
 the true poses, for the GT depth and for each checkpoint's median-scaled depth, on every 20th
 triplet of day_train at the checkpoint's training size: which depth map the objective prefers
-(docs/diagnostics.md section 12).
+(docs/diagnostics.md section 12); then scale 0's per-pixel minimum error (the two warped sources
+and the identity automask) averaged by GT region (the depth bins of ``errors``, the pixels
+beyond the cap, the sky): where each map wins or loses it (section 22). ``errors --split
+day_train`` scores a run on the frames it trained on: fit against generalisation (section 22).
 
     .venv/bin/python scripts/diagnose_depth.py objective artifacts/train_day/seed1024 data/synthnight \
         /tmp/bounds/gt_depth
@@ -54,7 +57,7 @@ from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
 from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa: E402
 from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
-from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp  # noqa: E402
+from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp, disp_to_depth  # noqa: E402
 from stages.depth.losses import photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
 from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
@@ -65,6 +68,8 @@ DEPTH_BINS_M = (0.0, 5.0, 10.0, 20.0, 40.0)
 SCALES = (0.5, 0.7, 0.85, 1.0, 1.2, 1.4, 1.7, 2.0, 2.5, 3.0, 4.0)
 NEAR_M, BAD, GOOD = 5.0, 0.5, 0.3
 TEXTURE_BINS = 4
+# the objective's per-region table: the depth bins, then what AbsRel does not count
+OBJECTIVE_REGIONS = (*(f"GT {lo:g}-{hi:g} m" for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:])), "beyond cap", "sky")
 
 
 def scaled_prediction(predictor, reader: DatasetReader, seq: str, frame: str, cap_m: float):
@@ -206,6 +211,8 @@ def objective(args: argparse.Namespace) -> None:
 
     names = ["GT depth", *[str(c) for c in [args.checkpoint, *args.more]]]
     totals = {(mode, n): [] for mode in ("per_scale_sfm", "full") for n in names}
+    # scale 0's per-pixel minimum error, summed per GT-depth region: [sum, pixels] per (region, name)
+    regions = {(r, n): [0.0, 0] for r in OBJECTIVE_REGIONS for n in names}
     for i in range(0, len(data), args.stride):
         item = data[i]
         color, gt = item["color"][None], item["depth_gt"][None]
@@ -223,10 +230,55 @@ def objective(args: argparse.Namespace) -> None:
                 out = multiscale_photometric_loss(target, sources, disps, poses, item["K"][None], smoothness=0.0,
                                                   resolution=mode)
                 totals[(mode, name)].append(float(out["photometric"]))
+        region_of = objective_regions(F.interpolate(gt, size=(height, width), mode="nearest")[0, 0], args.cap_m)
+        for name, disps in zip(names, candidates):
+            err = scale0_min_error(target, sources, disps[0], poses, item["K"][0])
+            for r, sel in region_of.items():
+                regions[(r, name)][0] += float(err[sel].sum())
+                regions[(r, name)][1] += int(sel.sum())
     print(f"md2's photometric loss with the true poses, {len(totals[('full', names[0])])} triplets of {args.split} "
           f"at {height}x{width} (lower = preferred by the objective)")
     for (mode, name), values in totals.items():
         print(f"{mode:<14} {name:<60} {np.mean(values):.5f}")
+    pixels = {r: regions[(r, names[0])][1] for r in OBJECTIVE_REGIONS}
+    total = max(sum(pixels.values()), 1)
+    print(f"scale 0 ({height}x{width}): mean per-pixel minimum error (two warped sources and the identity "
+          f"automask) by GT region; which pixels each depth map wins or loses the objective on")
+    for i, name in enumerate(names):
+        print(f"  [{i}] {name}")
+    print(f"{'region':<14} {'share':>6} " + " ".join(f"{'[' + str(i) + ']':>8}" for i in range(len(names))))
+    for r in OBJECTIVE_REGIONS:
+        means = [regions[(r, n)][0] / max(regions[(r, n)][1], 1) for n in names]
+        print(f"{r:<14} {pixels[r] / total:6.3f} " + " ".join(f"{m:8.5f}" for m in means))
+
+
+def objective_regions(gt: torch.Tensor, cap_m: float) -> dict[str, torch.Tensor]:
+    """Boolean (H, W) masks, keyed by ``OBJECTIVE_REGIONS``: the depth bins of ``errors`` cut at
+    ``cap_m`` (a bin above the cap is empty), "beyond cap" (GT >= cap_m: in the loss, not in
+    AbsRel) and "sky" (no GT); each pixel in exactly one. ``gt``: (H, W) metres, 0 = no GT."""
+    out = {f"GT {lo:g}-{hi:g} m": (gt > 0) & (gt >= lo) & (gt < min(hi, cap_m))
+           for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:])}
+    out["beyond cap"] = gt >= cap_m
+    out["sky"] = gt <= 0
+    return out
+
+
+def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: torch.Tensor,
+                     poses: list[torch.Tensor], K: torch.Tensor) -> torch.Tensor:
+    """Monodepth2's per-pixel minimum at the finest scale: over the warped sources and the
+    un-warped ones (the automask), as the training objective takes it.
+
+    Args:
+        target: (1, 3, H, W) in [0, 1]; sources: frames like it; disp: (1, 1, H, W) in [0, 1];
+        poses: (1, 4, 4) ``T_target_to_source`` per source; K: (3, 3) pixels at (H, W).
+
+    Returns:
+        (H, W) error (SSIM + L1 mix of :func:`photometric_error`).
+    """
+    depth = disp_to_depth(disp)
+    warped = [photometric_error(warp(src, depth, T, K)[0], target) for src, T in zip(sources, poses)]
+    identity = [photometric_error(src, target) for src in sources]
+    return torch.cat(warped + identity, dim=1).min(dim=1).values[0]
 
 
 def masks(args: argparse.Namespace) -> None:
