@@ -20,11 +20,15 @@ $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 is required, found {sys.version}"'
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[nuscenes]'
+	$(PY) -m pip install --quiet --no-compile -e '.[nuscenes]'
 	# The nuScenes devkit pins numpy<2 and opencv-python-headless, which would replace our
 	# opencv-contrib-python-headless and numpy 2; its runtime needs are the `nuscenes` extra
 	# above, so the devkit itself goes in without its pins (see docs/datasets.md).
-	$(PY) -m pip install --quiet --no-deps nuscenes-devkit==1.2.0
+	$(PY) -m pip install --quiet --no-compile --no-deps nuscenes-devkit==1.2.0
+	# Byte-compile what pip installed on every core (pip compiles on one: 45 of its 80 s on a
+	# 2-core host, 26 s this way). Like pip, files written for a newer Python (torch's py312
+	# test samples) stay uncompiled, so compile_dir's status is not an error.
+	$(PY) -c 'import compileall, sysconfig; compileall.compile_dir(sysconfig.get_paths()["purelib"], quiet=2, workers=0)'
 	touch $(STAMP)
 
 venv: $(STAMP)
