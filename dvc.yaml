@@ -11,7 +11,7 @@
 # Real-dataset preparation lives in prepare/dvc.yaml, which a plain `dvc repro` / `dvc exp run`
 # never reaches (they read this file): `dvc repro prepare/dvc.yaml:prepare_nuscenes`, see
 # docs/datasets.md. The deps of each stage cover every stages/ module it imports, transitively
-# (tests/test_dvc_pipeline.py checks it). Every plain output is cached: one `cache: false` out
+# (tests/test_dvc_static.py checks it). Every plain output is cached: one `cache: false` out
 # turns DVC's run-cache off for its stage, and a queued experiment (which starts from a clean
 # copy) then re-runs that stage and everything after it instead of restoring them. Only the
 # git-tracked metrics and curves are `cache: false`.

@@ -58,7 +58,7 @@ from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa:
 from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
 from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp, disp_to_depth  # noqa: E402
-from stages.depth.losses import photometric_error  # noqa: E402
+from stages.depth.losses import IDENTITY_TIE_OFFSET, photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
 from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
 from stages.methods.monodepth2 import multiscale_photometric_loss  # noqa: E402
@@ -68,8 +68,6 @@ DEPTH_BINS_M = (0.0, 5.0, 10.0, 20.0, 40.0)
 SCALES = (0.5, 0.7, 0.85, 1.0, 1.2, 1.4, 1.7, 2.0, 2.5, 3.0, 4.0)
 NEAR_M, BAD, GOOD = 5.0, 0.5, 0.3
 TEXTURE_BINS = 4
-# the objective's per-region table: the depth bins, then what AbsRel does not count
-OBJECTIVE_REGIONS = (*(f"GT {lo:g}-{hi:g} m" for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:])), "beyond cap", "sky")
 
 
 def scaled_prediction(predictor, reader: DatasetReader, seq: str, frame: str, cap_m: float):
@@ -212,7 +210,8 @@ def objective(args: argparse.Namespace) -> None:
     names = ["GT depth", *[str(c) for c in [args.checkpoint, *args.more]]]
     totals = {(mode, n): [] for mode in ("per_scale_sfm", "full") for n in names}
     # scale 0's per-pixel minimum error, summed per GT-depth region: [sum, pixels] per (region, name)
-    regions = {(r, n): [0.0, 0] for r in OBJECTIVE_REGIONS for n in names}
+    region_names = objective_region_names(args.cap_m)
+    regions = {(r, n): [0.0, 0] for r in region_names for n in names}
     for i in range(0, len(data), args.stride):
         item = data[i]
         color, gt = item["color"][None], item["depth_gt"][None]
@@ -240,24 +239,35 @@ def objective(args: argparse.Namespace) -> None:
           f"at {height}x{width} (lower = preferred by the objective)")
     for (mode, name), values in totals.items():
         print(f"{mode:<14} {name:<60} {np.mean(values):.5f}")
-    pixels = {r: regions[(r, names[0])][1] for r in OBJECTIVE_REGIONS}
+    pixels = {r: regions[(r, names[0])][1] for r in region_names}
     total = max(sum(pixels.values()), 1)
     print(f"scale 0 ({height}x{width}): mean per-pixel minimum error (two warped sources and the identity "
           f"automask) by GT region; which pixels each depth map wins or loses the objective on")
     for i, name in enumerate(names):
         print(f"  [{i}] {name}")
     print(f"{'region':<14} {'share':>6} " + " ".join(f"{'[' + str(i) + ']':>8}" for i in range(len(names))))
-    for r in OBJECTIVE_REGIONS:
+    for r in region_names:
         means = [regions[(r, n)][0] / max(regions[(r, n)][1], 1) for n in names]
         print(f"{r:<14} {pixels[r] / total:6.3f} " + " ".join(f"{m:8.5f}" for m in means))
 
 
+def objective_region_bins(cap_m: float) -> list[tuple[float, float]]:
+    """The depth bins of ``errors`` cut at ``cap_m``, with one more from the last edge to the cap
+    when the cap lies beyond them (60 m for nuScenes and RobotCar): (lo, hi) metres."""
+    edges = [e for e in DEPTH_BINS_M if e < cap_m] + [cap_m]
+    return list(zip(edges, edges[1:]))
+
+
+def objective_region_names(cap_m: float) -> list[str]:
+    """The row names of the objective's region table, in order."""
+    return [f"GT {lo:g}-{hi:g} m" for lo, hi in objective_region_bins(cap_m)] + ["beyond cap", "sky"]
+
+
 def objective_regions(gt: torch.Tensor, cap_m: float) -> dict[str, torch.Tensor]:
-    """Boolean (H, W) masks, keyed by ``OBJECTIVE_REGIONS``: the depth bins of ``errors`` cut at
-    ``cap_m`` (a bin above the cap is empty), "beyond cap" (GT >= cap_m: in the loss, not in
+    """Boolean (H, W) masks keyed by :func:`objective_region_names`: the depth bins up to
+    ``cap_m`` (the pixels AbsRel counts), "beyond cap" (GT >= cap_m: in the loss, not in
     AbsRel) and "sky" (no GT); each pixel in exactly one. ``gt``: (H, W) metres, 0 = no GT."""
-    out = {f"GT {lo:g}-{hi:g} m": (gt > 0) & (gt >= lo) & (gt < min(hi, cap_m))
-           for lo, hi in zip(DEPTH_BINS_M, DEPTH_BINS_M[1:])}
+    out = {f"GT {lo:g}-{hi:g} m": (gt > 0) & (gt >= lo) & (gt < hi) for lo, hi in objective_region_bins(cap_m)}
     out["beyond cap"] = gt >= cap_m
     out["sky"] = gt <= 0
     return out
@@ -266,7 +276,8 @@ def objective_regions(gt: torch.Tensor, cap_m: float) -> dict[str, torch.Tensor]
 def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: torch.Tensor,
                      poses: list[torch.Tensor], K: torch.Tensor) -> torch.Tensor:
     """Monodepth2's per-pixel minimum at the finest scale: over the warped sources and the
-    un-warped ones (the automask), as the training objective takes it.
+    un-warped ones (the automask, with the training loss's tie offset), as
+    :func:`~stages.methods.monodepth2.multiscale_photometric_loss` takes it at scale 0.
 
     Args:
         target: (1, 3, H, W) in [0, 1]; sources: frames like it; disp: (1, 1, H, W) in [0, 1];
@@ -277,7 +288,7 @@ def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: to
     """
     depth = disp_to_depth(disp)
     warped = [photometric_error(warp(src, depth, T, K)[0], target) for src, T in zip(sources, poses)]
-    identity = [photometric_error(src, target) for src in sources]
+    identity = [photometric_error(src, target) + IDENTITY_TIE_OFFSET for src in sources]
     return torch.cat(warped + identity, dim=1).min(dim=1).values[0]
 
 

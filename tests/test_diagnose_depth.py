@@ -6,7 +6,9 @@ import torch.nn.functional as F
 
 from fixtures_scripts import load_script
 from stages.depth.geometry import warp
+from stages.depth.losses import photometric_error
 from stages.depth.nets import depth_to_disp
+from stages.methods.monodepth2 import multiscale_photometric_loss
 
 
 @pytest.fixture(scope="module")
@@ -14,38 +16,59 @@ def script():
     return load_script("diagnose_depth")
 
 
-def test_regions_partition_the_pixels_at_the_cap(script):
-    gt = torch.tensor([[0.0, 3.0, 7.0, 15.0], [30.0, 39.9, 40.0, 120.0]])
-    regions = script.objective_regions(gt, cap_m=40.0)
-    assert list(regions) == list(script.OBJECTIVE_REGIONS)
+@pytest.mark.parametrize("cap_m, bins", [(40.0, ["GT 0-5 m", "GT 5-10 m", "GT 10-20 m", "GT 20-40 m"]),
+                                         (10.0, ["GT 0-5 m", "GT 5-10 m"]),
+                                         (60.0, ["GT 0-5 m", "GT 5-10 m", "GT 10-20 m", "GT 20-40 m", "GT 40-60 m"])])
+def test_regions_partition_the_pixels_at_any_cap(script, cap_m, bins):
+    gt = torch.tensor([[0.0, 3.0, 7.0, 15.0, 30.0], [39.9, 40.0, 55.0, 60.0, 120.0]])
+    regions = script.objective_regions(gt, cap_m=cap_m)
+    assert list(regions) == script.objective_region_names(cap_m) == [*bins, "beyond cap", "sky"]
     counts = torch.stack(list(regions.values())).sum(dim=0)
     assert torch.equal(counts, torch.ones_like(counts, dtype=torch.long)), "every pixel in exactly one region"
-    assert regions["sky"][0, 0] and regions["GT 0-5 m"][0, 1] and regions["GT 20-40 m"][1, 1]
-    assert regions["beyond cap"][1, 2] and regions["beyond cap"][1, 3]
-    # a lower cap folds the far bins into "beyond cap"
-    low = script.objective_regions(gt, cap_m=10.0)
-    assert list(low) == list(script.OBJECTIVE_REGIONS)
-    assert low["GT 10-20 m"].sum() == 0 and low["GT 5-10 m"].sum() == 1 and low["beyond cap"].sum() == 5
+    assert regions["sky"][0, 0] and regions["GT 0-5 m"][0, 1]
+    assert int(regions["beyond cap"].sum()) == int((gt >= cap_m).sum())
+    counted = sum(int(regions[b].sum()) for b in bins)
+    assert counted == int(((gt > 0) & (gt < cap_m)).sum()), "the bins hold exactly the pixels AbsRel counts"
+
+
+def _scene(h=32, w=48):
+    """A smooth random source texture at 8 m and two side-shifted views: (target, sources,
+    poses, depth, K), the target explained exactly by the first source at the true depth."""
+    torch.manual_seed(0)
+    K = torch.tensor([[40.0, 0.0, w / 2], [0.0, 40.0, h / 2], [0.0, 0.0, 1.0]])
+    depth = torch.full((1, 1, h, w), 8.0)
+    sources, poses = [], []
+    for shift in (0.4, -0.6):  # two different poses, so a source paired with the wrong one is seen
+        src = F.interpolate(torch.rand(1, 3, h // 4, w // 4), size=(h, w), mode="bilinear", align_corners=False)
+        T = torch.eye(4)[None].clone()
+        T[0, 0, 3] = shift
+        sources.append(src)
+        poses.append(T)
+    target = warp(sources[0], depth, poses[0], K)[0]
+    sources[1] = warp(target, depth, torch.linalg.inv(poses[1]), K)[0]  # the second source sees the same scene
+    return target, sources, poses, depth, K
 
 
 def test_the_true_depth_wins_the_scale0_minimum(script):
-    torch.manual_seed(0)
-    h, w = 32, 48
-    K = torch.tensor([[40.0, 0.0, w / 2], [0.0, 40.0, h / 2], [0.0, 0.0, 1.0]])
-    source = F.interpolate(torch.rand(1, 3, h // 4, w // 4), size=(h, w), mode="bilinear", align_corners=False)
-    T = torch.eye(4)[None].clone()
-    T[0, 0, 3] = 0.4  # the source camera 0.4 m to the side
-    depth = torch.full((1, 1, h, w), 8.0)
-    target = warp(source, depth, T, K)[0]  # the view the true depth and pose explain exactly
-    errors = {}
-    for factor in (1.0, 0.5, 2.0):
-        disp = depth_to_disp(depth * factor)
-        errors[factor] = script.scale0_min_error(target, [source, source], disp, [T, T], K)
-    assert errors[1.0].shape == (h, w)
-    inner = (slice(4, -4), slice(8, -8))  # away from the border samples
+    target, sources, poses, depth, K = _scene()
+    errors = {f: script.scale0_min_error(target, sources, depth_to_disp(depth * f), poses, K) for f in (1.0, 0.5, 2.0)}
+    assert errors[1.0].shape == target.shape[-2:]
+    inner = (slice(4, -4), slice(10, -10))  # away from the border samples
     assert errors[1.0][inner].mean() < 0.02
     assert errors[1.0][inner].mean() < 0.5 * errors[0.5][inner].mean()
     assert errors[1.0][inner].mean() < 0.5 * errors[2.0][inner].mean()
-    # the identity term caps every pixel at the un-warped error (Monodepth2's automask)
-    from stages.depth.losses import photometric_error
-    assert torch.all(errors[2.0] <= photometric_error(source, target)[0, 0] + 1e-6)
+    # pairing the sources with each other's poses loses the minimum
+    swapped = script.scale0_min_error(target, sources, depth_to_disp(depth), poses[::-1], K)
+    assert errors[1.0][inner].mean() < 0.5 * swapped[inner].mean()
+
+
+def test_the_identity_terms_cap_the_minimum_as_in_training(script):
+    target, sources, poses, depth, K = _scene()
+    disp = depth_to_disp(depth * 0.5)  # far off: the un-warped frames win many pixels
+    err = script.scale0_min_error(target, sources, disp, poses, K)
+    identity = torch.cat([photometric_error(s, target) for s in sources], dim=1).min(dim=1).values[0]
+    assert torch.all(err <= identity + 1e-5 + 1e-7)
+    assert (err > identity).any(), "the tie offset is applied to the identity terms"
+    # the mean of the map is the training objective at one scale, full resolution, no smoothness
+    loss = multiscale_photometric_loss(target, sources, [disp], poses, K[None], smoothness=0.0, resolution="full")
+    assert float(err.mean()) == pytest.approx(float(loss["photometric"]), rel=1e-5)
