@@ -78,3 +78,23 @@ def test_learning_rate_drops_are_found_and_drawn(tmp_path):
     vertical = sorted(line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":")
     assert vertical == [160, 400]
     assert sorted(t.get_text() for t in ax.texts) == ["lr x0.1", "lr x0.1"]
+
+
+def test_each_seed_keeps_its_line_style_across_variants_and_is_named(tmp_path):
+    runs = {}
+    for variant in ("md2", "steps"):
+        runs[variant] = {seed: write_history(tmp_path / variant / str(seed), "val/abs_rel", [(40, 0.3), (80, 0.29)])
+                         for seed in (1024, 1, 2)}
+    fig = curves.draw_curves(runs, tmp_path / "c.png")
+    ax = fig.axes[0]
+    drawn = list(ax.lines)
+    assert len(drawn) == 6
+    # md2's three seeds, then steps's: the same seed, the same style; three seeds, three styles
+    assert [line.get_linestyle() for line in drawn[:3]] == [line.get_linestyle() for line in drawn[3:]]
+    assert [line.get_linestyle() for line in drawn[:3]] == ["-", "--", "-."]
+    assert ":" not in {line.get_linestyle() for line in drawn}, "dotted is the learning-rate drops'"
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["md2 (val/abs_rel)", "steps (val/abs_rel)", "seed 1024", "seed 1", "seed 2"]
+    # one seed: no seed entries
+    fig = curves.draw_curves({"md2": {1024: runs["md2"][1024]}}, tmp_path / "d.png")
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["md2 (val/abs_rel)"]

@@ -18,6 +18,9 @@ from stages.training.tracking import read_history
 CURVE_METRICS = ("val/abs_rel", "val/loss", "train/loss")
 #: a curve has flattened when its last two validations differ by at most this share
 FLAT_TOLERANCE = 0.02
+#: one line style per seed, in the order the seeds first appear (dotted, ":", is the
+#: learning-rate drops' vertical lines)
+SEED_STYLES = ("-", "--", "-.", (0, (4, 1, 1, 1, 1, 1)))
 #: the learning rate whose drops the figure marks: the depth and pose nets' group of a night run,
 #: else the generator's (the only group of the day prior, the SIE and the denoiser)
 LR_METRICS = ("lr/G/depth_pose", "lr/G")
@@ -51,26 +54,34 @@ def lr_drops(live_dir: str | os.PathLike, metrics: tuple[str, ...] = LR_METRICS)
 def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.PathLike, title: str = "",
                 metrics: tuple[str, ...] = CURVE_METRICS):
     """One panel: each run's first logged metric of ``metrics`` against the step, one colour
-    per variant and one line per seed (the first seed solid), and a dotted grey line where a
-    run's learning rate fell (:func:`lr_drops`, labelled with the factor). Saves ``path`` (PNG,
-    atomically) and returns the figure."""
+    per variant and one line style per seed (the same style for a seed in every variant, named
+    in the legend when there are several seeds), and a dotted grey line where a run's learning
+    rate fell (:func:`lr_drops`, labelled with the factor). Saves ``path`` (PNG, atomically) and
+    returns the figure."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
-    fig = Figure(figsize=(6.4, 3.4), dpi=100)
+    fig = Figure(figsize=(8.0, 3.4), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
+    seeds = list(dict.fromkeys(seed for by_seed in live_dirs.values() for seed in by_seed if seed is not None))
+    style = {seed: SEED_STYLES[k % len(SEED_STYLES)] for k, seed in enumerate(seeds)}
     drawn = set()
+    handles = []
     drops: dict[int, set[float]] = {}  # step -> the factors of the runs whose rate fell there
     for i, (variant, by_seed) in enumerate(live_dirs.items()):
-        for j, (seed, live) in enumerate(by_seed.items()):
+        labelled = False
+        for seed, live in by_seed.items():
             found = first_history(live, metrics)
             if found is None:
                 continue
             metric, history = found
             steps, values = zip(*history)
-            ax.plot(steps, values, color=f"C{i % 10}", alpha=0.9 if j == 0 else 0.45, marker="o", ms=2.5,
-                    label=f"{variant} ({metric})" if j == 0 else None)
+            ax.plot(steps, values, color=f"C{i % 10}", ls=style.get(seed, "-"), alpha=0.85, marker="o", ms=2.5, lw=1.2)
+            if not labelled:
+                handles.append(Line2D([], [], color=f"C{i % 10}", marker="o", ms=2.5, label=f"{variant} ({metric})"))
+                labelled = True
             drawn.add(metric)
             for step, factor in lr_drops(live):
                 drops.setdefault(step, set()).add(round(factor, 3))
@@ -85,7 +96,10 @@ def draw_curves(live_dirs: Mapping[str, Mapping[int, Path]], path: str | os.Path
     if title:
         ax.set_title(title, fontsize=10)
     if drawn:
-        ax.legend(fontsize=7)
+        if len(seeds) > 1:
+            handles += [Line2D([], [], color="0.25", ls=style[seed], label=f"seed {seed}") for seed in seeds]
+        # beside the panel, not over the curves
+        ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     with io.atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
