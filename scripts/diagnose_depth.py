@@ -267,17 +267,18 @@ def objective_regions(gt: torch.Tensor, cap_m: float) -> dict[str, torch.Tensor]
     """Boolean (H, W) masks keyed by :func:`objective_region_names`: the depth bins up to
     ``cap_m`` (the pixels AbsRel counts), "beyond cap" (GT >= cap_m: in the loss, not in
     AbsRel) and "sky" (no GT); each pixel in exactly one. ``gt``: (H, W) metres, 0 = no GT."""
-    out = {f"GT {lo:g}-{hi:g} m": (gt > 0) & (gt >= lo) & (gt < hi) for lo, hi in objective_region_bins(cap_m)}
-    out["beyond cap"] = gt >= cap_m
-    out["sky"] = gt <= 0
-    return out
+    masks = [(gt > 0) & (gt >= lo) & (gt < hi) for lo, hi in objective_region_bins(cap_m)]
+    return dict(zip(objective_region_names(cap_m), [*masks, gt >= cap_m, gt <= 0]))
 
 
 def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: torch.Tensor,
                      poses: list[torch.Tensor], K: torch.Tensor) -> torch.Tensor:
     """Monodepth2's per-pixel minimum at the finest scale: over the warped sources and the
     un-warped ones (the automask, with the training loss's tie offset), as
-    :func:`~stages.methods.monodepth2.multiscale_photometric_loss` takes it at scale 0.
+    :func:`~stages.methods.monodepth2.multiscale_photometric_loss` takes it at scale 0. The
+    minimum mirrors :func:`~stages.depth.losses.min_reprojection_loss`, which returns only its
+    mean; tests/test_diagnose_depth.py pins the two together (a per-pixel return there would
+    change the training stages' code and so every run's DVC hash).
 
     Args:
         target: (1, 3, H, W) in [0, 1]; sources: frames like it; disp: (1, 1, H, W) in [0, 1];
