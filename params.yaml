@@ -182,6 +182,7 @@ train_common:
     amp: false
     max_bad_steps: 5
     ema_decay: 0.0
+    bn_recalibration_batches: 16
 train_day:
   method: md2
   init: scratch

@@ -192,10 +192,14 @@ train_common:
   # steps, x0.1 at 120; the day prior x0.1 at 400 of 500 (its first 400 steps as before).
   # ema_decay 0: an average of the weights (0.99) left the day prior where it was (section 19) and
   # made RNW's night runs worse on night_test while flattening their curves (section 20).
+  # bn_recalibration_batches 16: every validation (and so best.pt and every score) uses BatchNorm
+  # statistics averaged over 16 fixed training batches with the current weights (precise BN), not
+  # the momentum-0.1 running averages, which alone moved night_val AbsRel by 0.008 between two
+  # validations of an annealed run (section 23). Training itself is unchanged.
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: step, max_steps: 160, device: auto,
     deterministic: true, ckpt_every: 40, val_every: 20, log_every: 10, optimizer: adam, weight_decay: 0.0,
     betas: [0.9, 0.999], step_at: [120], gamma: 0.1, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
-    amp: false, max_bad_steps: 5, ema_decay: 0.0}
+    amp: false, max_bad_steps: 5, ema_decay: 0.0, bn_recalibration_batches: 16}
 train_day:
   method: md2
   init: scratch

@@ -457,6 +457,13 @@ class Monodepth2Task(TaskBase):
         """The frames the nets and the loss see: {"frames": (B, F, 3, H, W) in [0, 1]}."""
         return {"frames": preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))}
 
+    def batchnorm_inputs(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """{"depth": the target frame (B, 3, H, W) as :meth:`prepare` feeds the depth net}: the
+        inputs over which the engine's precise BN re-estimates the depth net's statistics
+        (``engine.bn_recalibration_batches``). Called in eval mode, so an SIE or a denoiser in
+        front of the depth net enhances as it does at inference."""
+        return {"depth": self.prepare(batch)["frames"][:, 0]}
+
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
         """(B, 1, H, W) weight of the photometric terms, or None (none here; STEPS's M_h /
         M_uc override this hook)."""

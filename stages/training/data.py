@@ -29,12 +29,21 @@ from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 
 _ORDER_TAG = 0x0DA7A  # separates the permutation stream from the per-sample seed stream
 _SAMPLE_TAG = 0x5EED
+_CALIBRATION_TAG = 0xCA1B
 
 
 def epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
     """The order of the ``n`` samples in ``epoch`` (int64 (n,)), a function of (seed, epoch)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, _ORDER_TAG, epoch]))
     return rng.permutation(n)
+
+
+def calibration_indices(n: int, seed: int, count: int) -> list[int]:
+    """``min(count, n)`` distinct sample indices of a dataset of ``n``, in increasing order, a
+    function of (seed, n) alone (a stream of its own, apart from the training order): the
+    fixed batches that precise BN averages over (:mod:`stages.training.batchnorm`)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, _CALIBRATION_TAG]))
+    return sorted(int(i) for i in rng.permutation(n)[:count])
 
 
 def sample_seed(seed: int, position: int) -> int:
@@ -174,4 +183,4 @@ def describe_dataset(dataset: Any, fallback: str) -> str:
 
 
 __all__: Sequence[str] = ["StepSampler", "SeededSamples", "build_loader", "build_eval_loader",
-                          "epoch_permutation", "sample_seed", "to_device", "describe_dataset"]
+                          "calibration_indices", "epoch_permutation", "sample_seed", "to_device", "describe_dataset"]

@@ -67,13 +67,15 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import Subset
 from tqdm.auto import tqdm
 
 from stages.config import ConfigError, to_dict
 from stages.training import distributed as dist_utils
 from stages.training.checkpoint import (FORMAT, CheckpointError, capture_rng, check_compatible,
                                         load_checkpoint, restore_rng, save_checkpoint)
-from stages.training.data import build_eval_loader, build_loader, describe_dataset, to_device
+from stages.training.batchnorm import recalibrated_batchnorm
+from stages.training.data import build_eval_loader, build_loader, calibration_indices, describe_dataset, to_device
 from stages.training.task import Task
 from stages.training.tracking import DvcLiveLogger, MetricLogger, NullLogger
 
@@ -135,6 +137,10 @@ class TrainConfig:
                                                     "before failing"})
     ema_decay: float = field(default=0.0, metadata={"min": 0, "max": 0.9999, "help": "exponential moving "
                              "average of the trained weights, validated and saved as best.pt; 0 = off"})
+    bn_recalibration_batches: int = field(default=0, metadata={"min": 0, "help": "before each validation, "
+                                          "BatchNorm statistics re-estimated on this many fixed training batches "
+                                          "(precise BN, saved with best.pt; tasks with a batchnorm_inputs hook); "
+                                          "0 = training's running averages"})
 
     # keys whose change would make a resumed run differ from an uninterrupted one
     RESUME_KEYS: ClassVar[tuple[str, ...]] = (
@@ -503,7 +509,8 @@ class Trainer:
                                            self.cfg.num_workers, self.cfg.seed, self.collate_fn)
                 average = self.ema.swapped_in() if self.ema is not None else contextlib.nullcontext()
                 try:
-                    with torch.no_grad(), average:
+                    # precise BN inside the swap: the statistics are those of the weights validated
+                    with torch.no_grad(), average, self._precise_batchnorm():
                         metrics = self.task.validate(to_device(b, self.device) for b in loader)
                         if metrics is not None:
                             metrics = {k: float(v) for k, v in metrics.items()}
@@ -516,6 +523,28 @@ class Trainer:
             random.setstate(py_state)
         dist_utils.barrier()
         return metrics
+
+    def _precise_batchnorm(self) -> contextlib.AbstractContextManager:
+        """The validation's BatchNorm statistics (:mod:`stages.training.batchnorm`): with
+        ``bn_recalibration_batches`` > 0 and a task that names its BatchNorm inputs, the
+        plain average over a fixed set of training batches (loaded once, the same at every
+        validation and after a resume); else training's running averages (a null context)."""
+        hook = getattr(self.task, "batchnorm_inputs", None)
+        if not self.cfg.bn_recalibration_batches or hook is None:
+            return contextlib.nullcontext()
+        if self._calibration_batches is None:
+            count = self.cfg.bn_recalibration_batches * self.cfg.batch_size
+            subset = Subset(self.train_dataset, calibration_indices(len(self.train_dataset), self.cfg.seed, count))
+            loader = build_eval_loader(subset, self.cfg.batch_size, self.cfg.num_workers, self.cfg.seed,
+                                       self.collate_fn)
+            self._calibration_batches = list(loader)
+        inputs = [hook(to_device(b, self.device)) for b in self._calibration_batches]
+        names = sorted({name for batch in inputs for name in batch})
+        unknown = [n for n in names if n not in self.modules]
+        if unknown:
+            raise KeyError(f"{type(self.task).__name__}.batchnorm_inputs names {unknown}, not in "
+                           f"modules() {sorted(self.modules)}")
+        return recalibrated_batchnorm({n: self.modules[n] for n in names}, inputs)
 
     def _update_best(self, metrics: dict[str, float], step: int) -> None:
         name = getattr(self.task, "selection_metric", None)
@@ -637,6 +666,7 @@ class Trainer:
         self.bad_streak, self.bad_total = 0, 0
         self.window: dict = {"sums": {}, "count": 0}
         self.best: dict | None = None
+        self._calibration_batches: list | None = None
         trained = {n: m for n, m in self.modules.items()
                    if n not in self.frozen and any(p.requires_grad for p in m.parameters())}
         self.ema = WeightAverage(trained, cfg.ema_decay) if cfg.ema_decay > 0 and trained else None

@@ -61,6 +61,12 @@ DDP wrappers for trainable modules, the plain module otherwise). Always call
 ``self.nets[name](...)`` rather than a stored reference or a sub-module, or the gradients are
 not synchronised across ranks. Validation runs on rank 0 with the plain modules bound.
 
+Optional hook ``batchnorm_inputs(batch) -> {module name: input}``: the input each named module
+sees for that training batch (modules in eval mode, no grad). With ``bn_recalibration_batches``
+> 0 the engine runs it on a fixed set of training batches before every validation and
+validates with those modules' BatchNorm statistics re-estimated over them (precise BN,
+:mod:`stages.training.batchnorm`); without the hook the running averages are used.
+
 Non-module state (EWMA thresholds, pools of past fakes) goes through ``extra_state()`` /
 ``load_extra_state()``: plain python numbers, strings, lists, dicts and tensors only, because
 checkpoints are read with ``torch.load(weights_only=True)``. Each rank's extra state is kept;
