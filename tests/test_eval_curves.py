@@ -1,5 +1,7 @@
 """Learning curves from DVCLive histories (stages/evaluation/curves.py) and the report's
 "Learning curves" section."""
+import math
+
 import pytest
 
 from stages import io
@@ -71,6 +73,9 @@ def test_learning_rate_drops_are_found_and_drawn(tmp_path):
     warm = write_history(tmp_path / "day", "lr/G", [(10, 1e-5), (20, 5e-4), (400, 5e-4), (410, 5e-5), (450, 5e-5)])
     assert curves.lr_drops(warm) == [(400, pytest.approx(0.1))]  # the warm-up rise is no drop
     assert curves.lr_drops(tmp_path / "missing") == []
+    # a cosine schedule decays at every log: no step of it is a drop
+    cosine = [(s, 2e-4 * 0.5 * (1 + math.cos(math.pi * s / 160))) for s in range(10, 161, 10)]
+    assert curves.lr_drops(write_history(tmp_path / "cos", "lr/G", cosine)) == []
     write_history(live, "val/abs_rel", [(80, 0.3), (160, 0.29), (240, 0.28)])
     write_history(warm, "val/abs_rel", [(200, 0.3), (400, 0.29), (500, 0.28)])
     fig = curves.draw_curves({"steps": {1024: live}, "day": {None: warm}}, tmp_path / "c.png")

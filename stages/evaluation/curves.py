@@ -38,16 +38,27 @@ def first_history(live_dir: str | os.PathLike, metrics: tuple[str, ...] = CURVE_
 
 
 def lr_drops(live_dir: str | os.PathLike, metrics: tuple[str, ...] = LR_METRICS) -> list[tuple[int, float]]:
-    """Where the run's learning rate fell (the first of ``metrics`` it logged), as
-    ``[(step, new / old), ...]``: ``step`` is the last logged step at the old rate, which is the
-    schedule's milestone when ``log_every`` divides it (the default profile's); [] when the run
-    logged no rate or the rate never fell (warm-up rises are not drops)."""
+    """Where the run's learning rate fell from one plateau to another (the first of ``metrics``
+    it logged), as ``[(step, new / old), ...]``: ``step`` is the last logged step at the old
+    rate, which is the schedule's milestone when ``log_every`` divides it (the default
+    profile's); [] when the run logged no rate or the rate never stepped down. Warm-up rises
+    are not drops, and neither is a rate that decays at every log (a cosine schedule): a drop
+    needs the same rate at the log before it (or none before) and at the log after it (or none
+    after)."""
     for metric in metrics:
         try:
             history = read_history(live_dir, metric)
         except FileNotFoundError:
             continue
-        return [(s0, v1 / v0) for (s0, v0), (_, v1) in zip(history, history[1:]) if 0 < v1 < v0]
+        rates = [v for _, v in history]
+        drops = []
+        for i in range(len(history) - 1):
+            (s0, v0), v1 = history[i], rates[i + 1]
+            plateau_before = i == 0 or rates[i - 1] == v0
+            plateau_after = i + 2 >= len(rates) or rates[i + 2] == v1
+            if 0 < v1 < v0 and plateau_before and plateau_after:
+                drops.append((s0, v1 / v0))
+        return drops
     return []
 
 
