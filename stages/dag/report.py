@@ -155,7 +155,10 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
            "Validation after every `val_every` steps (AbsRel on the run's validation split for depth runs, "
            f"the SIE loss for the SIE); a run has flattened when its last two validations differ by at most "
            f"{100 * curves.FLAT_TOLERANCE:g}%. The day prior is selected on its validation split, every night "
-           "run on night_val. Each seed keeps one line style in every figure (the legend names it); a dotted "
+           "run on night_val. With `engine.bn_recalibration_batches` above 0 (the default profile: 16) a "
+           "depth run validates, and its best.pt is scored, with BatchNorm statistics averaged over that "
+           "many fixed training batches (precise BN, docs/diagnostics.md section 23) instead of training's "
+           "running averages. Each seed keeps one line style in every figure (the legend names it); a dotted "
            "line marks a learning-rate drop (its factor beside it).\n\n"]
     # (figure name, {run name: {seed: dvclive dir}}, title); a missing day prior / SIE draws nothing
     figures = [(name, {name: prior[name]}, title) for name, title in
