@@ -467,3 +467,22 @@ def test_pose_init_translation_is_the_untrained_motion():
     with torch.no_grad():
         T = poses_from_output(*net(pose_pairs(pair[:, :3], [pair[:, 3:], pair[:, 3:]], [1, -1])), [1, -1])
     assert float(T[0][0, 2, 3]) == pytest.approx(-0.1, abs=0.01) and float(T[1][0, 2, 3]) == pytest.approx(0.1, abs=0.01)
+
+
+@pytest.mark.parametrize("method, overrides", [("md2", {}), ("md2", {"input_enhancement": "he"}),
+                                               ("steps", {"mask": "muc"})])
+def test_batchnorm_inputs_are_the_target_frame_the_depth_net_is_fed(method, overrides):
+    # precise BN (engine.bn_recalibration_batches) averages over what this hook returns: it must
+    # be the depth net's input, after the method's own enhancement (HE, or STEPS's SIE in eval mode)
+    task = _task(method, **overrides)
+    for m in task.modules().values():
+        m.eval()
+    b = batch(2)
+    with torch.no_grad():
+        inputs = task.batchnorm_inputs(b)
+        fed = task.prepare(b)["frames"][:, 0]
+    assert set(inputs) == {"depth"}
+    assert torch.equal(inputs["depth"], fed)
+    assert inputs["depth"].shape == (2, 3, H, W)
+    raw = b["color"][:, 0]
+    assert (method == "md2" and not overrides) == torch.equal(fed, raw)  # enhanced where the method enhances

@@ -185,3 +185,22 @@ def test_precise_bn_run_resumed_after_a_kill_equals_the_uninterrupted_run(tmp_pa
     b = load_checkpoint(tmp_path / "split/checkpoints/best.pt")["modules"]["net"]
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_precise_bn_under_a_weight_average_validates_the_averaged_weights_own_statistics(tmp_path):
+    # the recalibration runs inside the EMA swap: best.pt holds the averaged weights with the
+    # statistics averaged over the fixed batches for those weights, not training's running ones
+    _run(tmp_path, "ema", ema_decay=0.9)
+    best = load_checkpoint(tmp_path / "ema/checkpoints/best.pt")["modules"]["net"]
+    assert int(best["1.num_batches_tracked"]) == 3
+    seed_everything(0)
+    probe = BNRegression()
+    probe.net.load_state_dict(best)
+    probe.net.eval()
+    data = Noisy()
+    batches = [torch.stack([data[i]["x"] for i in idx])
+               for idx in [calibration_indices(len(data), 5, 12)[k:k + 4] for k in range(0, 12, 4)]]
+    with recalibrated_batchnorm({"net": probe.net}, ({"net": x} for x in batches)):
+        recalibrated = {k: v.clone() for k, v in probe.net.state_dict().items()}
+    for k in ("1.running_mean", "1.running_var"):
+        assert torch.equal(recalibrated[k], best[k]), k
