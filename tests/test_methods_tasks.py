@@ -481,8 +481,13 @@ def test_batchnorm_inputs_are_the_target_frame_the_depth_net_is_fed(method, over
     with torch.no_grad():
         inputs = task.batchnorm_inputs(b)
         fed = task.prepare(b)["frames"][:, 0]
-    assert set(inputs) == {"depth"}
-    assert torch.equal(inputs["depth"], fed)
-    assert inputs["depth"].shape == (2, 3, H, W)
+    assert set(inputs) == {"depth.encoder"}
+    assert torch.equal(inputs["depth.encoder"], fed)
+    assert inputs["depth.encoder"].shape == (2, 3, H, W)
+    # the encoder alone is run, so it must hold every BatchNorm of the depth net
+    from stages.training.batchnorm import batchnorm_layers
+
+    depth = task.modules()["depth"]
+    assert batchnorm_layers(depth) and batchnorm_layers(depth) == batchnorm_layers(depth.encoder)
     raw = b["color"][:, 0]
     assert (method == "md2" and not overrides) == torch.equal(fed, raw)  # enhanced where the method enhances

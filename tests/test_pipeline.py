@@ -216,6 +216,15 @@ def test_stage_cli_names_a_path_the_stage_does_not_take(tmp_path, capsys):
     assert "stage evaluate takes no --path checkpoints_root; it takes: data_dir, metrics_dir" in err
 
 
+def test_stage_cli_names_the_paths_a_stage_needs(tmp_path, capsys):
+    # generate's run() has no default for figures_dir: the CLI names it instead of a TypeError
+    with pytest.raises(SystemExit) as info:
+        pipeline.main(["generate", "--path", f"out_dir={tmp_path / 'data'}"])
+    assert info.value.code == 2
+    assert "stage generate needs --path figures_dir=PATH" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()
+
+
 def test_refused_checkpoint_is_one_line(tmp_path):
     import torch
 

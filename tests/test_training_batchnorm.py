@@ -204,3 +204,42 @@ def test_precise_bn_under_a_weight_average_validates_the_averaged_weights_own_st
         recalibrated = {k: v.clone() for k, v in probe.net.state_dict().items()}
     for k in ("1.running_mean", "1.running_var"):
         assert torch.equal(recalibrated[k], best[k]), k
+
+
+class NestedBNRegression(BNRegression):
+    """BNRegression with its BatchNorm inside a front block ("net.0"), and a hook that names
+    either the whole net or that block."""
+
+    def __init__(self, hook_name: str = "net"):
+        super().__init__()
+        self.net = nn.Sequential(nn.Sequential(nn.Conv2d(1, 3, 3, padding=1), nn.BatchNorm2d(3)),
+                                 nn.ReLU(), nn.Conv2d(3, 1, 1))
+        self.hook_name = hook_name
+
+    def batchnorm_inputs(self, batch):
+        return {self.hook_name: batch["x"]}
+
+
+def _nested(tmp_path, name, hook_name):
+    seed_everything(0)
+    task = NestedBNRegression(hook_name)
+    Trainer(task, _cfg(), tmp_path / name, Noisy(), Noisy(8), progress=False).fit()
+    return read_history(tmp_path / name / "dvclive", "val/mse"), load_checkpoint(tmp_path / name / "checkpoints/best.pt")
+
+
+def test_precise_bn_on_the_sub_module_that_holds_the_batchnorms_equals_the_whole_module(tmp_path):
+    # Monodepth2Task names "depth.encoder": running only the part of a net that holds its
+    # BatchNorms must give the same statistics, so the same validations and best.pt, bit for bit
+    whole, whole_best = _nested(tmp_path, "whole", "net")
+    front, front_best = _nested(tmp_path, "front", "net.0")
+    assert whole == front
+    for k, v in whole_best["modules"]["net"].items():
+        assert torch.equal(v, front_best["modules"]["net"][k]), k
+    assert int(front_best["modules"]["net"]["0.1.num_batches_tracked"]) == 3
+
+
+@pytest.mark.parametrize("hook_name, message", [("net.7", "module 'net' has no sub-module '7'"),
+                                                ("other.0", "module 'other' is not in modules")])
+def test_precise_bn_names_a_module_the_task_does_not_have(tmp_path, hook_name, message):
+    with pytest.raises(KeyError, match=message):
+        _nested(tmp_path, "bad", hook_name)

@@ -295,6 +295,40 @@ def test_validation_does_not_change_the_training_trajectory(tmp_path):
         assert torch.equal(v, states(b)[k]), k
 
 
+class CountingData(ToyData):
+    """ToyData that counts its reads."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.reads = 0
+
+    def __getitem__(self, i: int) -> dict:
+        self.reads += 1
+        return super().__getitem__(i)
+
+
+@pytest.mark.parametrize("limit, reads", [(None, 3), (0, 4 * 3)])
+def test_validation_set_is_read_once_when_it_fits_and_validates_the_same(tmp_path, monkeypatch, limit, reads):
+    # the per-sample seeding makes each validation sample a fixed function of its index, so the
+    # batches kept in memory after the first validation are those a fresh read would give
+    from stages.training import engine
+
+    ref_task, ref_val = new_task(), CountingData(3)
+    monkeypatch.setattr(engine, "VALIDATION_CACHE_BYTES", 0)  # the reference reads every time
+    ref_log = MemoryLogger()
+    Trainer(ref_task, make_cfg(val_every=2), tmp_path / "ref", ToyData(), ref_val, logger=ref_log, progress=False).fit()
+    if limit is None:
+        monkeypatch.undo()
+    task, val = new_task(), CountingData(3)
+    log = MemoryLogger()
+    Trainer(task, make_cfg(val_every=2), tmp_path / "run", ToyData(), val, logger=log, progress=False).fit()
+    assert ref_val.reads == 4 * 3 and val.reads == reads  # four validations of three samples
+    vals = [(s, r["val/mse"]) for s, r in log.rows if "val/mse" in r]
+    assert len(vals) == 4 and vals == [(s, r["val/mse"]) for s, r in ref_log.rows if "val/mse" in r]
+    for k, v in states(ref_task).items():
+        assert torch.equal(v, states(task)[k]), k
+
+
 # ----------------------------------------------------------------------------- weight average
 
 def test_ema_decay_warms_up_to_its_target():

@@ -458,11 +458,13 @@ class Monodepth2Task(TaskBase):
         return {"frames": preprocess(frames_of(batch), self.cfg, self.nets.get("denoiser", self.denoiser))}
 
     def batchnorm_inputs(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """{"depth": the target frame (B, 3, H, W) as :meth:`prepare` feeds the depth net}: the
-        inputs over which the engine's precise BN re-estimates the depth net's statistics
-        (``engine.bn_recalibration_batches``). Called in eval mode, so an SIE or a denoiser in
-        front of the depth net enhances as it does at inference."""
-        return {"depth": self.prepare(batch)["frames"][:, 0]}
+        """{"depth.encoder": the target frame (B, 3, H, W) as :meth:`prepare` feeds the depth
+        net}: the inputs over which the engine's precise BN re-estimates the depth net's
+        statistics (``engine.bn_recalibration_batches``). Called in eval mode, so an SIE or a
+        denoiser in front of the depth net enhances as it does at inference. The encoder holds
+        every BatchNorm of the depth net (the decoder has none), so it alone is run: the same
+        statistics at about half the cost of the whole net."""
+        return {"depth.encoder": self.prepare(batch)["frames"][:, 0]}
 
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:
         """(B, 1, H, W) weight of the photometric terms, or None (none here; STEPS's M_h /

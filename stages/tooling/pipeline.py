@@ -162,13 +162,15 @@ def run_stage(stage: str, cfg: Any, **paths: Any) -> Any:
     return getattr(importlib.import_module(s.module), s.function)(cfg, **paths)
 
 
-def stage_arguments(stage: str) -> list[str]:
-    """The keyword arguments the stage's entry point takes besides ``cfg``."""
+def stage_arguments(stage: str, required_only: bool = False) -> list[str]:
+    """The keyword arguments the stage's entry point takes besides ``cfg`` (with
+    ``required_only``, those without a default)."""
     import inspect
 
     s = spec(stage)
     fn = getattr(importlib.import_module(s.module), s.function)
-    return [name for name in inspect.signature(fn).parameters if name != "cfg"]
+    return [name for name, p in inspect.signature(fn).parameters.items()
+            if name != "cfg" and not (required_only and p.default is not inspect.Parameter.empty)]
 
 
 #: the row name of the day prior in the evaluate stage's metrics (artifacts/metrics/<ds>/day.json)
@@ -328,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"stage {args.stage} takes no --path {', '.join(unknown)}; it takes: {', '.join(accepted)}")
     if "params_path" in accepted:
         paths.setdefault("params_path", args.params)
+    missing = [name for name in stage_arguments(args.stage, required_only=True) if name not in paths]
+    if missing:
+        parser.error(f"stage {args.stage} needs --path {', '.join(f'{n}=PATH' for n in missing)}")
     try:
         cfg = load_stage_config(args.stage, args.params, overrides, variant=args.variant, seed=args.seed)
     except ConfigError as exc:

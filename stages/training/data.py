@@ -175,6 +175,17 @@ def to_device(batch: Any, device: torch.device, non_blocking: bool = False) -> A
     return batch
 
 
+def tensor_bytes(batch: Any) -> int:
+    """Bytes held by the tensors inside nested dicts / lists / tuples (other values count 0)."""
+    if isinstance(batch, torch.Tensor):
+        return batch.numel() * batch.element_size()
+    if isinstance(batch, dict):
+        return sum(tensor_bytes(v) for v in batch.values())
+    if isinstance(batch, (list, tuple)):
+        return sum(tensor_bytes(v) for v in batch)
+    return 0
+
+
 def describe_dataset(dataset: Any, fallback: str) -> str:
     """A name for error messages: the dataset's ``name`` / ``split`` attribute, else ``fallback``."""
     parts = [str(getattr(dataset, a)) for a in ("name", "split") if getattr(dataset, a, None)]
@@ -182,5 +193,5 @@ def describe_dataset(dataset: Any, fallback: str) -> str:
     return f"'{label}' ({type(dataset).__name__})"
 
 
-__all__: Sequence[str] = ["StepSampler", "SeededSamples", "build_loader", "build_eval_loader",
+__all__: Sequence[str] = ["StepSampler", "SeededSamples", "build_loader", "build_eval_loader", "tensor_bytes",
                           "calibration_indices", "epoch_permutation", "sample_seed", "to_device", "describe_dataset"]

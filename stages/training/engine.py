@@ -61,7 +61,7 @@ import random
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Iterator, Mapping
 
 import numpy as np
 import torch
@@ -75,11 +75,17 @@ from stages.training import distributed as dist_utils
 from stages.training.checkpoint import (FORMAT, CheckpointError, capture_rng, check_compatible,
                                         load_checkpoint, restore_rng, save_checkpoint)
 from stages.training.batchnorm import recalibrated_batchnorm
-from stages.training.data import build_eval_loader, build_loader, calibration_indices, describe_dataset, to_device
+from stages.training.data import (build_eval_loader, build_loader, calibration_indices, describe_dataset, tensor_bytes,
+                                  to_device)
 from stages.training.task import Task
 from stages.training.tracking import DvcLiveLogger, MetricLogger, NullLogger
 
 log = logging.getLogger(__name__)
+
+#: the largest validation set kept in memory between validations (Trainer._validation_batches):
+#: the default profile's 100 night_val frames at 64x192 with their GT take a few MB; a paper-size
+#: validation set that does not fit is read from disk at every validation, as before
+VALIDATION_CACHE_BYTES = 512 * 2**20
 
 
 def set_deterministic_algorithms(mode: bool, warn_only: bool) -> None:
@@ -505,13 +511,11 @@ class Trainer:
                 for m in self.modules.values():
                     m.eval()
                 self.task.bind(self.modules)
-                loader = build_eval_loader(self.val_dataset, self.cfg.val_batch_size or self.cfg.batch_size,
-                                           self.cfg.num_workers, self.cfg.seed, self.collate_fn)
                 average = self.ema.swapped_in() if self.ema is not None else contextlib.nullcontext()
                 try:
                     # precise BN inside the swap: the statistics are those of the weights validated
                     with torch.no_grad(), average, self._precise_batchnorm():
-                        metrics = self.task.validate(to_device(b, self.device) for b in loader)
+                        metrics = self.task.validate(to_device(b, self.device) for b in self._validation_batches())
                         if metrics is not None:
                             metrics = {k: float(v) for k, v in metrics.items()}
                             # inside the swap: with an average, best.pt holds the weights validated
@@ -523,6 +527,28 @@ class Trainer:
             random.setstate(py_state)
         dist_utils.barrier()
         return metrics
+
+    def _validation_batches(self) -> Iterator[Any]:
+        """The validation set's batches, in order. The samples are a fixed function of their
+        index (``SeededSamples``), so after the first validation they are served from memory
+        when they fit in ``VALIDATION_CACHE_BYTES`` (reading and resizing 100 frames took
+        0.75 s per validation of a default-profile night run); larger sets are read each time."""
+        if self._val_cache is not None:
+            yield from self._val_cache
+            return
+        loader = build_eval_loader(self.val_dataset, self.cfg.val_batch_size or self.cfg.batch_size,
+                                   self.cfg.num_workers, self.cfg.seed, self.collate_fn)
+        kept: list | None = [] if self._val_cache_fits else None
+        size = 0
+        for batch in loader:
+            if kept is not None:
+                size += tensor_bytes(batch)
+                if size > VALIDATION_CACHE_BYTES:
+                    kept, self._val_cache_fits = None, False
+                else:
+                    kept.append(batch)
+            yield batch
+        self._val_cache = kept
 
     def _precise_batchnorm(self) -> contextlib.AbstractContextManager:
         """The validation's BatchNorm statistics (:mod:`stages.training.batchnorm`): with
@@ -540,11 +566,20 @@ class Trainer:
             self._calibration_batches = list(loader)
         inputs = [hook(to_device(b, self.device)) for b in self._calibration_batches]
         names = sorted({name for batch in inputs for name in batch})
-        unknown = [n for n in names if n not in self.modules]
-        if unknown:
-            raise KeyError(f"{type(self.task).__name__}.batchnorm_inputs names {unknown}, not in "
-                           f"modules() {sorted(self.modules)}")
-        return recalibrated_batchnorm({n: self.modules[n] for n in names}, inputs)
+        return recalibrated_batchnorm({n: self._named_module(n) for n in names}, inputs)
+
+    def _named_module(self, name: str) -> nn.Module:
+        """A module of the task by the name ``batchnorm_inputs`` gives it: a key of
+        ``modules()`` ("depth") or a sub-module of one, dotted ("depth.encoder")."""
+        root, _, rest = name.partition(".")
+        if root not in self.modules:
+            raise KeyError(f"{type(self.task).__name__}.batchnorm_inputs names '{name}', whose "
+                           f"module '{root}' is not in modules() {sorted(self.modules)}")
+        try:
+            return self.modules[root].get_submodule(rest) if rest else self.modules[root]
+        except AttributeError as exc:
+            raise KeyError(f"{type(self.task).__name__}.batchnorm_inputs names '{name}': "
+                           f"module '{root}' has no sub-module '{rest}'") from exc
 
     def _update_best(self, metrics: dict[str, float], step: int) -> None:
         name = getattr(self.task, "selection_metric", None)
@@ -667,6 +702,8 @@ class Trainer:
         self.window: dict = {"sums": {}, "count": 0}
         self.best: dict | None = None
         self._calibration_batches: list | None = None
+        self._val_cache: list | None = None  # see _validation_batches
+        self._val_cache_fits = True
         trained = {n: m for n, m in self.modules.items()
                    if n not in self.frozen and any(p.requires_grad for p in m.parameters())}
         self.ema = WeightAverage(trained, cfg.ema_decay) if cfg.ema_decay > 0 and trained else None

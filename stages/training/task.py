@@ -62,7 +62,8 @@ DDP wrappers for trainable modules, the plain module otherwise). Always call
 not synchronised across ranks. Validation runs on rank 0 with the plain modules bound.
 
 Optional hook ``batchnorm_inputs(batch) -> {module name: input}``: the input each named module
-sees for that training batch (modules in eval mode, no grad). With ``bn_recalibration_batches``
+sees for that training batch (modules in eval mode, no grad); a name is a key of ``modules()``
+or a dotted sub-module of one ("depth.encoder": only the part that holds the BatchNorms runs). With ``bn_recalibration_batches``
 > 0 the engine runs it on a fixed set of training batches before every validation and
 validates with those modules' BatchNorm statistics re-estimated over them (precise BN,
 :mod:`stages.training.batchnorm`); without the hook the running averages are used.
