@@ -20,7 +20,10 @@ RUNS = {
     "training throughput": (["bench_train.py"], ["bench_train.py", "--steps", "3", "--warmup", "1"]),
     "engine overhead": (["bench_engine.py"], ["bench_engine.py", "--steps", "10"]),
     "threads, wait policy, processes": (["bench_parallel.py"], ["bench_parallel.py", "--steps", "3", "--repeats", "1"]),
+    "validation of a night run": (["bench_validation.py"], ["bench_validation.py", "--rounds", "1"]),
 }
+#: runs that read the dataset `make repro` renders; skipped (and said so) before it exists
+NEEDS = {"validation of a night run": Path("data/synthnight/dataset.json")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, (full, quick) in RUNS.items():
         cmd = [sys.executable, str(HERE / (quick if args.quick else full)[0]), *(quick if args.quick else full)[1:]]
         print(f"\n===== {name}: {' '.join(cmd[1:])}", flush=True)
+        if name in NEEDS and not NEEDS[name].is_file():
+            print(f"skipped: {NEEDS[name]} is missing (run `make repro` first)", flush=True)
+            continue
         if subprocess.run(cmd, env=env).returncode != 0:
             failed.append(name)
     if failed:

@@ -37,6 +37,18 @@ day_train`` scores a run on the frames it trained on: fit against generalisation
     .venv/bin/python scripts/diagnose_depth.py objective artifacts/train_day/seed1024 data/synthnight \
         /tmp/bounds/gt_depth
 
+``night_statistics``: each day prior (the checkpoint and ``more``) on a night split, with its
+own BatchNorm statistics (the day frames') and with statistics re-estimated on the night
+training frames, over the 16 x 4 fixed batches the md2 night run of its seed calibrates on
+(precise BN, no weight changed: AdaBN, Li et al. 2016); with ``--compare`` (a score folder per
+seed, e.g. artifacts/scores/synthnight/md2/seed1024 ...) a paired bootstrap of each against the
+night runs: how much of what night training buys is its BatchNorm statistics
+(docs/diagnostics.md section 24).
+
+    .venv/bin/python scripts/diagnose_depth.py night_statistics artifacts/train_day/seed1024 data/synthnight \
+        artifacts/train_day/seed1 artifacts/train_day/seed2 --split night_test \
+        --compare artifacts/scores/synthnight/md2/seed{1024,1,2}
+
 ``errors``, ``landscape`` and ``objective`` need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
 line) and, for ``errors``, the ``moving`` layer: SynthNight has all three.
 """
@@ -331,9 +343,70 @@ def masks(args: argparse.Namespace) -> None:
         print(f"wrote {args.out}")
 
 
+def night_statistics(args: argparse.Namespace) -> None:
+    import json
+
+    from torch.utils.data import Subset
+
+    from stages.dag.train import build_datasets
+    from stages.evaluation.statistics import align_images, paired_bootstrap
+    from stages.methods.factory import build_task
+    from stages.tooling.pipeline import load_stage_config
+    from stages.training.batchnorm import recalibrated_batchnorm
+    from stages.training.data import build_eval_loader, calibration_indices
+
+    reader = DatasetReader(args.data_dir)
+    entries = split_entries(reader, args.split)[:: args.stride]
+    keys = [f"{seq}/{frame}" for seq, frame in entries]
+    rows: dict[str, dict[str, dict[str, float]]] = {"own": {}, "night": {}}
+    for checkpoint in [args.checkpoint, *args.more]:
+        predictor = load_predictor(checkpoint, fast=False)  # the plain net: its statistics are read at each call
+        seed = predictor.cfg.engine.seed
+        night = load_stage_config("train_night", args.params, {"init": "scratch"}, variant="md2", seed=seed)
+        train_ds, _ = build_datasets(night, args.data_dir)
+        task = build_task(night)
+        for m in task.modules().values():
+            m.eval()
+        task.bind(task.modules())
+        e = night.engine
+        batches = build_eval_loader(Subset(train_ds, calibration_indices(len(train_ds), e.seed, e.bn_recalibration_batches
+                                                                         * e.batch_size)), e.batch_size, 0, e.seed)
+        with torch.no_grad():
+            inputs = [task.batchnorm_inputs(b) for b in batches]
+        def abs_rel() -> dict[str, float]:
+            out = {}
+            for k, (seq, frame) in zip(keys, entries):
+                _, _, _, valid, rel = scaled_prediction(predictor, reader, seq, frame, args.cap_m)
+                out[k] = float(rel[valid].mean())
+            return out
+
+        name = f"seed{seed}"
+        rows["own"][name] = abs_rel()
+        with recalibrated_batchnorm({"depth.encoder": predictor.depth.encoder}, inputs):
+            rows["night"][name] = abs_rel()
+        print(f"{checkpoint} ({name}): AbsRel on {len(keys)} frames of {args.split}: own statistics "
+              f"{np.mean(list(rows['own'][name].values())):.3f}, statistics of {night.data.train_split} "
+              f"{np.mean(list(rows['night'][name].values())):.3f}", flush=True)
+    _, own = align_images(rows["own"], keys)
+    _, adapted = align_images(rows["night"], keys)
+    d = paired_bootstrap(adapted, own, paired_seeds=True)
+    print(f"night statistics - own: {d.difference:+.3f} [{d.low:+.3f}, {d.high:+.3f}] (paired over seeds and images)")
+    if args.compare:
+        if len(args.compare) != adapted.shape[0]:
+            raise SystemExit(f"--compare: {len(args.compare)} score folders for {adapted.shape[0]} day priors (one per seed, same order)")
+        runs = {}
+        for folder in args.compare:
+            split_rows = json.loads((Path(folder) / "per_image.json").read_text())[args.split]["dense"]
+            runs[folder] = {f"{r['seq']}/{r['frame']}": float(r["abs_rel"]) for r in split_rows}
+        _, trained = align_images(runs, keys)
+        d = paired_bootstrap(trained, adapted, paired_seeds=True)
+        print(f"{', '.join(args.compare)}: AbsRel {trained.mean():.3f}; minus the day priors with night statistics: "
+              f"{d.difference:+.3f} [{d.low:+.3f}, {d.high:+.3f}] (paired over seeds and images)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("errors", "landscape", "masks", "objective"))
+    parser.add_argument("what", choices=("errors", "landscape", "masks", "objective", "night_statistics"))
     parser.add_argument("checkpoint", help="best.pt of a depth stage, or its output folder")
     parser.add_argument("data_dir")
     parser.add_argument("more", nargs="*", help="objective: further checkpoints to compare")
@@ -342,11 +415,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cap-m", type=float, default=40.0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="", help="masks: the figure to write (PNG)")
+    parser.add_argument("--params", default="params.yaml", help="night_statistics: the params of the night runs")
+    parser.add_argument("--compare", nargs="*", default=[], help="night_statistics: the night runs' score folders, one per seed")
     args = parser.parse_args(argv)
     args.stride = args.stride or {"landscape": 8, "objective": 20}.get(args.what, 1)
     args.split = args.split or ("day_train" if args.what == "objective" else "day_test")
     torch.set_num_threads(args.threads)
-    {"errors": errors, "landscape": landscape, "masks": masks, "objective": objective}[args.what](args)
+    {"errors": errors, "landscape": landscape, "masks": masks, "objective": objective,
+     "night_statistics": night_statistics}[args.what](args)
     return 0
 
 

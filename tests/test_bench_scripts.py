@@ -67,3 +67,23 @@ def test_before_after_alternates_the_arms_and_divides_by_the_ref(capsys, monkeyp
 def test_before_after_names_a_commit_it_cannot_unpack():
     with pytest.raises(SystemExit, match="no-such-commit"):
         bench_before_after.main(["--ref", "no-such-commit", "--rounds", "1", "--threads", "1"])
+
+
+def test_bench_validation_times_each_part_and_checks_the_encoder_only_statistics(tmp_path, capsys):
+    import yaml
+
+    import bench_validation
+    from fixtures_tiny import make_tiny_dataset
+    from stages.tooling import profiles
+
+    data = make_tiny_dataset(tmp_path / "data")
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(profiles.render("smoke")))
+    assert bench_validation.main(["--variant", "md2", "--data", str(data), "--params", str(params), "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    for part in ("read val set", "precise BN, whole net", "precise BN, encoder", "predict + metrics"):
+        assert f"  {part} " in out and "ms per validation" in out
+    assert "fp32 matmul" in out and "bit-identical to the whole net's: True" in out
+    with pytest.raises(SystemExit):  # an SIE method needs a pretrained SIE: refused, named
+        bench_validation.main(["--variant", "steps", "--data", str(data), "--params", str(params)])
+    assert "--variant steps" in capsys.readouterr().err

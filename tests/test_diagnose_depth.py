@@ -72,3 +72,38 @@ def test_the_identity_terms_cap_the_minimum_as_in_training(script):
     # the mean of the map is the training objective at one scale, full resolution, no smoothness
     loss = multiscale_photometric_loss(target, sources, [disp], poses, K[None], smoothness=0.0, resolution="full")
     assert float(err.mean()) == pytest.approx(float(loss["photometric"]), rel=1e-5)
+
+
+def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statistics(script, tmp_path, capsys):
+    import json
+
+    import yaml
+
+    from stages.dag.generate import run as generate, smoke_config
+    from stages.dag.train import run as train
+    from stages.datasets.schema import DatasetReader
+    from stages.evaluation.protocol import split_entries
+    from stages.tooling import pipeline, profiles
+
+    data = tmp_path / "data"
+    generate(smoke_config(), data, tmp_path / "fig")
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(profiles.render("smoke")))
+    day = tmp_path / "day"
+    train(pipeline.load_stage_config("train_day", params, seed=3), data, day, progress=False)
+    before = (day / "checkpoints" / "best.pt").read_bytes()
+    # a stand-in for a night run's score folder: the same images, AbsRel 0.25 everywhere
+    rows = [{"seq": s, "frame": f, "abs_rel": 0.25} for s, f in split_entries(DatasetReader(data), "night_test")]
+    (tmp_path / "scores").mkdir()
+    (tmp_path / "scores" / "per_image.json").write_text(json.dumps({"night_test": {"dense": rows}}))
+    args = [str(day), str(data), "--split", "night_test", "--params", str(params)]
+    assert script.main(["night_statistics", *args, "--compare", str(tmp_path / "scores")]) == 0
+    out = capsys.readouterr().out
+    first = out.splitlines()[0]
+    own, night = (float(v) for v in first.split("own statistics ")[1].split(", statistics of night_train "))
+    assert own != night  # the night frames' statistics change the prediction
+    assert f"{len(rows)} frames of night_test" in out and "night statistics - own: " in out
+    assert f"AbsRel 0.250; minus the day priors with night statistics: {0.25 - night:+.3f}" in out
+    assert (day / "checkpoints" / "best.pt").read_bytes() == before  # nothing written back
+    with pytest.raises(SystemExit, match="2 score folders for 1 day priors"):
+        script.main(["night_statistics", *args, "--compare", str(tmp_path / "scores"), str(tmp_path / "scores")])
