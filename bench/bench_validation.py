@@ -34,7 +34,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
-from torch.utils.data import Subset  # noqa: E402
 
 from stages.dag.train import build_datasets  # noqa: E402
 from stages.datasets.schema import DatasetReader  # noqa: E402
@@ -43,7 +42,7 @@ from stages.methods.factory import build_task  # noqa: E402
 from stages.methods.registry import method_class  # noqa: E402
 from stages.tooling import pipeline  # noqa: E402
 from stages.training.batchnorm import batchnorm_layers, recalibrated_batchnorm  # noqa: E402
-from stages.training.data import build_eval_loader, calibration_indices  # noqa: E402
+from stages.training.data import build_calibration_loader, build_eval_loader  # noqa: E402
 
 from bench_train import matmul_gflops  # noqa: E402
 
@@ -83,9 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     task.bind(modules)
     depth = modules["depth"]
     eng = cfg.engine
-    count = eng.bn_recalibration_batches * eng.batch_size
-    calibration = list(build_eval_loader(Subset(train_ds, calibration_indices(len(train_ds), eng.seed, count)),
-                                         eng.batch_size, 0, eng.seed))
+    calibration = list(build_calibration_loader(train_ds, eng.bn_recalibration_batches, eng.batch_size, eng.seed))
     val_batch = eng.val_batch_size or eng.batch_size
 
     figures: dict[str, list[float]] = {k: [] for k in ("read val set", "precise BN, whole net",

@@ -20,10 +20,11 @@ RUNS = {
     "training throughput": (["bench_train.py"], ["bench_train.py", "--steps", "3", "--warmup", "1"]),
     "engine overhead": (["bench_engine.py"], ["bench_engine.py", "--steps", "10"]),
     "threads, wait policy, processes": (["bench_parallel.py"], ["bench_parallel.py", "--steps", "3", "--repeats", "1"]),
-    "validation of a night run": (["bench_validation.py"], ["bench_validation.py", "--rounds", "1"]),
+    "validation of a night run": (["bench_validation.py", "--data", str(HERE.parent / "data/synthnight")],
+                                  ["bench_validation.py", "--data", str(HERE.parent / "data/synthnight"), "--rounds", "1"]),
 }
 #: runs that read the dataset `make repro` renders; skipped (and said so) before it exists
-NEEDS = {"validation of a night run": Path("data/synthnight/dataset.json")}
+NEEDS = {"validation of a night run": HERE.parent / "data/synthnight/dataset.json"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -346,14 +346,12 @@ def masks(args: argparse.Namespace) -> None:
 def night_statistics(args: argparse.Namespace) -> None:
     import json
 
-    from torch.utils.data import Subset
-
     from stages.dag.train import build_datasets
     from stages.evaluation.statistics import align_images, paired_bootstrap
     from stages.methods.factory import build_task
     from stages.tooling.pipeline import load_stage_config
     from stages.training.batchnorm import recalibrated_batchnorm
-    from stages.training.data import build_eval_loader, calibration_indices
+    from stages.training.data import build_calibration_loader
 
     reader = DatasetReader(args.data_dir)
     entries = split_entries(reader, args.split)[:: args.stride]
@@ -369,8 +367,7 @@ def night_statistics(args: argparse.Namespace) -> None:
             m.eval()
         task.bind(task.modules())
         e = night.engine
-        batches = build_eval_loader(Subset(train_ds, calibration_indices(len(train_ds), e.seed, e.bn_recalibration_batches
-                                                                         * e.batch_size)), e.batch_size, 0, e.seed)
+        batches = build_calibration_loader(train_ds, e.bn_recalibration_batches, e.batch_size, e.seed)
         with torch.no_grad():
             inputs = [task.batchnorm_inputs(b) for b in batches]
         def abs_rel() -> dict[str, float]:

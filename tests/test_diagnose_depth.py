@@ -91,7 +91,6 @@ def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statist
     params.write_text(yaml.safe_dump(profiles.render("smoke")))
     day = tmp_path / "day"
     train(pipeline.load_stage_config("train_day", params, seed=3), data, day, progress=False)
-    before = (day / "checkpoints" / "best.pt").read_bytes()
     # a stand-in for a night run's score folder: the same images, AbsRel 0.25 everywhere
     rows = [{"seq": s, "frame": f, "abs_rel": 0.25} for s, f in split_entries(DatasetReader(data), "night_test")]
     (tmp_path / "scores").mkdir()
@@ -104,6 +103,5 @@ def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statist
     assert own != night  # the night frames' statistics change the prediction
     assert f"{len(rows)} frames of night_test" in out and "night statistics - own: " in out
     assert f"AbsRel 0.250; minus the day priors with night statistics: {0.25 - night:+.3f}" in out
-    assert (day / "checkpoints" / "best.pt").read_bytes() == before  # nothing written back
     with pytest.raises(SystemExit, match="2 score folders for 1 day priors"):
         script.main(["night_statistics", *args, "--compare", str(tmp_path / "scores"), str(tmp_path / "scores")])

@@ -221,7 +221,7 @@ def test_stage_cli_names_the_paths_a_stage_needs(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         pipeline.main(["generate", "--path", f"out_dir={tmp_path / 'data'}"])
     assert info.value.code == 2
-    assert "stage generate needs --path figures_dir=PATH" in capsys.readouterr().err
+    assert "stage generate needs --path figures_dir=VALUE" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
 
 

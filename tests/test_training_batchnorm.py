@@ -243,3 +243,29 @@ def test_precise_bn_on_the_sub_module_that_holds_the_batchnorms_equals_the_whole
 def test_precise_bn_names_a_module_the_task_does_not_have(tmp_path, hook_name, message):
     with pytest.raises(KeyError, match=message):
         _nested(tmp_path, "bad", hook_name)
+
+
+class BothNames(NestedBNRegression):
+    def batchnorm_inputs(self, batch):
+        return {"net": batch["x"], "net.0": batch["x"]}
+
+
+def test_precise_bn_refuses_a_module_and_its_own_sub_module(tmp_path):
+    # both would recalibrate the same BatchNorms, which would then see every batch twice
+    seed_everything(0)
+    with pytest.raises(KeyError, match="names 'net' and its sub-module 'net.0'"):
+        Trainer(BothNames(), _cfg(), tmp_path / "both", Noisy(), Noisy(8), progress=False).fit()
+
+
+def test_the_calibration_loader_gives_the_batches_the_engine_averages_over(tmp_path):
+    # bench/bench_validation.py and scripts/diagnose_depth.py rebuild the engine's calibration
+    # batches with build_calibration_loader: they must be the same samples, seeded the same way
+    from stages.training.data import build_calibration_loader
+
+    seed_everything(0)
+    trainer = Trainer(BNRegression(), _cfg(), tmp_path / "run", Noisy(), Noisy(8), progress=False)
+    trainer.fit()
+    rebuilt = list(build_calibration_loader(Noisy(), 3, 4, 5))  # _cfg: 3 batches of 4, seed 5
+    assert len(trainer._calibration_batches) == len(rebuilt) == 3
+    for a, b in zip(trainer._calibration_batches, rebuilt):
+        assert torch.equal(a["x"], b["x"])

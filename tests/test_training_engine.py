@@ -329,6 +329,31 @@ def test_validation_set_is_read_once_when_it_fits_and_validates_the_same(tmp_pat
         assert torch.equal(v, states(task)[k]), k
 
 
+class WritesIntoItsBatches(ToyGAN):
+    """A task whose validation scales its batch in place after scoring it."""
+
+    def validate(self, val_batches):
+        def scaled():
+            for b in val_batches:
+                yield b
+                b["x"].mul_(2.0)
+        return super().validate(scaled())
+
+
+def test_a_task_writing_into_its_validation_batches_does_not_change_later_validations(tmp_path, monkeypatch):
+    from stages.training import engine
+
+    logs = {}
+    for name, limit in (("cached", engine.VALIDATION_CACHE_BYTES), ("read", 0)):
+        monkeypatch.setattr(engine, "VALIDATION_CACHE_BYTES", limit)
+        seed_everything(0)
+        logs[name] = MemoryLogger()
+        Trainer(WritesIntoItsBatches(), make_cfg(val_every=2), tmp_path / name, ToyData(), ToyData(3),
+                logger=logs[name], progress=False).fit()
+    vals = {k: [r["val/mse"] for _, r in v.rows if "val/mse" in r] for k, v in logs.items()}
+    assert len(vals["cached"]) == 4 and vals["cached"] == vals["read"]
+
+
 # ----------------------------------------------------------------------------- weight average
 
 def test_ema_decay_warms_up_to_its_target():

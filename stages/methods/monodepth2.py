@@ -463,7 +463,7 @@ class Monodepth2Task(TaskBase):
         statistics (``engine.bn_recalibration_batches``). Called in eval mode, so an SIE or a
         denoiser in front of the depth net enhances as it does at inference. The encoder holds
         every BatchNorm of the depth net (the decoder has none), so it alone is run: the same
-        statistics at about half the cost of the whole net."""
+        statistics at about a fifth of the cost of the whole net (``bench/bench_validation.py``)."""
         return {"depth.encoder": self.prepare(batch)["frames"][:, 0]}
 
     def pixel_weight(self, prep: Mapping[str, Any]) -> torch.Tensor | None:

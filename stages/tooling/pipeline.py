@@ -169,8 +169,10 @@ def stage_arguments(stage: str, required_only: bool = False) -> list[str]:
 
     s = spec(stage)
     fn = getattr(importlib.import_module(s.module), s.function)
+    variadic = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
     return [name for name, p in inspect.signature(fn).parameters.items()
-            if name != "cfg" and not (required_only and p.default is not inspect.Parameter.empty)]
+            if name != "cfg" and p.kind not in variadic
+            and not (required_only and p.default is not inspect.Parameter.empty)]
 
 
 #: the row name of the day prior in the evaluate stage's metrics (artifacts/metrics/<ds>/day.json)
@@ -332,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         paths.setdefault("params_path", args.params)
     missing = [name for name in stage_arguments(args.stage, required_only=True) if name not in paths]
     if missing:
-        parser.error(f"stage {args.stage} needs --path {', '.join(f'{n}=PATH' for n in missing)}")
+        parser.error(f"stage {args.stage} needs {' '.join(f'--path {n}=VALUE' for n in missing)}")
     try:
         cfg = load_stage_config(args.stage, args.params, overrides, variant=args.variant, seed=args.seed)
     except ConfigError as exc:

@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
+from torch.utils.data import DataLoader, Dataset, Sampler, Subset, get_worker_info
 
 _ORDER_TAG = 0x0DA7A  # separates the permutation stream from the per-sample seed stream
 _SAMPLE_TAG = 0x5EED
@@ -160,19 +160,41 @@ def build_eval_loader(dataset: Dataset, batch_size: int, num_workers: int = 0, s
                       collate_fn=collate_fn, generator=gen, drop_last=False)
 
 
-def to_device(batch: Any, device: torch.device, non_blocking: bool = False) -> Any:
-    """Move every tensor inside nested dicts / lists / tuples to ``device``; other values
-    (strings such as "seq" and "frame") are returned as they are."""
+def build_calibration_loader(dataset: Dataset, batches: int, batch_size: int, seed: int, num_workers: int = 0,
+                             collate_fn: Callable | None = None) -> DataLoader:
+    """The ``batches`` fixed training batches of ``batch_size`` that precise BN averages over:
+    the samples :func:`calibration_indices` picks, in order, each seeded as at validation (the
+    engine's ``bn_recalibration_batches``; bench/bench_validation.py and scripts/diagnose_depth.py
+    rebuild the same batches with it)."""
+    subset = Subset(dataset, calibration_indices(len(dataset), seed, batches * batch_size))  # type: ignore[arg-type]
+    return build_eval_loader(subset, batch_size, num_workers, seed, collate_fn)
+
+
+def map_tensors(fn: Callable[[torch.Tensor], torch.Tensor], batch: Any) -> Any:
+    """``batch`` with ``fn`` applied to every tensor inside nested dicts / lists / tuples;
+    other values (strings such as "seq" and "frame") are returned as they are."""
     if isinstance(batch, torch.Tensor):
-        return batch.to(device, non_blocking=non_blocking)
+        return fn(batch)
     if isinstance(batch, dict):
-        return {k: to_device(v, device, non_blocking) for k, v in batch.items()}
+        return {k: map_tensors(fn, v) for k, v in batch.items()}
     if isinstance(batch, (list, tuple)):
-        moved = [to_device(v, device, non_blocking) for v in batch]
+        mapped = [map_tensors(fn, v) for v in batch]
         if hasattr(batch, "_fields"):  # namedtuple
-            return type(batch)(*moved)
-        return type(batch)(moved)
+            return type(batch)(*mapped)
+        return type(batch)(mapped)
     return batch
+
+
+def to_device(batch: Any, device: torch.device, non_blocking: bool = False) -> Any:
+    """Move every tensor of a (nested) batch to ``device`` (:func:`map_tensors`); on the
+    device it is already on, the same tensors come back."""
+    return map_tensors(lambda t: t.to(device, non_blocking=non_blocking), batch)
+
+
+def clone_tensors(batch: Any) -> Any:
+    """A (nested) batch whose tensors are private copies (:func:`map_tensors`): in ordinary
+    memory even when they came from a DataLoader worker's shared memory."""
+    return map_tensors(torch.Tensor.clone, batch)
 
 
 def tensor_bytes(batch: Any) -> int:
@@ -194,4 +216,5 @@ def describe_dataset(dataset: Any, fallback: str) -> str:
 
 
 __all__: Sequence[str] = ["StepSampler", "SeededSamples", "build_loader", "build_eval_loader", "tensor_bytes",
+                          "map_tensors", "clone_tensors", "build_calibration_loader",
                           "calibration_indices", "epoch_permutation", "sample_seed", "to_device", "describe_dataset"]

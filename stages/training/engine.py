@@ -67,7 +67,6 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import Subset
 from tqdm.auto import tqdm
 
 from stages.config import ConfigError, to_dict
@@ -75,16 +74,17 @@ from stages.training import distributed as dist_utils
 from stages.training.checkpoint import (FORMAT, CheckpointError, capture_rng, check_compatible,
                                         load_checkpoint, restore_rng, save_checkpoint)
 from stages.training.batchnorm import recalibrated_batchnorm
-from stages.training.data import (build_eval_loader, build_loader, calibration_indices, describe_dataset, tensor_bytes,
-                                  to_device)
+from stages.training.data import (build_calibration_loader, build_eval_loader, build_loader, clone_tensors,
+                                  describe_dataset, tensor_bytes, to_device)
 from stages.training.task import Task
 from stages.training.tracking import DvcLiveLogger, MetricLogger, NullLogger
 
 log = logging.getLogger(__name__)
 
 #: the largest validation set kept in memory between validations (Trainer._validation_batches):
-#: the default profile's 100 night_val frames at 64x192 with their GT take a few MB; a paper-size
-#: validation set that does not fit is read from disk at every validation, as before
+#: the default profile's 100 night_val frames (64x192, with their GT, regions and day views at
+#: 96x320) take about 83 MiB; a paper-size validation set that does not fit is read from disk at
+#: every validation, as before
 VALIDATION_CACHE_BYTES = 512 * 2**20
 
 
@@ -531,10 +531,12 @@ class Trainer:
     def _validation_batches(self) -> Iterator[Any]:
         """The validation set's batches, in order. The samples are a fixed function of their
         index (``SeededSamples``), so after the first validation they are served from memory
-        when they fit in ``VALIDATION_CACHE_BYTES`` (reading and resizing 100 frames took
-        0.75 s per validation of a default-profile night run); larger sets are read each time."""
+        when they fit in ``VALIDATION_CACHE_BYTES`` (``bench/bench_validation.py`` times what
+        the read costs); larger sets are read each time. The cache holds private copies and
+        serves copies of them: a task that writes into its batches cannot change a later
+        validation, and no DataLoader worker's shared memory is held for the run."""
         if self._val_cache is not None:
-            yield from self._val_cache
+            yield from (clone_tensors(b) for b in self._val_cache)
             return
         loader = build_eval_loader(self.val_dataset, self.cfg.val_batch_size or self.cfg.batch_size,
                                    self.cfg.num_workers, self.cfg.seed, self.collate_fn)
@@ -546,7 +548,7 @@ class Trainer:
                 if size > VALIDATION_CACHE_BYTES:
                     kept, self._val_cache_fits = None, False
                 else:
-                    kept.append(batch)
+                    kept.append(clone_tensors(batch))
             yield batch
         self._val_cache = kept
 
@@ -559,13 +561,15 @@ class Trainer:
         if not self.cfg.bn_recalibration_batches or hook is None:
             return contextlib.nullcontext()
         if self._calibration_batches is None:
-            count = self.cfg.bn_recalibration_batches * self.cfg.batch_size
-            subset = Subset(self.train_dataset, calibration_indices(len(self.train_dataset), self.cfg.seed, count))
-            loader = build_eval_loader(subset, self.cfg.batch_size, self.cfg.num_workers, self.cfg.seed,
-                                       self.collate_fn)
-            self._calibration_batches = list(loader)
+            self._calibration_batches = list(build_calibration_loader(
+                self.train_dataset, self.cfg.bn_recalibration_batches, self.cfg.batch_size, self.cfg.seed,
+                self.cfg.num_workers, self.collate_fn))
         inputs = [hook(to_device(b, self.device)) for b in self._calibration_batches]
         names = sorted({name for batch in inputs for name in batch})
+        nested = [(a, b) for a in names for b in names if b.startswith(a + ".")]
+        if nested:  # the inner module's BatchNorms would be reset twice and see every batch twice
+            raise KeyError(f"{type(self.task).__name__}.batchnorm_inputs names '{nested[0][0]}' and its "
+                           f"sub-module '{nested[0][1]}': name one of them")
         return recalibrated_batchnorm({n: self._named_module(n) for n in names}, inputs)
 
     def _named_module(self, name: str) -> nn.Module:
