@@ -82,7 +82,7 @@ from stages.training.tracking import DvcLiveLogger, MetricLogger, NullLogger
 log = logging.getLogger(__name__)
 
 #: the largest validation set kept in memory between validations (Trainer._validation_batches):
-#: the default profile's 100 night_val frames (64x192, with their GT, regions and day views at
+#: the default profile's 100 night_val frames (64x192 with their day views, GT and regions at
 #: 96x320) take about 83 MiB; a paper-size validation set that does not fit is read from disk at
 #: every validation, as before
 VALIDATION_CACHE_BYTES = 512 * 2**20
