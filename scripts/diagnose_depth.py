@@ -370,6 +370,7 @@ def night_statistics(args: argparse.Namespace) -> None:
         batches = build_calibration_loader(train_ds, e.bn_recalibration_batches, e.batch_size, e.seed)
         with torch.no_grad():
             inputs = [task.batchnorm_inputs(b) for b in batches]
+
         def abs_rel() -> dict[str, float]:
             out = {}
             for k, (seq, frame) in zip(keys, entries):
