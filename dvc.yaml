@@ -306,6 +306,7 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
+      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -343,6 +344,7 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
+      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -361,11 +363,13 @@ stages:
       - artifacts/scores/${data.name}/${item.variant}/seed${item.seed}
       - artifacts/notebooks/score_${item.variant}_seed${item.seed}.ipynb
 
-  # The day prior of each seed, scored on the test frames (row day) and on their matched day
-  # views (row oracle_day_views: the ceiling of a night method of this budget).
+  # The day prior of each seed, scored on the test frames (row day), on their matched day views
+  # (row oracle_day_views: the ceiling of a night method of this budget) and on the test frames
+  # with BatchNorm statistics re-estimated on the night training frames as md2's night run of
+  # that seed does before each validation (row day_night_bn: the floor, no training).
   score_day:
     matrix:
-      row: [day, oracle_day_views]
+      row: [day, oracle_day_views, day_night_bn]
       seed: ${seeds}
     cmd: >-
       bin/run-notebook notebooks/score.ipynb artifacts/notebooks/score_${item.row}_seed${item.seed}.ipynb
@@ -382,6 +386,7 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
+      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py
@@ -396,6 +401,8 @@ stages:
       - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
     params:
       - evaluate
+      - train_common
+      - train_night.md2
     outs:
       - artifacts/scores/${data.name}/${item.row}/seed${item.seed}
       - artifacts/notebooks/score_${item.row}_seed${item.seed}.ipynb
@@ -419,6 +426,7 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/dag/evaluate.py
+      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
       - stages/evaluation/regions.py

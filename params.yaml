@@ -281,7 +281,7 @@ report:
   split: night_test
   gt_kind: dense
   extra_splits: [day_test]
-  method_order: [day, oracle_day_views, oracle_md2, md2, he, rnw, steps]
+  method_order: [day, day_night_bn, oracle_day_views, oracle_md2, md2, he, rnw, steps]
   figure_frames: 3
   colormap: magma
   error_max: 0.5
@@ -291,6 +291,8 @@ report:
   - [steps, md2]
   - [he, md2]
   - [md2, oracle_md2]
+  - [day_night_bn, day]
+  - [md2, day_night_bn]
   ablation:
   - [RNW, rnw]
   - [separate SIE, steps_separate]

@@ -297,12 +297,14 @@ report:
   split: night_test
   gt_kind: dense
   extra_splits: [day_test]
-  method_order: [day, oracle_day_views, oracle_md2, md2, he, rnw, steps]
+  method_order: [day, day_night_bn, oracle_day_views, oracle_md2, md2, he, rnw, steps]
   figure_frames: 3
   colormap: magma
   error_max: 0.5
-  # md2 - oracle_md2: the night penalty, with its interval
-  comparisons: [[steps, rnw], [rnw, md2], [steps, md2], [he, md2], [md2, oracle_md2]]
+  # md2 - oracle_md2: the night penalty, with its interval; day_night_bn - day: what the night
+  # frames' BatchNorm statistics alone buy; md2 - day_night_bn: what night training adds to them
+  comparisons: [[steps, rnw], [rnw, md2], [steps, md2], [he, md2], [md2, oracle_md2], [day_night_bn, day],
+    [md2, day_night_bn]]
   ablation: [[RNW, rnw], [separate SIE, steps_separate], [joint SIE, steps_nomask], [joint + M_h, steps_mh],
     [joint + M_uc, steps], [joint + M_uc + denoise, steps_denoise]]
   night_floor: md2

@@ -43,7 +43,8 @@ training frames, over the 16 x 4 fixed batches the md2 night run of its seed cal
 (precise BN, no weight changed: AdaBN, Li et al. 2016); with ``--compare`` (a score folder per
 seed, e.g. artifacts/scores/synthnight/md2/seed1024 ...) a paired bootstrap of each against the
 night runs: how much of what night training buys is its BatchNorm statistics
-(docs/diagnostics.md section 24).
+(docs/diagnostics.md section 24). The DAG scores the same statistics as the report's row
+``day_night_bn`` (stage score_day, with the fused inference net: equal up to float rounding).
 
     .venv/bin/python scripts/diagnose_depth.py night_statistics artifacts/train_day/seed1024 data/synthnight \
         artifacts/train_day/seed1 artifacts/train_day/seed2 --split night_test \
@@ -346,12 +347,11 @@ def masks(args: argparse.Namespace) -> None:
 def night_statistics(args: argparse.Namespace) -> None:
     import json
 
-    from stages.dag.train import build_datasets
+    from stages.dag.evaluate import NIGHT_STATISTICS_VARIANT
+    from stages.dag.train import calibration_inputs
     from stages.evaluation.statistics import align_images, paired_bootstrap
-    from stages.methods.factory import build_task
     from stages.tooling.pipeline import load_stage_config
     from stages.training.batchnorm import recalibrated_batchnorm
-    from stages.training.data import build_calibration_loader
 
     reader = DatasetReader(args.data_dir)
     entries = split_entries(reader, args.split)[:: args.stride]
@@ -360,16 +360,9 @@ def night_statistics(args: argparse.Namespace) -> None:
     for checkpoint in [args.checkpoint, *args.more]:
         predictor = load_predictor(checkpoint, fast=False)  # the plain net: its statistics are read at each call
         seed = predictor.cfg.engine.seed
-        night = load_stage_config("train_night", args.params, {"init": "scratch"}, variant="md2", seed=seed)
-        train_ds, _ = build_datasets(night, args.data_dir)
-        task = build_task(night)
-        for m in task.modules().values():
-            m.eval()
-        task.bind(task.modules())
-        e = night.engine
-        batches = build_calibration_loader(train_ds, e.bn_recalibration_batches, e.batch_size, e.seed)
-        with torch.no_grad():
-            inputs = [task.batchnorm_inputs(b) for b in batches]
+        night = load_stage_config("train_night", args.params, {"init": "scratch"}, variant=NIGHT_STATISTICS_VARIANT,
+                                  seed=seed)
+        inputs = calibration_inputs(night, args.data_dir)
 
         def abs_rel() -> dict[str, float]:
             out = {}

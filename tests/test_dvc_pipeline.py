@@ -98,8 +98,12 @@ def test_smoke_dag_end_to_end(smoke_repo):
     assert per_image["seed"] == 1024 and {"seq", "frame", "abs_rel"} <= set(rows[0])
     assert len(rows) == metrics["night_test"]["dense"]["protocol"]["n_images"]
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
-    assert set(headline["night_test"]["dense"]) == {"day", "oracle_day_views", "oracle_md2", "md2", "rnw", "steps",
-                                                    "steps_denoise"}
+    assert set(headline["night_test"]["dense"]) == {"day", "day_night_bn", "oracle_day_views", "oracle_md2", "md2",
+                                                    "rnw", "steps", "steps_denoise"}
+    # the no-training floor: the day prior with the night frames' BatchNorm statistics
+    night_bn = json.loads((repo / "artifacts/metrics/synthnight/day_night_bn.json").read_text())
+    assert night_bn["kind"] == "prior" and night_bn["seeds"] == [1024]
+    assert headline["night_test"]["dense"]["day_night_bn"] != headline["night_test"]["dense"]["day"]
     # the same-budget oracle: md2's night run on the matched day views, scored on the day views
     oracle = json.loads((repo / "artifacts/metrics/synthnight/oracle_md2.json").read_text())
     assert oracle["kind"] == "oracle" and oracle["seeds"] == [1024]
@@ -128,7 +132,8 @@ def test_smoke_dag_end_to_end(smoke_repo):
     for name in ("day", "sie", "night"):
         assert (repo / f"artifacts/report/figures/curves_{name}.png").is_file(), name
     for stage in ("generate", "baselines", "train_day_seed1024", "pretrain_sie_seed1024", "train_night_steps_seed1024", "train_denoiser",
-                  "train_night_steps_denoise_seed1024", "score_steps_seed1024", "score_day_seed1024", "score_oracle_day_views_seed1024", "evaluate", "report"):
+                  "train_night_steps_denoise_seed1024", "score_steps_seed1024", "score_day_seed1024", "score_oracle_day_views_seed1024",
+                  "score_day_night_bn_seed1024", "evaluate", "report"):
         assert (repo / f"artifacts/notebooks/{stage}.ipynb").is_file(), stage
     # git tracks the headline metrics and the curves, not the rest of artifacts/
     status = _git(repo, "status", "--porcelain", "--untracked-files=all")

@@ -204,30 +204,31 @@ def test_on_matched_day_views_swaps_the_frame_only_where_there_is_one():
 
 
 def test_evaluate_gathers_the_day_prior_of_every_seed_from_the_scores(tmp_path):
-    """The DAG's seeded chain: score_day@{day,oracle_day_views}-<seed> and score@<variant>-<seed>
-    write one run each; evaluate averages them per row and names a missing one."""
-    from stages.dag.evaluate import ORACLE_DAY_VIEWS
+    """The DAG's seeded chain: score_day@{day,oracle_day_views,day_night_bn}-<seed> and
+    score@<variant>-<seed> write one run each; evaluate averages them per row and names a missing one."""
+    from stages.dag.evaluate import DAY_NIGHT_BN, ORACLE_DAY_VIEWS
 
     root = make_tiny_dataset(tmp_path / "tiny")
     cfg = build(EvaluateConfig, {"max_images": 2, "save_predictions": 0}, "evaluate")
     run(cfg, root, tmp_path / "single", {"day": halfway, "md2": lambda b: b["depth_gt"] * 1.3 + 0.2})
     scores = tmp_path / "scores"
-    for name in ("day", ORACLE_DAY_VIEWS, "md2"):
+    for name, source in (("day", "day"), (ORACLE_DAY_VIEWS, ORACLE_DAY_VIEWS), (DAY_NIGHT_BN, "day"), ("md2", "md2")):
         for seed in (1, 2):
-            data = io.read_json(tmp_path / "single" / f"{name}.json")
-            rows = io.read_json(tmp_path / "single" / "per_image" / f"{name}.json")
-            io.write_json(scores / name / f"seed{seed}" / "metrics.json", {**data, "seed": seed})
-            io.write_json(scores / name / f"seed{seed}" / "per_image.json", {**rows, "seed": seed})
+            data = io.read_json(tmp_path / "single" / f"{source}.json")
+            rows = io.read_json(tmp_path / "single" / "per_image" / f"{source}.json")
+            io.write_json(scores / name / f"seed{seed}" / "metrics.json", {**data, "method": name, "seed": seed})
+            io.write_json(scores / name / f"seed{seed}" / "per_image.json", {**rows, "method": name, "seed": seed})
     params = {"night_methods": ["md2"], "seeds": [1, 2], "train_night": {"md2": {"method": "md2"}}}
     summary = run(cfg, root, tmp_path / "m", scores_dir=scores, params_path=params)
-    assert summary["runs"] == {"day": [1, 2], ORACLE_DAY_VIEWS: [1, 2], "md2": [1, 2]}
+    assert summary["runs"] == {"day": [1, 2], ORACLE_DAY_VIEWS: [1, 2], DAY_NIGHT_BN: [1, 2], "md2": [1, 2]}
     day = io.read_json(tmp_path / "m" / "day.json")
     assert day["kind"] == "prior" and day["seeds"] == [1, 2]
     assert io.read_json(tmp_path / "m" / f"{ORACLE_DAY_VIEWS}.json")["kind"] == "oracle"
+    assert io.read_json(tmp_path / "m" / f"{DAY_NIGHT_BN}.json")["kind"] == "prior"
     assert set(io.read_json(tmp_path / "m" / "per_image" / "day.json")["seeds"]) == {"1", "2"}
     # no night method at all: the day rows still come from the params' seeds
     only_prior = run(cfg, root, tmp_path / "m3", scores_dir=scores, params_path={**params, "night_methods": []})
-    assert only_prior["runs"] == {"day": [1, 2], ORACLE_DAY_VIEWS: [1, 2]}
+    assert only_prior["runs"] == {"day": [1, 2], ORACLE_DAY_VIEWS: [1, 2], DAY_NIGHT_BN: [1, 2]}
     (scores / ORACLE_DAY_VIEWS / "seed2" / "metrics.json").unlink()
     with pytest.raises(FileNotFoundError, match="run stage score_day for oracle_day_views seed 2"):
         run(cfg, root, tmp_path / "m2", scores_dir=scores, params_path=params)

@@ -2,8 +2,9 @@
 on the test splits, against dense GT and against sparse LiDAR GT wherever the dataset has them.
 
 ``score`` (one DVC stage per (variant, seed), a ``matrix:`` in dvc.yaml) scores one night
-checkpoint, and ``score_day`` (one per seed) the day prior of that seed twice: on the frames
-(row ``day``) and on their matched day views (row ``oracle_day_views``); ``evaluate`` scores
+checkpoint, and ``score_day`` (one per seed) the day prior of that seed three times: on the
+frames (row ``day``), on their matched day views (row ``oracle_day_views``) and on the frames
+with the BatchNorm statistics of the night training frames (row ``day_night_bn``); ``evaluate`` scores
 the sanity rows, then gathers the ``score`` and ``score_day`` outputs into one file per row (the
 mean over seeds) and a small headline file. Both read
 only checkpoints, the dataset and the params: never wall times or logs, so a checkout of
@@ -12,7 +13,8 @@ identical weights re-runs nothing.
 Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
 
     artifacts/scores/<ds>/<variant>/seed<seed>/        stage score@<variant>-<seed>
-                                                       (day, oracle_day_views: score_day@<row>-<seed>)
+                                                       (day, oracle_day_views, day_night_bn:
+                                                        score_day@<row>-<seed>)
         metrics.json      one run: the <method>.json schema below, plus "seed" and "checkpoint"
         per_image.json    one run, image by image (below)
         predictions/      <seq>__<frame>.npy (+ .enhanced.png): the first save_predictions frames
@@ -65,7 +67,10 @@ The day prior is also scored on the matched day renderings of the night frames, 
 default profile: Monodepth2's night recipe, same start, steps and schedule, trained on the matched
 day renderings of the night training frames, ``data.train_views: day_matched``) is scored on the
 day views too (kind "oracle"): the attainable ceiling of a night method of the same budget,
-the same frames with the night taken away.
+the same frames with the night taken away. The row ``day_night_bn`` (kind "prior") is the day
+prior on the night frames with its depth net's BatchNorm statistics re-estimated on the night
+training frames and no weight changed (AdaBN): the floor a night method starts from, the part of
+its gain over ``day`` that needs no training (docs/diagnostics.md section 24).
 
 Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
 ``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
@@ -92,16 +97,21 @@ from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
 from stages.evaluation.statistics import seed_summary
-from stages.tooling.pipeline import DAY_PRIOR, ORACLE_DAY_VIEWS, ORACLE_PREFIX, seeds_of, trained_checkpoints
+from stages.tooling.pipeline import (DAY_NIGHT_BN, DAY_PRIOR, ORACLE_DAY_VIEWS, ORACLE_PREFIX, seeds_of,
+                                     trained_checkpoints)
 
 METHOD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 GT_KEYS = {"dense": "depth_gt", "sparse": "lidar_gt"}
 SANITY_NAMES = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
-# DAY_PRIOR ("day"): the day prior (train_day), scored on the test frames as they are, and
-# ORACLE_DAY_VIEWS, the same on their matched day views: their row names live with the stage
-# paths in stages.tooling.pipeline, which the report reads too
+# DAY_PRIOR ("day"): the day prior (train_day), scored on the test frames as they are;
+# ORACLE_DAY_VIEWS, the same on their matched day views; DAY_NIGHT_BN, the same frames with the
+# night training frames' BatchNorm statistics: their row names live with the stage paths in
+# stages.tooling.pipeline, which the report reads too
 #: the rows of stage score_day, each scored once per seed from that seed's day prior
-DAY_ROWS = (DAY_PRIOR, ORACLE_DAY_VIEWS)
+DAY_ROWS = (DAY_PRIOR, ORACLE_DAY_VIEWS, DAY_NIGHT_BN)
+#: the night variant whose precise-BN calibration batches give row DAY_NIGHT_BN its statistics:
+#: the raw night training frames (its depth net sees them as they are)
+NIGHT_STATISTICS_VARIANT = "md2"
 
 
 def on_matched_day_views(predict_fn: Callable) -> Callable:
@@ -114,6 +124,32 @@ def on_matched_day_views(predict_fn: Callable) -> Callable:
             batch = {**batch, "color": batch["day_matched"]}
         return predict_fn(batch)
     return predict
+
+
+def with_night_statistics(checkpoint: str | os.PathLike, params_path: str | os.PathLike | Mapping[str, Any],
+                          data_dir: str | os.PathLike, seed: int):
+    """The day prior ``checkpoint`` with its depth net's BatchNorm statistics re-estimated on the
+    night training frames, no weight changed (AdaBN, Li et al. 2016): row ``day_night_bn``, what
+    a night method gets before any training step, the floor beside ``day``.
+
+    The statistics are those every night run of ``seed`` validates with (precise BN over the
+    same fixed batches of ``train_night.<NIGHT_STATISTICS_VARIANT>``'s training split, built from
+    ``params_path`` and ``seed`` by :func:`stages.dag.train.calibration_inputs`), so this row and
+    the night runs' first validations differ only by what training changed. Returns a
+    :class:`~stages.methods.predictor.Predictor` (fast inference form, which copies the
+    statistics in; the checkpoint's own net is left as it was)."""
+    from stages.dag.train import calibration_inputs
+    from stages.methods.predictor import Predictor, load_predictor
+    from stages.tooling.pipeline import load_stage_config
+    from stages.training.batchnorm import recalibrated_batchnorm
+
+    plain = load_predictor(checkpoint, fast=False)
+    night = load_stage_config("train_night", params_path, {"init": "scratch"}, variant=NIGHT_STATISTICS_VARIANT,
+                              seed=int(seed))
+    inputs = calibration_inputs(night, data_dir)
+    with recalibrated_batchnorm({"depth.encoder": plain.depth.encoder}, inputs):
+        return Predictor(plain.cfg, plain.depth, plain.sie, plain.denoiser, device=plain.device,
+                         with_mask=plain.with_mask, info=plain.info)
 
 
 @dataclass(frozen=True)
@@ -192,14 +228,15 @@ HEADLINE_METRICS = ("abs_rel", "a1")
 
 
 def _kind(name: str) -> str:
-    """"sanity" (reference predictors), "prior" (the day prior), "oracle" (a row named
+    """"sanity" (reference predictors), "prior" (the day prior, as it is or with the night
+    frames' BatchNorm statistics), "oracle" (a row named
     ``oracle_*``: the day prior, or a variant trained, on the matched day views) or "method"
     (a night variant, or a method given to ``evaluate``)."""
     if name in SANITY_NAMES:
         return "sanity"
     if name.startswith(ORACLE_PREFIX):
         return "oracle"
-    return "prior" if name == DAY_PRIOR else "method"
+    return "prior" if name in (DAY_PRIOR, DAY_NIGHT_BN) else "method"
 
 
 def _check_names(methods: Mapping[str, Any]) -> None:
@@ -310,20 +347,26 @@ def score(
     method: str,
     seed: int,
     progress: bool = False,
+    params_path: str | os.PathLike | Mapping[str, Any] | None = None,
 ) -> dict:
     """Stages ``score`` and ``score_day``: one trained checkpoint (one (variant, seed), or the
     day prior of one seed) on every split and GT kind; writes ``out_dir/{metrics.json,
     per_image.json, predictions/}`` (module docstring). An oracle row (``method``
     ``oracle_day_views``, or a variant ``oracle_*`` trained on the day views) feeds the
-    checkpoint the matched day views (:func:`on_matched_day_views`).
+    checkpoint the matched day views (:func:`on_matched_day_views`); row ``day_night_bn`` scores
+    the day prior with the night training frames' BatchNorm statistics
+    (:func:`with_night_statistics`, which needs ``params_path``).
 
     Args:
         cfg: the validated ``evaluate`` section (the same protocol as ``evaluate``).
         data_dir: dataset root in the schema.
         checkpoint: the run's ``best.pt`` (stages.dag.train output).
         out_dir: this run's folder, e.g. artifacts/scores/<ds>/<variant>/seed<seed>.
-        method: the variant's name (or ``day`` / ``oracle_day_views`` for a day prior);
-            seed: the run's engine seed (from the DAG's seeds matrix).
+        method: the variant's name (or ``day`` / ``oracle_day_views`` / ``day_night_bn`` for a
+            day prior); seed: the run's engine seed (from the DAG's seeds matrix).
+        progress: tqdm bars.
+        params_path: the params (file or mapping) of the night runs: row ``day_night_bn``
+            rebuilds their calibration batches from it; unused by every other row.
 
     Returns:
         {"method", "seed", "checkpoint", "headline": abs_rel on the first split's first GT kind}.
@@ -333,7 +376,13 @@ def score(
     _check_names({method: None})
     reader = DatasetReader(data_dir)
     out_dir = Path(out_dir)
-    predictor = load_predictor(checkpoint)
+    if method == DAY_NIGHT_BN:
+        if params_path is None:
+            raise ValueError(f"score: row {DAY_NIGHT_BN} needs params_path (the night runs' params, for their "
+                             "calibration batches)")
+        predictor = with_night_statistics(checkpoint, params_path, data_dir, seed)
+    else:
+        predictor = load_predictor(checkpoint)
     if method.startswith(ORACLE_PREFIX):
         predictor = on_matched_day_views(predictor)
     files, per_image, jobs, _, _ = _score_methods(

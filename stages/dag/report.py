@@ -227,7 +227,10 @@ def run(
                  "recipe of `md2` (the same start, steps, schedule and seed) trained on the day renderings of the "
                  "night training frames and scored on the day views of the test frames: the same budget with the "
                  f"night taken away. The ceiling here is `{cfg.night_ceiling}`. The share closed is "
-                 "(floor - method) / (floor - oracle), 0% at the floor.\n\n")
+                 "(floor - method) / (floor - oracle), 0% at the floor. Below every night method lies "
+                 "`day_night_bn`: the day prior on the night frames with its BatchNorm statistics re-estimated "
+                 "on the night training frames (the batches md2's night run of the same seed calibrates on) and "
+                 "no weight changed, what a night method gets without a training step.\n\n")
     parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, cfg.night_ceiling, order))
     parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
     parts.append("Paired bootstrap over the test images (the same images for both methods) and over the "

@@ -53,8 +53,9 @@ from stages.methods.config import TrainStageConfig
 from stages.methods.factory import build_task
 from stages.methods.registry import method_class
 from stages.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint, seed_everything
+from stages.training.data import build_calibration_loader
 
-__all__ = ["TrainStageConfig", "engine_config", "build_datasets", "run"]
+__all__ = ["TrainStageConfig", "engine_config", "build_datasets", "calibration_inputs", "run"]
 
 log = logging.getLogger(__name__)
 PathLike = str | os.PathLike | None
@@ -138,6 +139,42 @@ def build_datasets(cfg: TrainStageConfig, data_dir: str | os.PathLike) -> tuple[
         val = Subset(full, val_indices(len(full), d.max_val_images))
         val.name, val.split = str(data_dir), d.val_split  # type: ignore[attr-defined]  # for messages
     return train, val
+
+
+def calibration_inputs(cfg: TrainStageConfig, data_dir: str | os.PathLike) -> list[dict[str, torch.Tensor]]:
+    """The inputs over which a run of ``cfg`` re-estimates its networks' BatchNorm statistics
+    before each validation (precise BN, ``engine.bn_recalibration_batches``): its task's
+    ``batchnorm_inputs`` of the same fixed training batches (the engine's
+    :func:`~stages.training.data.build_calibration_loader`), computed in eval mode as the engine
+    does. For md2 these are the night training frames as the depth net sees them, e.g.
+    ``[{"depth.encoder": (B, 3, H, W) in [0, 1]}, ...]``, one mapping per batch.
+
+    The task is built afresh (``init`` as ``cfg`` says; pass ``init: scratch`` to skip loading a
+    day prior), so only methods whose depth-net input needs no trained network qualify: an SIE
+    or a denoiser in front of the depth net would enhance with untrained weights here.
+
+    Raises:
+        ConfigError: ``engine.bn_recalibration_batches`` is 0, the method names no BatchNorm
+            inputs, or its depth net's input passes through a trained SIE / denoiser.
+    """
+    eng = cfg.engine
+    if not eng.bn_recalibration_batches:
+        raise ConfigError(f"engine.bn_recalibration_batches of method {cfg.method} is 0: the run re-estimates "
+                          "no BatchNorm statistics")
+    task_class = method_class(cfg.method)
+    enhancers = sorted(set(task_class.inference_modules(cfg)) & {"sie", "denoiser"})
+    if enhancers or not hasattr(task_class, "batchnorm_inputs"):
+        raise ConfigError(f"calibration inputs of method {cfg.method}: its depth net's input "
+                          + (f"passes through a trained {' and '.join(enhancers)}" if enhancers
+                             else "is not named (no batchnorm_inputs)") + "; use a method without one (md2)")
+    task = build_task(cfg)
+    for module in task.modules().values():
+        module.eval()
+    task.bind(task.modules())
+    train, _ = build_datasets(cfg, data_dir)
+    with torch.no_grad():
+        return [task.batchnorm_inputs(batch)
+                for batch in build_calibration_loader(train, eng.bn_recalibration_batches, eng.batch_size, eng.seed)]
 
 
 def val_indices(n: int, max_images: int) -> list[int]:

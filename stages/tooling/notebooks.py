@@ -178,19 +178,21 @@ SPECS: tuple[NotebookSpec, ...] = (
         stage="score",
         title="Score one night run (or one seed's day prior)",
         purpose="One trained night checkpoint (one variant, one seed of the DAG's `seeds` matrix), or "
-        "the day prior of one seed as `method` `day` (the frames) or `oracle_day_views` (their matched "
-        "day views; stage score_day), under the protocol of section `evaluate`: the 7 standard metrics against dense and sparse "
+        "the day prior of one seed as `method` `day` (the frames), `oracle_day_views` (their matched "
+        "day views) or `day_night_bn` (the frames, with BatchNorm statistics re-estimated on the night "
+        "training frames and no weight changed; stage score_day), under the protocol of section `evaluate`: the 7 standard metrics against dense and sparse "
         "GT, per exposure region, and image by image so that methods pair frame by frame. A variant named "
         "`oracle_*` (trained on the matched day views, `data.train_views: day_matched`, e.g. `oracle_md2`) is scored "
         "on the matched day views too: an oracle row, the ceiling beside the methods, never a method.",
-        inputs="the dataset, one `best.pt`, section `evaluate`",
+        inputs="the dataset, one `best.pt`, section `evaluate` (row `day_night_bn`: also `train_common` and "
+        "`train_night.md2`, for the night runs' calibration batches)",
         outputs="`artifacts/scores/<dataset>/<variant>/seed<seed>/{metrics.json,per_image.json,predictions/}`",
         section="evaluate",
         paths={"data_dir": "data/synthnight",
                "checkpoint": "artifacts/train_night/steps/seed1024/checkpoints/best.pt",
                "out_dir": "artifacts/scores/synthnight/steps/seed1024"},
         extra_params=('method = "steps"', "seed = 1024"),
-        run_kwargs=("method=method", "seed=seed", "progress=True"),
+        run_kwargs=("method=method", "seed=seed", "progress=True", "params_path=params_path"),
     ),
     NotebookSpec(
         stage="evaluate",

@@ -183,6 +183,9 @@ DAY_PRIOR = "day"
 ORACLE_PREFIX = "oracle_"
 #: the day prior on the matched day renderings of the night frames (stage score_day)
 ORACLE_DAY_VIEWS = "oracle_day_views"
+#: the day prior with its BatchNorm statistics re-estimated on the night training frames and no
+#: weight changed (AdaBN; stage score_day): what a night method gets without training
+DAY_NIGHT_BN = "day_night_bn"
 
 
 def day_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
