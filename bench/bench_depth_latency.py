@@ -62,7 +62,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from stages.depth.nets import DepthNet  # noqa: E402
+from stages.depth.nets import DepthNet, bf16_supported  # noqa: E402
 
 CONFIGS = {  # name: (layers, width)
     "r18w0.5": (18, 0.5),
@@ -198,6 +198,9 @@ def main(argv=None) -> int:
                     help="OpenMP wait policy unless OMP_WAIT_POLICY is set (default passive)")
     ap.add_argument("--no-prepack", action="store_true",
                     help="optimised path without the prepacked oneDNN convolutions")
+    ap.add_argument("--bf16", action="store_true",
+                    help="also time the STEPS path with the depth net in bfloat16 (Predictor precision bf16; "
+                         "a CPU with native bfloat16, AVX512-BF16 or AMX, or a GPU)")
     ap.add_argument("--train-step", type=int, default=0, metavar="B",
                     help="instead: time forward+backward of the depth net (all scales) at batch B, "
                          "literal vs sub-pixel up-convs")
@@ -214,6 +217,8 @@ def main(argv=None) -> int:
 
     if args.train_step:
         return train_step_bench(names, sizes, device, args)
+    if args.bf16 and device.type == "cpu" and not bf16_supported():
+        ap.error("--bf16: this CPU has no native bfloat16 (AVX512-BF16 or AMX); bfloat16 would be emulated")
     load0 = os.getloadavg()
     peak0 = matmul_gflops(device)
     print(f"device {device}, threads {torch.get_num_threads()}, torch {torch.__version__}, "
@@ -256,12 +261,18 @@ def main(argv=None) -> int:
             def steps_path():
                 return predictor(x)
 
+            paths = [plain, train, optimised, steps_path]
+            if args.bf16:
+                predictor16 = steps_predictor(net, net.fuse_for_inference(
+                    scales=(0,), channels_last=True, prepack=not args.no_prepack, dtype=torch.bfloat16),
+                    layers, width, h, w, device)
+                paths.append(lambda: predictor16(x))
+
             with torch.inference_mode():
                 err = float((plain()[0] - optimised()[0]).abs().max())
             f_plain = count_flops(plain)
             f_fast = count_flops(lambda: twin(x)) - transposed_border_flops(twin, x)
-            t_plain, t_train, t_fast, t_steps = blocked_medians([plain, train, optimised, steps_path], device,
-                                                                args.warmup, args.repeats)
+            t_plain, t_train, t_fast, t_steps, *t_bf16 = blocked_medians(paths, device, args.warmup, args.repeats)
             gf_plain, gf_fast = f_plain / t_plain / 1e9, f_fast / t_fast / 1e9
             with torch.inference_mode():
                 out = predictor(x)
@@ -273,6 +284,13 @@ def main(argv=None) -> int:
                   f"{gf_fast:5.0f} {f_plain / t_fast / 1e9:6.0f} | {t_plain / t_fast:6.2f}x | "
                   f"{t_steps * 1e3:8.1f} {1 / t_steps:6.2f} {vs_release}"
                   f"   (max |diff| {err:.1e})", flush=True)
+            if t_bf16:
+                with torch.inference_mode():
+                    d32, d16 = predictor(x)["disp"], predictor16(x)["disp"]
+                rel = float(((d16 - d32).abs() / d32.abs().clamp(min=1e-6)).max())
+                print(f"{'':8s} {'':8s}   steps, depth net bf16: {t_bf16[0] * 1e3:.1f} ms, {1 / t_bf16[0]:.2f} fps, "
+                      f"{t_steps / t_bf16[0]:.2f}x the fp32 steps path (max relative disparity difference "
+                      f"{rel:.1e})", flush=True)
             rows.append((name, h, w, gf_fast))
     peak1 = matmul_gflops(device)
     load1 = os.getloadavg()

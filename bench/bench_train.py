@@ -342,7 +342,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"(target <= {RELEASE_TARGET}; scaled reference, not a same-run measurement, and a poor one: "
                   f"issue 9's host ran {ISSUE9_COMMIT}'s steps 1.6-2.2x slower than its matmul predicts. The better "
                   f"transfer is issue 9's same-host ratio at {ISSUE9_COMMIT}, {ours_then / hi:.2f}-{ours_then / lo:.2f}, times "
-                  f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py)")
+                  f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py; the release itself, "
+                  f"timed alternately with this script on one host in session 26: ours / release 0.84-0.87, "
+                  f"docs/performance.md, *Session 26*)")
     print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
           "and, with crop_size, crops; '(before)' rows use the pre-batching objective and share the FLOP "
           "count of their variant)")

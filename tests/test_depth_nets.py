@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from stages.depth.geometry import compose, invert, pose_from_axis_angle
+from stages.depth import nets
 from stages.depth.nets import (
     PREPACKED_OPS,
     DepthNet,
@@ -237,6 +238,33 @@ def test_disp_head_matches_conv_then_sigmoid():
     assert torch.allclose(DispHead(conv)(x), torch.sigmoid(conv(x)), atol=1e-6)
     with pytest.raises(ValueError, match="one output channel"):
         DispHead(nn.Conv2d(7, 2, 3, padding=1))
+
+
+@pytest.mark.skipif(not nets.bf16_supported(), reason="this CPU has no native bfloat16 (AVX512-BF16 / AMX)")
+@pytest.mark.parametrize("prepack", [False, True])
+def test_bfloat16_inference_copy_is_close_to_float32(prepack):
+    torch.manual_seed(3)
+    net = DepthNet(18, width=0.25, num_scales=4)
+    _randomise_bn(net)
+    x = torch.rand(2, 3, 64, 96)
+    ref = net.fuse_for_inference(scales=(0, 2), prepack=prepack)(x)
+    out = net.fuse_for_inference(scales=(0, 2), prepack=prepack, dtype=torch.bfloat16)(x)
+    for a, b in zip(out, ref):
+        assert a.dtype == torch.float32 and a.shape == b.shape and a.is_contiguous()
+        rel = (a - b).abs() / b.abs()
+        assert float(rel.max()) < 0.02 and float(rel.mean()) < 0.005  # bfloat16's 8-bit mantissa
+        assert not torch.equal(a, b)  # it did compute in bfloat16
+
+
+def test_bfloat16_is_refused_where_the_cpu_would_emulate_it(monkeypatch):
+    net = DepthNet(18, width=0.125, num_scales=2)
+    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    with pytest.raises(ValueError, match="no native bfloat16"):
+        net.fuse_for_inference(dtype=torch.bfloat16)
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        net.fuse_for_inference(dtype=torch.float16)
+    # float32 is untouched by the check
+    assert net.fuse_for_inference().dtype == torch.float32
 
 
 def test_inference_copy_exceptions():

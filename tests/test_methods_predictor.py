@@ -74,6 +74,26 @@ def test_fast_path_equals_the_plain_net(tmp_path):
     assert "enhanced" in fast and "illumination" not in fast
 
 
+def test_predictor_precision(steps_run, monkeypatch):
+    from stages.depth import nets
+
+    _, best = steps_run
+    b = batch(2, dark=0.3, frame_ids=(0,))
+    ref = load_predictor(best)(b)
+    if nets.bf16_supported():
+        out = load_predictor(best, precision="bf16")(b)
+        assert out["depth"].dtype == torch.float32
+        assert torch.allclose(out["depth"], ref["depth"], rtol=0.03)
+        assert torch.equal(out["enhanced"], ref["enhanced"])  # the SIE stays float32
+    with pytest.raises(ValueError, match="precision must be one of"):
+        load_predictor(best, precision="fp16")
+    with pytest.raises(ValueError, match="needs the fast inference net"):
+        load_predictor(best, fast=False, precision="bf16")
+    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    with pytest.raises(ValueError, match="no native bfloat16"):
+        load_predictor(best, precision="bf16")
+
+
 def test_predictor_plugs_into_the_evaluation_protocol(tmp_path):
     root = make_tiny_dataset(tmp_path / "tiny", height=24, width=32)
     cfg = tiny_cfg(method="md2")

@@ -260,3 +260,19 @@ def test_cli_errors_name_the_file(checkpoints, tmp_path, capsys):
 
     assert "not a matplotlib colour map" in _error(capsys, [ckpt, ok, *out, "--colormap", "nocmap"])
     assert not (tmp_path / "out").exists(), "nothing is written when the inputs or options are wrong"
+
+
+def test_cli_precision_bf16(checkpoints, tmp_path, capsys, monkeypatch):
+    from stages.depth import nets
+
+    io.write_png(tmp_path / "a.png", _image(0, 40, 72))
+    argv = [str(checkpoints["md2"]), str(tmp_path / "a.png"), "--save", "depth_npy", "--no-progress"]
+    if nets.bf16_supported():
+        assert main([*argv, "--out", str(tmp_path / "fp32")]) == 0
+        assert main([*argv, "--out", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
+        d32, d16 = (np.load(tmp_path / k / "a_depth.npy") for k in ("fp32", "bf16"))
+        assert d16.shape == d32.shape and np.allclose(d16, d32, rtol=0.05)
+    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    err = _error(capsys, [*argv, "--out", str(tmp_path / "no"), "--precision", "bf16"])
+    assert "--precision bf16" in err and "no native bfloat16" in err
+    assert not (tmp_path / "no").exists()

@@ -56,7 +56,7 @@ import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Literal, Sequence
 
 import cv2
 import numpy as np
@@ -103,6 +103,10 @@ class PredictConfig:
         "cli": {"flag": "--median-depth", "metavar": "METRES"}})
     device: str = field(default="cpu", metadata={"help": "torch device: cpu, cuda, cuda:1, ... (default: cpu)"})
     batch_size: int = field(default=1, metadata={"min": 1, "help": "frames per forward pass (default: 1)"})
+    precision: Literal["fp32", "bf16"] = field(default="fp32", metadata={
+        "help": "depth net arithmetic: fp32, or bf16 (about 1.5x faster on a CPU with native bfloat16, "
+                "AVX512-BF16 or AMX, or on a GPU; depth within about 0.5%) (default: fp32)",
+        "cli": {"choices": ("fp32", "bf16")}})
     save: tuple[str, ...] = field(default=SAVE_KINDS, metadata={
         "help": "outputs to write (default: all)", "cli": {"nargs": "+", "choices": SAVE_KINDS}})
     colormap: str = field(default="magma", metadata={"help": "matplotlib colour map of the depth PNG (default: magma)"})
@@ -322,10 +326,15 @@ def _diagnose_checkpoint(file: Path) -> str | None:
     return None
 
 
-def _load(checkpoint: str | os.PathLike, device: str, with_mask: bool) -> tuple[Predictor, Path]:
+def _load(checkpoint: str | os.PathLike, device: str, with_mask: bool, precision: str = "fp32"
+          ) -> tuple[Predictor, Path]:
     file = resolve_checkpoint(checkpoint, "checkpoint")
     try:
-        return load_predictor(file, device=device, with_mask=with_mask), file
+        return load_predictor(file, device=device, with_mask=with_mask, precision=precision), file
+    except ValueError as exc:
+        if precision == "fp32":
+            raise
+        raise PredictError(f"--precision {precision}: {exc}") from exc
     except CheckpointError as exc:
         better = _diagnose_checkpoint(file)
         if better is None:
@@ -378,7 +387,7 @@ def run(cfg: PredictConfig, checkpoint: str | os.PathLike, inputs: Sequence[str 
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise PredictError(f"--out {out_dir} exists and is not a folder")
-    predictor, file = _load(checkpoint, cfg.device, with_mask="mask" in cfg.save)
+    predictor, file = _load(checkpoint, cfg.device, with_mask="mask" in cfg.save, precision=cfg.precision)
     trained = predictor.size
     predictor = _with_size(predictor, cfg.height, cfg.width)
     can: set[str] = set()
@@ -485,7 +494,7 @@ def predict(checkpoint: str | os.PathLike, inputs: Sequence[str | os.PathLike] |
     """Depth (and, for STEPS, the enhanced image and M_uc) for images, folders and videos.
 
     ``options`` are the fields of :class:`PredictConfig` (height, width, scale,
-    median_depth_m, device, batch_size, save, colormap, depth_range), validated (ConfigError
+    median_depth_m, device, batch_size, precision, save, colormap, depth_range), validated (ConfigError
     names the one at fault, an unknown name included); ``inputs`` may be one path. See
     :func:`run` for the rest.
 

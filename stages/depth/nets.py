@@ -292,7 +292,7 @@ class DepthNet(nn.Module):
         return self.decoder(self.encoder(x))
 
     def fuse_for_inference(self, scales: Sequence[int] = (0,), channels_last: bool = True,
-                           prepack: bool = True) -> "InferenceDepthNet":
+                           prepack: bool = True, dtype: torch.dtype = torch.float32) -> "InferenceDepthNet":
         """A separate, frozen copy for fast inference (this network is left untouched).
 
         Args:
@@ -301,8 +301,10 @@ class DepthNet(nn.Module):
                 run faster.
             prepack: on CPU float32, use oneDNN convolutions with weights reordered once and
                 fused bias/add/activation (see :class:`FusedConv`).
+            dtype: torch.float32 (the default), or torch.bfloat16 on a GPU or a CPU with native
+                bfloat16 (see :class:`InferenceDepthNet`).
         """
-        return InferenceDepthNet(self, scales, channels_last, prepack)
+        return InferenceDepthNet(self, scales, channels_last, prepack, dtype)
 
 
 def _fold(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
@@ -349,6 +351,22 @@ PREPACKED_OPS = _prepacked_ops_available()
 _LEAKY_SLOPE = 0.01
 
 
+def bf16_supported() -> bool:
+    """Whether this CPU runs oneDNN's bfloat16 convolutions natively (AVX512-BF16 or AMX; e.g.
+    AMD Zen 4 and later, Intel Sapphire Rapids and later). Elsewhere bfloat16 is emulated and
+    slower than float32, so :class:`InferenceDepthNet` refuses it on the CPU."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+BF16_PREPACKED = PREPACKED_OPS and bf16_supported()
+#: the dtypes :class:`InferenceDepthNet` computes in; bfloat16 rounds each activation to 8 bits
+#: of mantissa (disparities within about 0.5% of float32's, tests/test_depth_nets.py)
+INFERENCE_DTYPES = (torch.float32, torch.bfloat16)
+
+
 class FusedConv(nn.Module):
     """Inference convolution (or stride-s transposed convolution): explicit padding, conv with
     bias, optional residual add, optional activation, in one oneDNN call where available.
@@ -358,7 +376,8 @@ class FusedConv(nn.Module):
         act: None, "relu" or "leaky_relu" (slope 0.01), applied after the residual add.
         pre_pad: (left, right, top, bottom) padding applied with ``pre_pad_mode`` before the
             convolution; a non-zero ``padding_mode`` of ``conv`` is turned into this.
-        prepack: use the prepacked oneDNN path on CPU float32 inputs when available.
+        prepack: use the prepacked oneDNN path on CPU float32 inputs when available (and on
+            bfloat16 inputs with bfloat16 weights where :func:`bf16_supported`).
 
     Forward:
         x: (B, Cin, H, W); residual: None or a tensor of the output's shape.
@@ -411,8 +430,8 @@ class FusedConv(nn.Module):
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         if self.pre_pad is not None:
             x = F.pad(x, self.pre_pad, mode=self.pre_pad_mode)
-        if (self.prepack and PREPACKED_OPS and x.device.type == "cpu" and x.dtype == torch.float32
-                and self.weight.dtype == torch.float32):
+        if (self.prepack and PREPACKED_OPS and x.device.type == "cpu" and x.dtype == self.weight.dtype
+                and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and BF16_PREPACKED))):
             return self._forward_prepacked(x, residual)
         if self.transposed:
             y = F.conv_transpose2d(x, self.weight, self.bias, self.stride, self.padding, self.output_padding)
@@ -518,18 +537,29 @@ class InferenceDepthNet(nn.Module):
     * the one-channel disparity heads as a matmul plus a 9-tap sum (:class:`DispHead`);
     * only the requested scales' disparity heads (and no decoder level below them) computed.
 
+    With ``dtype=torch.bfloat16`` the weights and activations are bfloat16 (the one change that
+    does alter the function, by rounding: disparities within about 0.5% of float32's); on a CPU
+    with native bfloat16 (:func:`bf16_supported`) oneDNN then runs it about 1.5x faster
+    (docs/performance.md, *Session 26*). The input may be float32 and the outputs are float32.
+
     Forward:
         x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
         returns ``[disp_s for s in scales]`` in the order given at construction, each
-        (B, 1, H / 2^s, W / 2^s) in [0, 1] (contiguous, channels-first).
+        (B, 1, H / 2^s, W / 2^s) float32 in [0, 1] (contiguous, channels-first).
     """
 
     def __init__(self, net: DepthNet, scales: Sequence[int] = (0,), channels_last: bool = True,
-                 prepack: bool = True):
+                 prepack: bool = True, dtype: torch.dtype = torch.float32):
         super().__init__()
         scales = tuple(int(s) for s in scales)
         if not scales or any(not 0 <= s < net.num_scales for s in scales):
             raise ValueError(f"scales must be a non-empty subset of 0..{net.num_scales - 1}, got {scales!r}")
+        if dtype not in INFERENCE_DTYPES:
+            raise ValueError(f"InferenceDepthNet: dtype must be one of {INFERENCE_DTYPES}, got {dtype}")
+        if dtype == torch.bfloat16 and next(net.parameters()).device.type == "cpu" and not bf16_supported():
+            # emulated bfloat16 runs several times slower than float32: refuse rather than crawl
+            raise ValueError("InferenceDepthNet: this CPU has no native bfloat16 (AVX512-BF16 or AMX): "
+                             "use float32 (precision fp32)")
         src = copy.deepcopy(net).eval()
         enc = fold_batchnorm(src.encoder)
         act = _activation_name(enc.layer1[0].act)
@@ -553,7 +583,10 @@ class InferenceDepthNet(nn.Module):
             for i in levels)
         self.dispconv = nn.ModuleDict({str(s): DispHead(dec.dispconv[s]) for s in scales})
         self.channels_last = channels_last
+        self.dtype = dtype
+        self.to(dtype)
         self.eval()
+
 
     def train(self, mode: bool = True) -> "InferenceDepthNet":
         # BatchNorm is folded: training mode would silently mean nothing.
@@ -564,6 +597,7 @@ class InferenceDepthNet(nn.Module):
         if x.dim() != 4 or x.shape[1] != 3:
             raise ValueError(f"InferenceDepthNet expects (B, 3, H, W) RGB, got {tuple(x.shape)}")
         check_input_size(x.shape[-2], x.shape[-1], "InferenceDepthNet")
+        x = x.to(self.dtype)  # the same tensor in float32
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         f = [self.stem((x - INPUT_MEAN) / INPUT_STD)]
@@ -579,7 +613,7 @@ class InferenceDepthNet(nn.Module):
                 a = torch.cat([self.conv[k](x), self.reduce[k](f[i])], dim=1)
             x = self.upconv[k](a)
             if str(i) in self.dispconv:
-                out[i] = self.dispconv[str(i)](x).contiguous()
+                out[i] = self.dispconv[str(i)](x).contiguous().to(torch.float32)
         return [out[s] for s in self.scales]
 
 

@@ -31,6 +31,9 @@ from stages.methods.config import TrainStageConfig
 from stages.methods.registry import method_class
 from stages.training import CheckpointError, load_checkpoint
 
+#: Predictor precision -> dtype of the fast depth net
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
 
 class Predictor:
     """A trained depth method in inference mode.
@@ -43,6 +46,9 @@ class Predictor:
         device: where to run.
         fast: use :meth:`DepthNet.fuse_for_inference` (BatchNorm folded, channels-last,
             scale 0 only); False runs the plain net in eval mode (same output to rounding).
+        precision: "fp32", or "bf16" (the fast depth net in bfloat16, about 1.5x faster on a
+            CPU with native bfloat16, disparities within about 0.5%; needs ``fast``; the SIE
+            and the denoiser stay float32). A ValueError names a CPU without bfloat16.
         with_mask: STEPS: also return the bridge mask M_uc (runs the SIE's three stages);
             ignored by methods without a mask output.
         info: checkpoint metadata (file, step, kind, best, metrics).
@@ -57,7 +63,7 @@ class Predictor:
 
     def __init__(self, cfg: TrainStageConfig, depth: nn.Module, sie: nn.Module | None = None,
                  denoiser: nn.Module | None = None, device: str | torch.device = "cpu", fast: bool = True,
-                 with_mask: bool = True, info: Mapping[str, Any] | None = None):
+                 with_mask: bool = True, info: Mapping[str, Any] | None = None, precision: str = "fp32"):
         self.task_class = method_class(cfg.method)
         if not self.task_class.is_depth:
             raise ValueError(f"Predictor: method {cfg.method!r} is not a depth method")
@@ -65,7 +71,13 @@ class Predictor:
         self.device = torch.device(device)
         depth = depth.to(self.device).eval()
         cpu = self.device.type == "cpu"
-        self.depth = depth.fuse_for_inference((0,), channels_last=cpu, prepack=cpu) if fast else depth
+        if precision not in PRECISIONS:
+            raise ValueError(f"Predictor: precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        if precision != "fp32" and not fast:
+            raise ValueError(f"Predictor: precision {precision!r} needs the fast inference net (fast=True)")
+        self.precision = precision
+        self.depth = (depth.fuse_for_inference((0,), channels_last=cpu, prepack=cpu, dtype=PRECISIONS[precision])
+                      if fast else depth)
         self.sie = sie.to(self.device).eval() if sie is not None else None
         self.denoiser = denoiser.to(self.device).eval() if denoiser is not None else None
         self.with_mask = with_mask and self.task_class.mask_output
@@ -106,7 +118,7 @@ def _load_module(module: nn.Module, state: Mapping[str, Any], name: str, file: P
 
 
 def load_predictor(checkpoint_path: str | os.PathLike, device: str | torch.device = "cpu", fast: bool = True,
-                   with_mask: bool = True) -> Predictor:
+                   with_mask: bool = True, precision: str = "fp32") -> Predictor:
     """Rebuild a trained depth method (md2 / he / rnw / steps ...) from one checkpoint.
 
     Args:
@@ -115,6 +127,7 @@ def load_predictor(checkpoint_path: str | os.PathLike, device: str | torch.devic
         device: "cpu", "cuda", ...
         fast: see :class:`Predictor`.
         with_mask: see :class:`Predictor`.
+        precision: see :class:`Predictor`.
 
     Raises:
         CheckpointError: missing or foreign file, no stored config, a non-depth method (SIE /
@@ -134,4 +147,4 @@ def load_predictor(checkpoint_path: str | os.PathLike, device: str | torch.devic
     info = {"file": str(file), "step": state.get("step"), "kind": state.get("kind"), "best": state.get("best"),
             "metrics": state.get("metrics")}
     return Predictor(cfg, mods["depth"], mods.get("sie"), mods.get("denoiser"), device=device, fast=fast,
-                     with_mask=with_mask, info=info)
+                     with_mask=with_mask, info=info, precision=precision)
