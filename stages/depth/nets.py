@@ -587,7 +587,6 @@ class InferenceDepthNet(nn.Module):
         self.to(dtype)
         self.eval()
 
-
     def train(self, mode: bool = True) -> "InferenceDepthNet":
         # BatchNorm is folded: training mode would silently mean nothing.
         return super().train(False)
