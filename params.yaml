@@ -153,7 +153,7 @@ train_common:
     val_views: frames
   enhancement: {he_mode: luma, clahe_clip_limit: 2.0, clahe_grid: 8, mcie_clip_ratio: 0.004}
   sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target, init_offset: 0.12, smooth_value_scale: 255.0,
-    illumination_channels: 1, calibration_channels: 16, calibration_blocks: 3, fidelity_weight: 0.5, smooth_weight: 1.0,
+    illumination_channels: 3, calibration_channels: 16, calibration_blocks: 3, fidelity_weight: 0.5, smooth_weight: 1.0,
     smooth_sigma: 10.0, crop_size: 0}
   denoiser: {width: 16, num_blocks: 2, channels: 3, train_stride: 5, test_stride: 2, refine_steps: 0,
     refine_prob: 0.16, crop_size: 0, lr: 0.001, weight_decay: 0.0, init_weights: '', init_weights_key: ''}

@@ -178,9 +178,11 @@ train_common:
   # train_frames target: stages 2-3 and the SIE loss on frame 0 only. init_offset and
   # smooth_value_scale: the SIE starts near its input and its smoothness follows the image's edges,
   # so that its illumination tracks the input instead of saturating at 1 (docs/diagnostics.md;
-  # the paper profiles keep the released 0.5 and 1)
+  # the paper profiles keep the released 0.5 and 1). illumination_channels 3 (SCI's width; the
+  # released grayscale SIE has 1): Phi_E's one first-layer ReLU closed on all but 0.4-8% of the
+  # pixels in 3 of 8 pretraining seeds, leaving x = I + const (section 26; the paper profiles keep 1)
   sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, train_frames: target, init_offset: 0.12, smooth_value_scale: 255.0,
-    illumination_channels: 1, calibration_channels: 16, calibration_blocks: 3, fidelity_weight: 0.5, smooth_weight: 1.0,
+    illumination_channels: 3, calibration_channels: 16, calibration_blocks: 3, fidelity_weight: 0.5, smooth_weight: 1.0,
     smooth_sigma: 10.0, crop_size: 0}
   denoiser: {width: 16, num_blocks: 2, channels: 3, train_stride: 5, test_stride: 2, refine_steps: 0, refine_prob: 0.16,
     crop_size: 0, lr: 0.001, weight_decay: 0.0, init_weights: '', init_weights_key: ''}

@@ -22,7 +22,8 @@ train_common:
   # per frame and per scale and keeps frame 0's loss averaged over 5 scales; we run it at full
   # resolution: docs/release_configs.md)
   sie: {stages: 3, lr: 0.0001, weight_decay: 0.0003, smooth_sigma: 10.0, train_frames: target,
-    init_offset: 0.5, smooth_value_scale: 1.0}
+    init_offset: 0.5, smooth_value_scale: 1.0,
+    illumination_channels: 1}
   unit: epochs
   engine:
     seed: 1024

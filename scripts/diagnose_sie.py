@@ -8,7 +8,8 @@ training uses); docs/diagnostics.md section 12.
 For ``best.pt`` and ``last.pt`` of the run (or the one named): the three-stage SIE loss
 (fidelity + smoothness, as trained) in both modes on frames of night_train and night_val, and on
 night_test the stage-1 illumination (the inference path) in both modes: their means and the mean
-absolute difference, and the enhanced frames' brightness.
+absolute difference, the enhanced frames' brightness, and the open share of Phi_E's first ReLU
+(section 26).
 """
 from __future__ import annotations
 
@@ -74,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  night_test stage-1 illumination: eval {x_eval.mean():.3f}, batch {x_batch.mean():.3f}, "
               f"mean |difference| {(x_eval - x_batch).abs().mean():.3f}; enhanced mean eval "
               f"{enhance(gray, x_eval).mean():.3f}, batch {enhance(gray, x_batch).mean():.3f}")
+        print(f"  night_test: Phi_E's first ReLU open on {float(sie.illumination_net.active_share(gray)):.1%} "
+              f"of the pixels (active_share; near 0 = dead, x = I + const: docs/diagnostics.md section 26)")
     return 0
 
 

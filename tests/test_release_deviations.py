@@ -110,6 +110,10 @@ def test_paper_nuscenes_is_the_release_nuscenes_config():
     assert steps.mask == "muc" and steps.loss.static_mask and steps.loss.static_quantile == 0.2
     assert steps.input_enhancement == "none"  # choice: no MCIE after the SIE (trained and tested on I')
     assert steps.sie.train_frames == "target"
+    # the released grayscale Phi_E is one channel wide; the default profile's is 3 (SCI's width,
+    # docs/diagnostics.md section 26), which the paper profiles must not inherit
+    assert steps.sie.illumination_channels == 1 and _cfg("paper_robotcar", "steps").sie.illumination_channels == 1
+    assert _cfg("default", "steps").sie.illumination_channels == 3
     for variant in ("md2", "rnw", "steps", "steps_separate"):
         assert _cfg("paper_nuscenes", variant).loss.photometric_resolution == "full", variant
     rnw = _cfg("paper_nuscenes", "rnw")

@@ -362,8 +362,10 @@ def test_task_validate_restores_mode():
     task.model.train()
     figures = task.validate([_triplet_batch(), _triplet_batch(b=1)])
     assert task.model.training
-    assert set(figures) == {"loss", "fidelity", "smooth", "input_mean", "enhanced_mean", "illumination_mean"}
+    assert set(figures) == {"loss", "fidelity", "smooth", "input_mean", "enhanced_mean", "illumination_mean",
+                            "active_share"}
     assert all(math.isfinite(v) for v in figures.values())
+    assert 0.0 <= figures["active_share"] <= 1.0
     assert figures["enhanced_mean"] > figures["input_mean"]
     with pytest.raises(ValueError, match=r"no validation batches"):
         task.validate([])
@@ -441,3 +443,24 @@ def test_init_offset_starts_the_illumination_at_input_plus_offset():
     with torch.no_grad():
         assert float((released.estimate_illumination(gray) - gray).mean()) == pytest.approx(0.5, abs=0.05)
         assert float((near.estimate_illumination(gray) - gray).mean()) == pytest.approx(0.1, abs=0.03)
+
+
+def test_active_share_detects_a_dead_illumination_net():
+    # a closed first ReLU everywhere leaves Phi_E(I) = I + const (the seed-1024 failure of
+    # docs/diagnostics.md section 26); one open channel among three is enough to count
+    sie = SIE(SIEConfig(illumination_channels=3))
+    net = sie.illumination_net
+    gray = torch.rand(2, 1, 16, 24) * 0.3
+    with torch.no_grad():
+        net.in_conv.weight.fill_(0.01)
+        net.in_conv.bias.fill_(-1.0)
+        assert float(net.active_share(gray)) == 0.0
+        x = sie.estimate_illumination(gray)
+        assert torch.allclose(x - gray, (x - gray).flatten()[0].expand_as(x), atol=1e-6)
+        net.in_conv.bias[1] = 1.0
+        assert float(net.active_share(gray)) == 1.0
+        # a bright and a dark frame (uniform): channel 1 opens where 9 taps * 0.01 * I > 0.0035,
+        # on every pixel of the bright one (corners too: 4 taps, 0.008) and none of the dark one
+        flat = torch.cat([torch.full((1, 1, 16, 24), 0.2), torch.full((1, 1, 16, 24), 0.02)])
+        net.in_conv.bias[1] = -0.0035
+        assert float(net.active_share(flat)) == 0.5

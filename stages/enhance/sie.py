@@ -72,7 +72,7 @@ class SIEConfig:
 
     stages: int = field(default=3, metadata={"min": 1, "max": 8, "help": "weight-shared stages in training (released: 3)"})
     illumination_channels: int = field(
-        default=1, metadata={"min": 1, "help": "feature width of Phi_E (released grayscale model: 1)"}
+        default=1, metadata={"min": 1, "help": "feature width of Phi_E (released grayscale model: 1; SCI: 3)"}
     )
     calibration_channels: int = field(default=16, metadata={"min": 1, "help": "feature width of Phi_C (released: 16)"})
     calibration_blocks: int = field(
@@ -220,6 +220,23 @@ class IlluminationEstimator(nn.Module):
         features = F.relu(self.in_conv(stage_input))
         features = features + self.block(features)
         return torch.sigmoid(self.out_conv(features)) + stage_input
+
+    def active_share(self, stage_input: Tensor) -> Tensor:
+        """Share of pixels, in [0, 1], at which at least one channel of the first ReLU is open.
+
+        Every spatially varying path from the input to ``sigmoid(...)`` runs through that ReLU
+        (the residual block after it adds BN(conv(0)) = a constant where it is closed), so where
+        it is closed Phi_E(I) = I + const: the illumination copies the input, noise included,
+        and I / x is a flat gain. A share near 0 is a dead Phi_E (docs/diagnostics.md
+        section 26: one ReLU unit, as released, died in one seed of three).
+
+        Args:
+            stage_input: (B, 1, H, W) in [0, 1].
+
+        Returns:
+            scalar tensor.
+        """
+        return (self.in_conv(stage_input) > 0).any(dim=1).float().mean()
 
 
 class SelfCalibration(nn.Module):

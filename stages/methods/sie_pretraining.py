@@ -97,7 +97,8 @@ class SIETask(NetworkTrainingTask):
     def validate(self, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
         """Means over ``batches`` (weighted by images) of: "loss", "fidelity", "smooth",
         "input_mean" (grayscale input brightness, [0, 1]), "enhanced_mean" (stage-1 enhanced
-        colour brightness, [0, 1]) and "illumination_mean". BatchNorm normalises each batch by
+        colour brightness, [0, 1]), "illumination_mean" and "active_share" (Phi_E's first ReLU,
+        :meth:`~stages.enhance.sie.IlluminationEstimator.active_share`, stage 1). BatchNorm normalises each batch by
         its own statistics, as in training, and the running statistics are left as they are
         (:func:`~stages.enhance.sie.batch_statistics`: in eval mode the three stages share
         running statistics that fit none of them, and that loss did not follow training)."""
@@ -114,6 +115,7 @@ class SIETask(NetworkTrainingTask):
                     "input_mean": gray.mean(),
                     "enhanced_mean": enhanced.mean(),
                     "illumination_mean": x.mean(),
+                    "active_share": self.model.illumination_net.active_share(gray),
                 }
                 for key, value in values.items():
                     sums[key] = sums.get(key, 0.0) + float(value) * n
