@@ -44,13 +44,14 @@ stages:
     cmd: >-
       bin/run-notebook notebooks/baselines.ipynb artifacts/notebooks/baselines.ipynb
       -p params_path params.yaml -p data_dir ${data.dir} -p out_dir artifacts/baselines/${data.name}
-      -p sie_checkpoint artifacts/pretrain_sie/seed${seeds[0]}/checkpoints/best.pt
+      -p sie_checkpoint 'artifacts/pretrain_sie/seed{seed}/checkpoints/best.pt'
       -p headline_path metrics/enhancement_${data.name}.json
     deps:
       - bin/run-notebook
       - notebooks/baselines.ipynb
-      # the enhancement table's SIE row is the first seed's SIE
-      - artifacts/pretrain_sie/seed${seeds[0]}/checkpoints/best.pt
+      # the enhancement table scores every seed's SIE (rows `sie seed <s>`, their mean `sie`;
+      # the figures are the first seed's): the folder holds pretrain_sie@<seed>'s outputs
+      - artifacts/pretrain_sie
       - stages/dag/baselines.py
       - stages/config.py
       - stages/datasets/realism.py
@@ -72,6 +73,7 @@ stages:
       - ${data.dir}
     params:
       - baselines
+      - seeds
     outs:
       - artifacts/baselines/${data.name}/enhancement.png
       - artifacts/baselines/${data.name}/sie.png

@@ -148,3 +148,30 @@ def test_sie_row_and_its_figures(tiny, tmp_path):
     assert not (tmp_path / "plain" / "sie.png").exists()
     with pytest.raises(CheckpointError, match="missing.pt"):
         run(c, tiny, tmp_path / "c", sie_checkpoint=tmp_path / "missing.pt")
+
+
+def test_one_sie_row_per_seed_and_their_mean(tiny, tmp_path):
+    # the DAG's form: a {seed} template and the seeds of params.yaml; the SIEs differ (offsets
+    # 0.12 and 0.3), so the rows differ and the mean row lies between them
+    from stages.dag.baselines import SIE_ROW
+
+    for seed, offset in ((7, 0.12), (3, 0.3)):
+        _sie_checkpoint(tmp_path / f"seed{seed}" / "best.pt", offset=offset)
+    (tmp_path / "params.yaml").write_text("seeds: [7, 3]\n")
+    c = build(BaselinesConfig, {"max_images": 2, "figure_frames": 1, "methods": ["none"]}, "baselines")
+    template = str(tmp_path / "seed{seed}" / "best.pt")
+    out = run(c, tiny, tmp_path / "b", sie_checkpoint=template, params_path=tmp_path / "params.yaml")
+    rows = out["methods"]
+    assert list(rows) == ["none", SIE_ROW, "sie seed 7", "sie seed 3"]
+    one = run(c, tiny, tmp_path / "one", sie_checkpoint=tmp_path / "seed7" / "best.pt")["methods"][SIE_ROW]
+    assert rows["sie seed 7"] == one  # a seed's row is that SIE scored alone
+    for key in ("psnr", "dark_lift", "illumination_mean"):
+        assert rows[SIE_ROW][key] == pytest.approx((rows["sie seed 7"][key] + rows["sie seed 3"][key]) / 2), key
+    assert rows["sie seed 3"]["illumination_mean"] > rows["sie seed 7"]["illumination_mean"]
+    assert "| sie seed 3 |" in (tmp_path / "b" / "enhancement.md").read_text()
+    assert (tmp_path / "b" / "sie.png").exists()
+    (tmp_path / "params.yaml").write_text("seeds: [3]\n")  # one seed: its SIE is row sie
+    single = run(c, tiny, tmp_path / "d", sie_checkpoint=template, params_path=tmp_path / "params.yaml")["methods"]
+    assert list(single) == ["none", SIE_ROW] and single[SIE_ROW] == rows["sie seed 3"]
+    with pytest.raises(ConfigError, match=r"names \{seed\} but no params_path"):
+        run(c, tiny, tmp_path / "c", sie_checkpoint=template)

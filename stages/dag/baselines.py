@@ -12,7 +12,10 @@ For each frame of ``split`` (night_test) and each method in ``methods``:
 * ``nlm+clahe``: denoise, then CLAHE (denoising first keeps CLAHE from amplifying noise);
 * ``sie``: the pretrained SIE of stage pretrain_sie (when ``sie_checkpoint`` is given): its
   stage-1 illumination x is estimated at the resolution the SIE trained at, upsampled
-  (bilinear) to the frame, and the frame divided by it, I' = clamp(I / x, 0, 1).
+  (bilinear) to the frame, and the frame divided by it, I' = clamp(I / x, 0, 1). Given a
+  template with ``{seed}`` (the DAG's: one SIE per seed), every seed of ``params_path`` is
+  scored as row ``sie seed <s>`` and row ``sie`` is their mean (each statistic averaged over
+  the seeds' rows), so that the table shows whether every seed's SIE enhances, not one.
 
 Figures per method (means over the frames):
 
@@ -48,7 +51,7 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from tqdm import tqdm
 
 from stages import io
-from stages.config import ConfigError, to_dict
+from stages.config import ConfigError, read_params, to_dict
 from stages.datasets.schema import DatasetReader
 from stages.enhance import classical
 from stages.enhance.masks import hard_band_mask
@@ -59,6 +62,8 @@ from stages.evaluation.report import enhancement_table, image_grid
 METHODS = ("none", "he", "clahe", "mcie", "nlm", "nlm+clahe")
 #: the learned enhancer's row, scored when the stage is given the pretrain_sie checkpoint
 SIE_ROW = "sie"
+#: the placeholder of ``sie_checkpoint`` that stands for each seed of params.yaml's ``seeds``
+SEED_FIELD = "{seed}"
 #: input-luma bins of the illumination figure
 LUMA_BINS = np.linspace(0.0, 1.0, 41)
 
@@ -216,8 +221,34 @@ def headline(summary: Mapping[str, Any]) -> dict:
     return {summary["split"]: rows}
 
 
+def sie_rows(sie_checkpoint: str | os.PathLike | None, params_path: str | os.PathLike | None = None) -> dict[str, str]:
+    """Row name -> pretrain_sie checkpoint of the SIE rows to score ({} without an SIE).
+
+    A plain path is row ``sie``. A path with ``{seed}`` is formatted with each seed of
+    ``params_path``'s ``seeds``: rows ``sie seed <s>`` in that order (the first one's figures are
+    drawn; :func:`run` adds their mean as row ``sie``); with a single seed, that SIE is row ``sie``.
+
+    Raises:
+        ConfigError: a ``{seed}`` template without ``params_path``.
+    """
+    if sie_checkpoint in (None, ""):
+        return {}
+    path = str(sie_checkpoint)
+    if SEED_FIELD not in path:
+        return {SIE_ROW: path}
+    if params_path in (None, ""):
+        raise ConfigError(f"baselines: sie_checkpoint {path!r} names {SEED_FIELD} but no params_path gives the seeds")
+    from stages.tooling.pipeline import seeds_of
+
+    seeds = seeds_of(read_params(params_path), params_path)
+    if len(seeds) == 1:
+        return {SIE_ROW: path.replace(SEED_FIELD, str(seeds[0]))}
+    return {f"{SIE_ROW} seed {s}": path.replace(SEED_FIELD, str(s)) for s in seeds}
+
+
 def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
-        sie_checkpoint: str | os.PathLike | None = None, headline_path: str | os.PathLike | None = None) -> dict:
+        sie_checkpoint: str | os.PathLike | None = None, headline_path: str | os.PathLike | None = None,
+        params_path: str | os.PathLike | None = None) -> dict:
     """Enhance ``cfg.split`` with each method and write the statistics.
 
     Args:
@@ -225,15 +256,18 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
         data_dir: dataset root in the schema.
         out_dir: folder for enhancement.json / .md / .png (created).
         sie_checkpoint: the pretrain_sie checkpoint; given (not None / ""), the SIE is scored
-            as row ``sie`` and its figures are drawn.
+            as row ``sie`` and its figures are drawn. With ``{seed}`` in it, one row per seed of
+            ``params_path`` and their mean as ``sie`` (:func:`sie_rows`).
         headline_path: the small git-tracked metrics file (metrics/enhancement_<ds>.json,
             :func:`headline`); None or "" = don't write it.
+        params_path: params.yaml, read for ``seeds`` when ``sie_checkpoint`` is a template.
 
     Returns:
         {"dataset", "split", "n_images", "day_reference": bool, "message", "methods":
         {method: {"psnr", "ssim", "under", "over", "mh_keep", "dark_lift"}}} (also in
-        enhancement.json, with the config); with the SIE, ``methods["sie"]`` also has
-        "illumination_mean" and "input_mean" (grayscale, [0, 1]).
+        enhancement.json, with the config); with the SIE, ``methods["sie"]`` (and each
+        ``methods["sie seed <s>"]``) also has "illumination_mean" and "input_mean" (grayscale,
+        [0, 1]).
     """
     reader = DatasetReader(data_dir)
     out_dir = Path(out_dir)
@@ -250,34 +284,39 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
         "(only synthetic data has a matched day view); exposure statistics only."
     )
     thresholds = cfg.thresholds()
-    sie = SIEEnhancer(sie_checkpoint) if sie_checkpoint not in (None, "") else None
-    rows_of = list(cfg.methods) + ([SIE_ROW] if sie is not None else [])
+    sies = {row: SIEEnhancer(path) for row, path in sie_rows(sie_checkpoint, params_path).items()}
+    # the figures show the first SIE (seed 1024 in the DAG)
+    figure_sie = next(iter(sies), None)
+    sie = sies.get(figure_sie)
+    rows_of = list(cfg.methods) + list(sies)
     stats = {m: {"psnr": [], "ssim": [], "under": [], "over": [], "mh_keep": [], "dark_lift": []} for m in rows_of}
-    figure_rows, sie_rows = [], []
+    figure_rows, sie_figure_rows = [], []
     n_bins = len(LUMA_BINS) - 1
     x_sums, x_counts = np.zeros(n_bins), np.zeros(n_bins)
     hist_in, hist_out = np.zeros(n_bins), np.zeros(n_bins)
-    x_means, in_means = [], []
+    x_means: dict[str, list] = {row: [] for row in sies}
+    in_means: list[float] = []
     for k, (seq, frame) in enumerate(tqdm(entries, desc="baselines", disable=len(entries) < 20)):
         rgb = reader.rgb(seq, frame)
         y_rgb = luminance(rgb)  # the input's luma, shared by every row of this frame
         day = reader.day_rgb(seq, frame) if day_reference else None
         row = [(f"{seq} {frame}", rgb)] if k < cfg.figure_frames else None
         for method in rows_of:
-            if method == SIE_ROW:
-                out, x = sie(rgb)
+            if method in sies:
+                out, x = sies[method](rgb)
+                x_means[method].append(float(x.mean()))
+            if method == figure_sie:
                 y_in, y_out = y_rgb.ravel(), luminance(out).ravel()
                 bins = np.clip(np.digitize(y_in, LUMA_BINS) - 1, 0, n_bins - 1)
                 x_sums += np.bincount(bins, weights=x.ravel(), minlength=n_bins)
                 x_counts += np.bincount(bins, minlength=n_bins)
                 hist_in += np.histogram(y_in, LUMA_BINS)[0]
                 hist_out += np.histogram(y_out, LUMA_BINS)[0]
-                x_means.append(float(x.mean()))
                 in_means.append(float(y_in.mean()))
                 if k < cfg.figure_frames:
-                    sie_rows.append([(f"{seq} {frame}", rgb), ("illumination x", _gray_rgb(x)),
+                    sie_figure_rows.append([(f"{seq} {frame}", rgb), ("illumination x", _gray_rgb(x)),
                                      ("enhanced I / x", out), ("day reference", day)])
-            else:
+            elif method not in sies:
                 out = enhance_image(rgb, method, cfg)
             s = stats[method]
             if day is not None:
@@ -297,8 +336,13 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
                 row.append(("day reference", day))
             figure_rows.append(row)
     methods = {m: {k: _mean(v) for k, v in s.items()} for m, s in stats.items()}
-    if sie is not None:
-        methods[SIE_ROW].update(illumination_mean=_mean(x_means), input_mean=_mean(in_means))
+    for row in sies:
+        methods[row].update(illumination_mean=_mean(x_means[row]), input_mean=_mean(in_means))
+    if len(sies) > 1:
+        # the seeds' mean first, then each seed (a statistic no seed measured stays None)
+        seeds_rows = [methods.pop(row) for row in sies]
+        mean_row = {k: _mean([r[k] for r in seeds_rows if r[k] is not None]) for k in seeds_rows[0]}
+        methods.update({SIE_ROW: mean_row, **dict(zip(sies, seeds_rows))})
     summary = {
         "dataset": reader.info.name,
         "split": cfg.split,
@@ -322,9 +366,9 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
         image_grid(figure_rows, out_dir / "enhancement.png", title=f"{reader.info.name} {cfg.split}: input and baselines")
         summary["figure"] = str(out_dir / "enhancement.png")
     if sie is not None:
-        if sie_rows:
-            image_grid(sie_rows, out_dir / "sie.png",
-                       title=f"{reader.info.name} {cfg.split}: the pretrained SIE (input, illumination, enhanced)")
+        if sie_figure_rows:
+            image_grid(sie_figure_rows, out_dir / "sie.png",
+                       title=f"{reader.info.name} {cfg.split}: the pretrained {figure_sie} (input, illumination, enhanced)")
         illumination_figure(x_sums, x_counts, hist_in, hist_out, out_dir / "illumination.png",
-                            f"pretrained SIE on {reader.info.name} {cfg.split} ({len(entries)} frames)")
+                            f"pretrained {figure_sie} on {reader.info.name} {cfg.split} ({len(entries)} frames)")
     return summary

@@ -121,16 +121,19 @@ SPECS: tuple[NotebookSpec, ...] = (
         stage="baselines",
         title="Classical enhancement baselines",
         purpose="Global histogram equalisation, CLAHE (OpenCV), RNW's mapping-consistent HE (MCIE), "
-        "non-local-means denoising and the pretrained SIE on the night test frames: PSNR and SSIM "
-        "against the matched day rendering, the share of under- and over-exposed pixels before and "
-        "after, how many times brighter the dark regions get, and the SIE's illumination.",
-        inputs="the dataset (`data.dir`), the pretrain_sie checkpoint, section `baselines`",
+        "non-local-means denoising and the pretrained SIE of every seed on the night test frames: PSNR "
+        "and SSIM against the matched day rendering, the share of under- and over-exposed pixels before "
+        "and after, how many times brighter the dark regions get, and the first seed's illumination. "
+        "`sie_checkpoint` with `{seed}` scores one row per seed of params.yaml's `seeds` and their mean "
+        "as row `sie`; a plain path scores that one SIE.",
+        inputs="the dataset (`data.dir`), the pretrain_sie checkpoints, `seeds`, section `baselines`",
         outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`, `sie.png`, `illumination.png`, "
         "the git-tracked `metrics/enhancement_<dataset>.json`",
         section="baselines",
         paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight",
-               "sie_checkpoint": "artifacts/pretrain_sie/seed1024/checkpoints/best.pt",
+               "sie_checkpoint": "artifacts/pretrain_sie/seed{seed}/checkpoints/best.pt",
                "headline_path": "metrics/enhancement_synthnight.json"},
+        run_kwargs=("params_path=params_path",),
         display=(
             Show("show_markdown", "out_dir", ("enhancement.md",)),
             Show("show_image", "out_dir", ("enhancement.png",)),
