@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.enhance.sie import batch_statistics, enhance, sie_loss_from_config  # noqa: E402
-from stages.methods.checkpoints import load_pretrained_sie  # noqa: E402
+from stages.methods.checkpoints import checkpoint_config, load_sie, without_weight_files  # noqa: E402
 from stages.training import load_checkpoint  # noqa: E402
 
 
@@ -47,8 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     for kind in args.checkpoint or ["best", "last"]:
         path = Path(args.run) / "checkpoints" / f"{kind}.pt"
-        sie, cfg = load_pretrained_sie(path)
-        step = load_checkpoint(path).get("step")
+        state = load_checkpoint(path)
+        # the config the checkpoint stores: a pretrain_sie run, or a STEPS-family night run's
+        # joint SIE (the "sie" module of its checkpoint)
+        cfg = without_weight_files(checkpoint_config(state, path))
+        sie, step = load_sie(path, cfg), state.get("step")
         h, w = cfg.data.height, cfg.data.width
         print(f"{path} (step {step})")
         for split in ("night_train", "night_val"):
