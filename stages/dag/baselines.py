@@ -287,7 +287,6 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
     sies = {row: SIEEnhancer(path) for row, path in sie_rows(sie_checkpoint, params_path).items()}
     # the figures show the first SIE (seed 1024 in the DAG)
     figure_sie = next(iter(sies), None)
-    sie = sies.get(figure_sie)
     rows_of = list(cfg.methods) + list(sies)
     stats = {m: {"psnr": [], "ssim": [], "under": [], "over": [], "mh_keep": [], "dark_lift": []} for m in rows_of}
     figure_rows, sie_figure_rows = [], []
@@ -305,18 +304,18 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
             if method in sies:
                 out, x = sies[method](rgb)
                 x_means[method].append(float(x.mean()))
-            if method == figure_sie:
-                y_in, y_out = y_rgb.ravel(), luminance(out).ravel()
-                bins = np.clip(np.digitize(y_in, LUMA_BINS) - 1, 0, n_bins - 1)
-                x_sums += np.bincount(bins, weights=x.ravel(), minlength=n_bins)
-                x_counts += np.bincount(bins, minlength=n_bins)
-                hist_in += np.histogram(y_in, LUMA_BINS)[0]
-                hist_out += np.histogram(y_out, LUMA_BINS)[0]
-                in_means.append(float(y_in.mean()))
-                if k < cfg.figure_frames:
-                    sie_figure_rows.append([(f"{seq} {frame}", rgb), ("illumination x", _gray_rgb(x)),
-                                     ("enhanced I / x", out), ("day reference", day)])
-            elif method not in sies:
+                if method == figure_sie:
+                    y_in, y_out = y_rgb.ravel(), luminance(out).ravel()
+                    bins = np.clip(np.digitize(y_in, LUMA_BINS) - 1, 0, n_bins - 1)
+                    x_sums += np.bincount(bins, weights=x.ravel(), minlength=n_bins)
+                    x_counts += np.bincount(bins, minlength=n_bins)
+                    hist_in += np.histogram(y_in, LUMA_BINS)[0]
+                    hist_out += np.histogram(y_out, LUMA_BINS)[0]
+                    in_means.append(float(y_in.mean()))
+                    if k < cfg.figure_frames:
+                        sie_figure_rows.append([(f"{seq} {frame}", rgb), ("illumination x", _gray_rgb(x)),
+                                                ("enhanced I / x", out), ("day reference", day)])
+            else:
                 out = enhance_image(rgb, method, cfg)
             s = stats[method]
             if day is not None:
@@ -365,7 +364,7 @@ def run(cfg: BaselinesConfig, data_dir: str | os.PathLike, out_dir: str | os.Pat
     if figure_rows:
         image_grid(figure_rows, out_dir / "enhancement.png", title=f"{reader.info.name} {cfg.split}: input and baselines")
         summary["figure"] = str(out_dir / "enhancement.png")
-    if sie is not None:
+    if sies:
         if sie_figure_rows:
             image_grid(sie_figure_rows, out_dir / "sie.png",
                        title=f"{reader.info.name} {cfg.split}: the pretrained {figure_sie} (input, illumination, enhanced)")
