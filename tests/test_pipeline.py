@@ -225,6 +225,25 @@ def test_stage_cli_names_the_paths_a_stage_needs(tmp_path, capsys):
     assert not (tmp_path / "data").exists()
 
 
+def test_stage_cli_gives_score_its_variant_and_seed_and_a_training_stage_its_engine_seed(tmp_path, monkeypatch):
+    # score names the scored run by run() arguments (dvc.yaml's -p method / -p seed), a training
+    # stage takes --seed as engine.seed: the same two flags serve both
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(profiles.render("smoke")))
+    calls = []
+    monkeypatch.setattr(pipeline, "run_stage", lambda stage, cfg, **paths: calls.append((stage, cfg, paths)) or {})
+    common = ["--params", str(params), "--path", "data_dir=d", "--path", "out_dir=o"]
+    assert pipeline.main(["score", "--variant", "rnw", "--seed", "7", "--path", "checkpoint=c", *common]) == 0
+    assert calls[-1][2] == {"data_dir": "d", "out_dir": "o", "checkpoint": "c", "params_path": str(params),
+                            "method": "rnw", "seed": 7}
+    assert pipeline.main(["score", "--variant", "rnw", "--seed", "7", "--path", "method=steps", "--path", "seed=3",
+                          "--path", "checkpoint=c", *common]) == 0
+    assert (calls[-1][2]["method"], calls[-1][2]["seed"]) == ("steps", "3")  # an explicit --path wins
+    assert pipeline.main(["train_night", "--variant", "rnw", "--seed", "7", *common]) == 0
+    stage, cfg, paths = calls[-1]
+    assert cfg.method == "rnw" and cfg.engine.seed == 7 and "seed" not in paths and "method" not in paths
+
+
 def test_refused_checkpoint_is_one_line(tmp_path):
     import torch
 

@@ -303,8 +303,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m stages.tooling.pipeline", description=main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("stage", choices=sorted(STAGES))
-    parser.add_argument("--variant", default=None, help="train_night variant (md2, he, rnw, steps, ...)")
-    parser.add_argument("--seed", type=int, default=None, help="training stages: replaces engine.seed")
+    parser.add_argument("--variant", default=None,
+                        help="train_night variant (md2, he, rnw, steps, ...); for score, the scored row's method")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="training stages: replaces engine.seed; for score, the scored run's seed")
     parser.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the stage's merged section, dotted (engine.max_steps=10); "
@@ -335,11 +337,20 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"stage {args.stage} takes no --path {', '.join(unknown)}; it takes: {', '.join(accepted)}")
     if "params_path" in accepted:
         paths.setdefault("params_path", args.params)
+    # stage score takes the variant and the seed as run() arguments (dvc.yaml's -p method / -p seed),
+    # not as config: they name the scored run, and its config comes from the checkpoint
+    variant, seed = args.variant, args.seed
+    if "method" in accepted and variant is not None:
+        paths.setdefault("method", variant)
+        variant = None
+    if "seed" in accepted and seed is not None:
+        paths.setdefault("seed", seed)
+        seed = None
     missing = [name for name in stage_arguments(args.stage, required_only=True) if name not in paths]
     if missing:
         parser.error(f"stage {args.stage} needs {' '.join(f'--path {n}=VALUE' for n in missing)}")
     try:
-        cfg = load_stage_config(args.stage, args.params, overrides, variant=args.variant, seed=args.seed)
+        cfg = load_stage_config(args.stage, args.params, overrides, variant=variant, seed=seed)
     except ConfigError as exc:
         parser.exit(2, f"error: {exc}\n")
     try:
