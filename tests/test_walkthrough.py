@@ -268,6 +268,30 @@ def test_fit_sie_lowers_the_self_supervised_loss():
         wt.fit_sie(sie, gray, -1)
 
 
+def test_profile_sie_config_is_the_pipelines_pretrain_sie_config(tmp_path):
+    import yaml
+
+    from stages.config import ConfigError, read_params
+    from stages.tooling.pipeline import load_stage_config
+
+    # no params file: the default profile's SIE (three-channel Phi_E), not the release's SIEConfig()
+    fallback = wt.profile_sie_config(tmp_path / "missing.yaml")
+    assert fallback == load_stage_config("pretrain_sie", wt.DEFAULT_PROFILE).sie
+    assert fallback.illumination_channels == 3 and fallback.lr == 1e-3
+    # a params file: its train_common.sie merged with pretrain_sie.sie
+    params = read_params(wt.DEFAULT_PROFILE)
+    params["train_common"]["sie"]["illumination_channels"] = 1
+    params["pretrain_sie"]["sie"] = {"lr": 0.004}
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    cfg = wt.profile_sie_config(path)
+    assert (cfg.illumination_channels, cfg.lr) == (1, 0.004)
+    params["train_common"]["sie"]["stages"] = 0
+    path.write_text(yaml.safe_dump(params))
+    with pytest.raises(ConfigError, match="stages"):
+        wt.profile_sie_config(path)
+
+
 def test_load_pretrained_sie_returns_the_saved_weights_or_none(tmp_path):
     from stages.enhance.sie import SIE
     from stages.methods.config import task_hparams

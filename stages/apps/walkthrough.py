@@ -11,8 +11,8 @@ M_h); everything longer than a few lines lives here, tested in ``tests/test_walk
   photometric error of a triplet warped with the *ground-truth* depth and pose, summarised
   per exposure region;
 * :func:`realism_rows`: a night frame's grayscale statistics beside the real-frame ranges;
-* :func:`fit_sie` and :func:`load_pretrained_sie`: the SIE optimised on one frame, or the
-  pretrain_sie checkpoint;
+* :func:`profile_sie_config`, :func:`fit_sie` and :func:`load_pretrained_sie`: the SIE of the
+  pipeline's profile optimised on one frame, or the pretrain_sie checkpoint;
 * :func:`ready_for_manual_step` and :func:`loss_breakdown`: one STEPS training step taken
   apart;
 * :func:`panel_figure` and :func:`bridge_figure`: the figures, written to the work folder.
@@ -275,6 +275,28 @@ def realism_rows(rgb: np.ndarray, look: str | None) -> list[list[str]]:
 
 # ----------------------------------------------------------------------------- SIE
 
+#: the complete profile that a missing params file falls back to (``make profile NAME=default``
+#: writes params.yaml from it)
+DEFAULT_PROFILE = REPO_ROOT / "profiles" / "default.yaml"
+
+
+def profile_sie_config(params_path: str | os.PathLike = "params.yaml"):
+    """The :class:`~stages.enhance.sie.SIEConfig` that the pipeline's ``pretrain_sie`` stage
+    builds from ``params_path`` (``train_common.sie`` merged with ``pretrain_sie.sie``), so that
+    a SIE fitted here has the pipeline's architecture and loss weights (the default profile's
+    three-channel Phi_E, not the release's one channel: docs/method.md section 4).
+
+    A missing ``params_path`` falls back to :data:`DEFAULT_PROFILE`.
+
+    Raises:
+        ConfigError: the file's sections are incomplete or hold a bad value (named).
+    """
+    from stages.tooling.pipeline import load_stage_config
+
+    path = Path(params_path)
+    return load_stage_config("pretrain_sie", path if path.is_file() else DEFAULT_PROFILE).sie
+
+
 def fit_sie(sie: torch.nn.Module, gray: torch.Tensor, steps: int, lr: float = 1e-3, cfg=None) -> list[dict[str, float]]:
     """Optimise the SIE alone on ``gray`` with its self-supervised loss (paper Eqs. 10, 11, 13:
     fidelity MSE(x^n, I^n) + 24-neighbour smoothness, summed over the stages), Adam.
@@ -285,7 +307,7 @@ def fit_sie(sie: torch.nn.Module, gray: torch.Tensor, steps: int, lr: float = 1e
         steps: optimiser steps (>= 0).
         lr: Adam learning rate.
         cfg: the :class:`~stages.enhance.sie.SIEConfig` with the loss weights (default: the
-            released ones).
+            released ones; the notebook passes :func:`profile_sie_config`'s).
 
     Returns:
         per step (before its update) {"loss", "fidelity", "smooth"} floats.
