@@ -35,6 +35,12 @@ full-size loss only: with the default profile (``per_scale_sfm``) add ``--set
 loss.photometric_resolution=full``. bench/bench_before_after.py times a whole earlier commit instead.
 ``--op-profile N`` prints torch.profiler's top-N ops by CPU time (with input shapes and FLOPs)
 of one step per variant; ``--profile`` is the params profile, as in every bench script.
+
+``--amp-pair`` times every variant a second time with ``engine.amp: true`` (bfloat16 autocast on
+the CPU; the same FLOP), prints its step as a ratio to the fp32 step of the same run and its
+share of a bf16 matmul baseline measured beside the fp32 one; for the paper-size STEPS step it
+chains that ratio onto session 26's same-run fp32 ratio to the release. Whether autocast learns
+as fp32 does is a separate measurement (docs/performance.md, *Session 28*).
 """
 from __future__ import annotations
 
@@ -55,6 +61,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from stages.config import build, deep_merge, read_params  # noqa: E402
+from stages.depth.nets import bf16_supported  # noqa: E402
 from stages.datasets.schema import scale_intrinsics  # noqa: E402
 from stages.methods.common import build_depth_net, build_sie  # noqa: E402
 from stages.methods.config import TrainStageConfig  # noqa: E402
@@ -81,6 +88,9 @@ ISSUE9_REFERENCE = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (3
 # not scale with matmul throughput; docs/performance.md, session 22, measured how rough).
 ISSUE9_RELEASE = {("steps", "paper"): (475e9, 13.4, 15.5)}
 RELEASE_TARGET = 0.5  # issue 9: at most half the release's step time
+# ours (fp32) / the release's paper-size STEPS step, the two alternated on one Zen 5 host in session 26
+# (docs/performance.md, *Session 26*): the only same-run ratio to the release; --amp-pair chains onto it
+SESSION26_OURS_OVER_RELEASE = (0.66, 0.87)
 
 VARIANTS = ("md2", "he", "rnw", "steps", "pretrain_sie", "train_denoiser")
 STAGE_SECTIONS = ("pretrain_sie", "train_denoiser")  # variants that are whole stages
@@ -171,9 +181,9 @@ def build_task_for(cfg: TrainStageConfig):
     return STEPSTask(cfg, day_prior=prior, sie=build_sie(cfg.sie))
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
-    """fp32 GFLOP/s of an n x n matmul on this process's threads (best of ``repeats``)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_gflops(n: int = 2048, repeats: int = 5, dtype: torch.dtype = torch.float32) -> float:
+    """GFLOP/s of an n x n matmul in ``dtype`` on this process's threads (best of ``repeats``)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(repeats):
@@ -281,14 +291,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any key of every variant's stage config, dotted, e.g. sie.train_frames=all")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one extra step each)")
+    parser.add_argument("--amp-pair", action="store_true",
+                        help="also time every variant with engine.amp=true (bfloat16 autocast on the CPU) in "
+                             "the same run, and measure the bf16 matmul baseline beside the fp32 one")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         print("CUDA is not available", file=sys.stderr)
         return 2
     params = read_params(args.profile)
+    if args.amp_pair and args.device != "cuda" and not bf16_supported():
+        print("  warning: this CPU has no native bfloat16 (AVX512-BF16 or AMX): autocast's bf16 kernels are "
+              "emulated and the (amp) rows measure that emulation", flush=True)
     peak_before = matmul_gflops()
-    print(f"  fp32 matmul 2048^2 before: {peak_before:.0f} GFLOP/s", flush=True)
+    bf16_before = matmul_gflops(dtype=torch.bfloat16) if args.amp_pair and args.device != "cuda" else 0.0
+    print(f"  fp32 matmul 2048^2 before: {peak_before:.0f} GFLOP/s"
+          + (f"; bf16 {bf16_before:.0f}" if bf16_before else ""), flush=True)
     rows = []
     configs = {variant: variant_config(params, variant, args) for variant in args.variants.split(",")}
     if args.before:
@@ -299,17 +317,21 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(f"{variant}: {problem}")
     for variant, cfg in configs.items():
         flops = 0 if args.no_flops else step_flops(cfg)
-        runs = [("", False)] + ([(" (before)", True)] if args.before and variant not in STAGE_SECTIONS else [])
-        for label, ref in runs:
+        runs = [("", False, cfg)] + ([(" (before)", True, cfg)] if args.before and variant not in STAGE_SECTIONS else [])
+        if args.amp_pair and not cfg.engine.amp:
+            # the same work in bfloat16 autocast: the flop counter counts the same ops in either dtype
+            runs.append((" (amp)", False, dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, amp=True))))
+        for label, ref, run_cfg in runs:
             with reference_objective(ref):
-                t = measure(cfg, args.warmup)
-                rows.append((variant + label, cfg, t, flops))
+                t = measure(run_cfg, args.warmup)
+                rows.append((variant + label, run_cfg, t, flops))
                 print(f"  measured {variant}{label}: {t * 1e3:.0f} ms/step, {flops / 1e9:.2f} GFLOP", flush=True)
                 if args.op_profile:
                     print(f"\n--- torch.profiler, {variant}{label}: one step, top {args.op_profile} ops by self CPU")
-                    print(op_profile(cfg, args.op_profile), flush=True)
+                    print(op_profile(run_cfg, args.op_profile), flush=True)
     peak_after = matmul_gflops()
     peak = (peak_before + peak_after) / 2
+    bf16_peak = (bf16_before + matmul_gflops(dtype=torch.bfloat16)) / 2 if bf16_before else 0.0
     base = next((t for v, _, t, _ in rows if v == "md2"), rows[0][2])
     c0 = rows[0][1]
     device = torch.cuda.get_device_name() if args.device == "cuda" else f"CPU, {args.threads} threads"
@@ -345,6 +367,19 @@ def main(argv: list[str] | None = None) -> int:
                   f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py; the release itself, "
                   f"timed alternately with this script on one host in session 26: ours / release 0.84-0.87, "
                   f"docs/performance.md, *Session 26*)")
+    for variant, cfg, t, flops in rows:
+        if not variant.endswith(" (amp)"):
+            continue
+        plain = variant[: -len(" (amp)")]
+        t32 = next(tt for v, _, tt, _ in rows if v == plain)
+        share = f"; {flops / t / 1e9 / bf16_peak:.3f} of this run's bf16 matmul ({bf16_peak:.0f} GFLOP/s)" if bf16_peak else ""
+        line = f"{variant}: {t / t32:.2f}x the fp32 step of this run{share}"
+        if plain == "steps" and size == "paper":
+            lo, hi = SESSION26_OURS_OVER_RELEASE
+            line += (f"; times session 26's same-run fp32 ours / release ({lo:.2f}-{hi:.2f}): about "
+                     f"{lo * t / t32:.2f}-{hi * t / t32:.2f} of the release's step (a chained estimate, not a "
+                     f"same-run measurement)")
+        print(line)
     print("(the header's sizes are the first variant's; pretrain_sie and train_denoiser use their own batch "
           "and, with crop_size, crops; '(before)' rows use the pre-batching objective and share the FLOP "
           "count of their variant)")

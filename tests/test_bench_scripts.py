@@ -25,6 +25,15 @@ def test_before_times_the_pre_batching_objective_beside_the_batched_one(capsys):
     assert bench_before_after.MEASURED.search("  measured steps: 980 ms/step\n").groups() == ("steps", "980", None)
 
 
+def test_amp_pair_times_each_variant_again_in_bf16_autocast(capsys, monkeypatch):
+    monkeypatch.setattr(bench_train, "bf16_supported", lambda: False)  # the warning path, on any CPU
+    assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--amp-pair"]) == 0
+    out = capsys.readouterr().out
+    assert "measured md2:" in out and "measured md2 (amp):" in out
+    assert "no native bfloat16" in out and "; bf16 " in out  # the bf16 matmul baseline beside the fp32 one
+    assert "md2 (amp): " in out and "x the fp32 step of this run" in out and "of this run's bf16 matmul" in out
+
+
 def test_before_refuses_a_loss_the_pre_batching_code_never_had(capsys):
     # the default profile's per-scale loss has no pre-batching version: refused before any timing
     with pytest.raises(SystemExit):
