@@ -37,7 +37,7 @@ loss.photometric_resolution=full``. bench/bench_before_after.py times a whole ea
 of one step per variant; ``--profile`` is the params profile, as in every bench script.
 
 ``--amp-pair`` times every variant a second time with ``engine.amp: true`` (bfloat16 autocast on
-the CPU; the same FLOP), prints its step as a ratio to the fp32 step of the same run and its
+the CPU, the same FLOP; skipped on CPUs without native bfloat16, where the engine refuses it), prints its step as a ratio to the fp32 step of the same run and its
 share of a bf16 matmul baseline measured beside the fp32 one; for the paper-size STEPS step it
 chains that ratio onto session 26's same-run fp32 ratio to the release. Whether autocast learns
 as fp32 does is a separate measurement (docs/performance.md, *Session 28*).
@@ -301,8 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     params = read_params(args.profile)
     if args.amp_pair and args.device != "cuda" and not bf16_supported():
-        print("  warning: this CPU has no native bfloat16 (AVX512-BF16 or AMX): autocast's bf16 kernels are "
-              "emulated and the (amp) rows measure that emulation", flush=True)
+        print("  --amp-pair skipped: this CPU has no native bfloat16 (AVX512-BF16 or AMX), and the engine "
+              "refuses engine.amp there (oneDNN would emulate it)", flush=True)
+        args.amp_pair = False
     peak_before = matmul_gflops()
     bf16_before = matmul_gflops(dtype=torch.bfloat16) if args.amp_pair and args.device != "cuda" else 0.0
     print(f"  fp32 matmul 2048^2 before: {peak_before:.0f} GFLOP/s"

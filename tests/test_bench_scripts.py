@@ -26,12 +26,21 @@ def test_before_times_the_pre_batching_objective_beside_the_batched_one(capsys):
 
 
 def test_amp_pair_times_each_variant_again_in_bf16_autocast(capsys, monkeypatch):
-    monkeypatch.setattr(bench_train, "bf16_supported", lambda: False)  # the warning path, on any CPU
+    from stages.depth import nets
+
+    # the bf16 path on any CPU (emulated where it lacks bf16: slow, but it runs)
+    monkeypatch.setattr(bench_train, "bf16_supported", lambda: True)
+    monkeypatch.setattr(nets, "bf16_supported", lambda: True)
     assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--amp-pair"]) == 0
     out = capsys.readouterr().out
     assert "measured md2:" in out and "measured md2 (amp):" in out
-    assert "no native bfloat16" in out and "; bf16 " in out  # the bf16 matmul baseline beside the fp32 one
+    assert "; bf16 " in out  # the bf16 matmul baseline beside the fp32 one
     assert "md2 (amp): " in out and "x the fp32 step of this run" in out and "of this run's bf16 matmul" in out
+    # without native bf16 the pair is skipped, said so, and the fp32 rows still come
+    monkeypatch.setattr(bench_train, "bf16_supported", lambda: False)
+    assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--amp-pair"]) == 0
+    out = capsys.readouterr().out
+    assert "--amp-pair skipped" in out and "measured md2:" in out and "(amp)" not in out
 
 
 def test_before_refuses_a_loss_the_pre_batching_code_never_had(capsys):

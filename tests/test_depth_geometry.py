@@ -153,6 +153,36 @@ def test_warp_plane_scene_true_pose_beats_wrong_pose():
     assert e_wrong_t > 5 * e_true and e_wrong_r > 5 * e_true and e_ident > 5 * e_true
 
 
+def test_geometry_runs_in_float32_under_bf16_autocast():
+    # autocast would run the matmuls of back-projection and projection in bfloat16: pixel
+    # coordinates near u = 300 on a 2-pixel grid (engine.amp trained nothing, session 28)
+    torch.manual_seed(0)
+    b, h, w = 2, 96, 320
+    K = _K(b, fx=200.0, fy=200.0, cx=159.5, cy=47.5)
+    depth = torch.rand(b, 1, h, w) * 30 + 2
+    src = torch.rand(b, 3, h, w)
+    T = pose_from_axis_angle(torch.tensor([[0.01, -0.02, 0.005]] * b), torch.tensor([[0.1, 0.0, 0.8]] * b))
+    uv = project(backproject(depth, torch.linalg.inv(K)), K, T)
+    warped, valid = warp(src, depth, T, K)
+    pose_args = (torch.tensor([[0.01, -0.02, 0.005]] * b), torch.tensor([[0.1, 0.0, 0.8]] * b))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        uv_amp = project(backproject(depth, torch.linalg.inv(K)), K, T)
+        warped_amp, valid_amp = warp(src, depth, T, K)
+        T_amp = pose_from_axis_angle(*pose_args)
+        T_half = pose_from_axis_angle(*(a.bfloat16() for a in pose_args))  # a bf16 pose net's output
+        composed = compose(T_amp, invert(T_amp))
+        depth16 = depth.bfloat16().requires_grad_(True)  # a bf16 depth net's output
+        warped16, _ = warp(src, depth16, T, K)
+    assert uv_amp.dtype == torch.float32 and torch.allclose(uv_amp, uv, atol=1e-3)
+    assert torch.allclose(warped_amp, warped, atol=1e-5) and torch.equal(valid_amp, valid)
+    assert T_amp.dtype == T_half.dtype == torch.float32 and torch.allclose(T_amp, T, atol=1e-6)
+    assert torch.allclose(composed, torch.eye(4).expand(b, 4, 4), atol=1e-6)
+    # the depth's own bf16 rounding (0.4%) stays; the geometry adds none, and the gradient reaches it
+    assert warped16.dtype == torch.float32
+    warped16.sum().backward()
+    assert depth16.grad.dtype == torch.bfloat16 and depth16.grad.abs().sum() > 0
+
+
 def test_warp_gradcheck():
     torch.manual_seed(1)
     K = _K(fx=6.0, fy=6.0, cx=2.5, cy=2.0, dtype=torch.float64)

@@ -521,7 +521,10 @@ def test_optimizer_skipped_with_none_is_not_updated(tmp_path):
 
 # ----------------------------------------------------------------------------- precision, logs
 
-def test_cpu_bfloat16_autocast_step(tmp_path):
+def test_cpu_bfloat16_autocast_step(tmp_path, monkeypatch):
+    from stages.depth import nets
+
+    monkeypatch.setattr(nets, "bf16_supported", lambda: True)  # emulated where the CPU lacks it: slow, exact enough
     task = new_task(amp_probe=True)
     w0 = task.gen[0].weight.detach().clone()
     s = Trainer(task, make_cfg(max_steps=2, amp=True), tmp_path, ToyData(), logger="none", progress=False).fit()
@@ -529,6 +532,16 @@ def test_cpu_bfloat16_autocast_step(tmp_path):
     assert task.gen[0].weight.dtype == torch.float32
     assert not torch.equal(task.gen[0].weight, w0)
     assert s["bad_steps"] == 0 and all(math.isfinite(v) for v in s["last_losses"].values())
+
+
+def test_cpu_autocast_is_refused_without_native_bfloat16(tmp_path, monkeypatch):
+    from stages.config import ConfigError
+    from stages.depth import nets
+
+    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    with pytest.raises(ConfigError, match=r"engine.amp: true .*no native.*set engine.amp=false"):
+        Trainer(new_task(), make_cfg(max_steps=2, amp=True), tmp_path, ToyData(), logger="none", progress=False).fit()
+    assert not (tmp_path / "checkpoints").exists()  # refused before anything was written
 
 
 def test_dvclive_files_and_metric_names(tmp_path):

@@ -13,6 +13,11 @@ Conventions (the project's, used by every caller):
   *left edge* of the image, so a pixel coordinate u maps to ``u_norm = (2u + 1) / W - 1``.
   (The STEPS/RNW release divides by ``W - 1`` instead while sampling with
   ``align_corners=False``, a half-pixel-scale mismatch; we use the consistent mapping.)
+* Under autocast (``engine.amp``) every function here computes in float32 with autocast off
+  (:func:`float32_geometry`): autocast would run their matmuls in bfloat16, whose 8-bit mantissa
+  puts a projected pixel coordinate near u = 300 on a grid of 2 pixels (up to 2.6 px of error at
+  96x320, 0.17 px on average), and the photometric loss then trains nothing (docs/performance.md,
+  *Session 28*). Half-precision tensor arguments are cast to float32 first.
 
 Example (identity pose reproduces the source):
     >>> depth = torch.full((1, 1, 4, 6), 5.0)
@@ -24,7 +29,8 @@ Example (identity pose reproduces the source):
 """
 from __future__ import annotations
 
-from typing import Literal
+import functools
+from typing import Callable, Literal, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -35,6 +41,27 @@ from kornia.geometry.linalg import compose_transformations, inverse_transformati
 
 # Points closer than this (metres, camera z) count as behind the camera.
 MIN_Z = 1e-3
+
+_HALF = (torch.float16, torch.bfloat16)
+_F = TypeVar("_F", bound=Callable)
+
+
+def float32_geometry(fn: _F) -> _F:
+    """Run ``fn`` in float32 when autocast is on: autocast off inside, half-precision tensor
+    arguments cast to float32 (outside autocast, ``fn`` is called as it is: float32 runs are
+    unchanged bit for bit). Gradients flow back through the casts to the half-precision inputs."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        device = next((a.device.type for a in (*args, *kwargs.values()) if isinstance(a, torch.Tensor)), "cpu")
+        if not torch.is_autocast_enabled(device):
+            return fn(*args, **kwargs)
+
+        def full(a):
+            return a.float() if isinstance(a, torch.Tensor) and a.dtype in _HALF else a
+
+        with torch.autocast(device_type=device, enabled=False):
+            return fn(*map(full, args), **{k: full(v) for k, v in kwargs.items()})
+    return wrapper  # type: ignore[return-value]
 
 
 def batched_matrix(M: torch.Tensor, batch: int, shape: tuple[int, int], name: str) -> torch.Tensor:
@@ -53,6 +80,7 @@ def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> tor
     return create_meshgrid(height, width, normalized_coordinates=False, device=device, dtype=dtype)
 
 
+@float32_geometry
 def backproject(depth: torch.Tensor, inv_K: torch.Tensor) -> torch.Tensor:
     """Lift every pixel to a 3-D point in its camera frame.
 
@@ -74,6 +102,7 @@ def backproject(depth: torch.Tensor, inv_K: torch.Tensor) -> torch.Tensor:
     return points * depth
 
 
+@float32_geometry
 def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor | None = None,
             return_depth: bool = False):
     """Move points by T and project them with K.
@@ -111,6 +140,7 @@ def pixels_to_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return (uv + 0.5) * scale - 1.0
 
 
+@float32_geometry
 def warp(src: torch.Tensor, depth_tgt: torch.Tensor, T_target_to_source: torch.Tensor,
          K: torch.Tensor, padding: Literal["border", "zeros", "reflection"] = "border",
          inv_K: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -192,16 +222,19 @@ def stride_grid_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
     return out
 
 
+@float32_geometry
 def compose(T_ab: torch.Tensor, T_bc: torch.Tensor) -> torch.Tensor:
     """Chain rigid transforms: (B, 4, 4) ``T_ab @ T_bc`` (first T_bc, then T_ab)."""
     return compose_transformations(T_ab, T_bc)
 
 
+@float32_geometry
 def invert(T: torch.Tensor) -> torch.Tensor:
     """Inverse of a rigid transform (B, 4, 4) or (4, 4): [R^T, -R^T t]."""
     return inverse_transformation(T)
 
 
+@float32_geometry
 def pose_from_axis_angle(axisangle: torch.Tensor, translation: torch.Tensor,
                          invert_pose: bool = False) -> torch.Tensor:
     """Rigid transform from an axis-angle rotation and a translation.

@@ -42,7 +42,9 @@ last good one.
 
 Precision and devices: ``device`` "cpu" | "cuda" | "auto"; ``amp`` runs ``training_step``
 under autocast, bfloat16 on CPU, float16 with a GradScaler on CUDA (losses are
-backpropagated outside autocast). ``deterministic`` asks torch for deterministic
+backpropagated outside autocast; the camera geometry stays float32,
+:func:`stages.depth.geometry.float32_geometry`); on a CPU without native bfloat16 it is
+refused (oneDNN would emulate it, slower than float32). ``deterministic`` asks torch for deterministic
 algorithms (warn-only: CUDA grid_sample backward has no deterministic kernel) and disables
 the cuDNN autotuner.
 
@@ -690,6 +692,13 @@ class Trainer:
     def _fit(self, info: dist_utils.DistInfo) -> dict:
         cfg, task = self.cfg, self.task
         self.info, self.device = info, info.device
+        if cfg.amp and self.device.type == "cpu":
+            from stages.depth.nets import bf16_supported
+
+            if not bf16_supported():
+                raise ConfigError("engine.amp: true asks for bfloat16 autocast, which this CPU has no native "
+                                  "kernels for (AVX512-BF16 or AMX): oneDNN would emulate it, slower than "
+                                  "float32; set engine.amp=false")
         self.modules = dict(task.modules())
         self.frozen = set(task.frozen_modules())
         unknown = sorted(self.frozen - set(self.modules))
