@@ -228,7 +228,8 @@ class IlluminationEstimator(nn.Module):
         (the residual block after it adds BN(conv(0)) = a constant where it is closed), so where
         it is closed Phi_E(I) = I + const: the illumination copies the input, noise included,
         and I / x is a flat gain. A share near 0 is a dead Phi_E (docs/diagnostics.md
-        section 26: one ReLU unit, as released, died in one seed of three).
+        section 26: one ReLU unit, as released, died in one of the DAG's three seeds and in
+        three of eight 250-step pretraining runs; three units in none of eight).
 
         Args:
             stage_input: (B, 1, H, W) in [0, 1].
