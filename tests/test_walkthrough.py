@@ -304,8 +304,8 @@ def test_load_pretrained_sie_returns_the_saved_weights_or_none(tmp_path):
     sie = SIE(cfg.sie)
     path = save_checkpoint(tmp_path / "best.pt", {"format": FORMAT, "step": 1, "modules": {"sie": sie.state_dict()},
                                                   "task": task_hparams(cfg)})
-    loaded = wt.load_pretrained_sie(path)
-    assert not loaded.training
+    loaded, loaded_cfg = wt.load_pretrained_sie(path)
+    assert not loaded.training and loaded_cfg == cfg.sie
     for (name, a), b in zip(sie.state_dict().items(), loaded.state_dict().values()):
         assert torch.equal(a, b), name
     save_checkpoint(tmp_path / "foreign.pt", {"format": FORMAT, "modules": {}})

@@ -330,20 +330,20 @@ def fit_sie(sie: torch.nn.Module, gray: torch.Tensor, steps: int, lr: float = 1e
 
 
 def load_pretrained_sie(path: str | os.PathLike):
-    """The SIE of a pretrain_sie checkpoint (architecture from the checkpoint's own config),
-    in eval mode, or None when ``path`` does not exist.
+    """``(sie, sie_config)``: the SIE of a pretrain_sie checkpoint in eval mode, built from the
+    config the checkpoint stores, and that :class:`~stages.enhance.sie.SIEConfig` (so that a
+    training config built around it describes these weights); None when ``path`` does not exist.
 
     Raises:
         CheckpointError: the file exists but holds no SIE that fits.
     """
-    from stages.methods.checkpoints import checkpoint_config, load_sie, without_weight_files
-    from stages.training import load_checkpoint
+    from stages.methods import checkpoints
 
     path = Path(path)
     if not path.is_file():
         return None
-    cfg = without_weight_files(checkpoint_config(load_checkpoint(path), path))
-    return load_sie(path, cfg).eval()
+    sie, cfg = checkpoints.load_pretrained_sie(path)
+    return sie.eval(), cfg.sie
 
 
 # ----------------------------------------------------------------------------- one training step
