@@ -373,7 +373,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         plain = variant[: -len(" (amp)")]
         t32 = next(tt for v, _, tt, _ in rows if v == plain)
-        share = f"; {flops / t / 1e9 / bf16_peak:.3f} of this run's bf16 matmul ({bf16_peak:.0f} GFLOP/s)" if bf16_peak else ""
+        share = (f"; {flops / t / 1e9 / bf16_peak:.3f} of this run's bf16 matmul ({bf16_peak:.0f} GFLOP/s)"
+                 if bf16_peak and flops else "")  # no share without a FLOP count (--no-flops)
         line = f"{variant}: {t / t32:.2f}x the fp32 step of this run{share}"
         if plain == "steps" and size == "paper":
             lo, hi = SESSION26_OURS_OVER_RELEASE

@@ -31,11 +31,15 @@ def test_amp_pair_times_each_variant_again_in_bf16_autocast(capsys, monkeypatch)
     # the bf16 path on any CPU (emulated where it lacks bf16: slow, but it runs)
     monkeypatch.setattr(bench_train, "bf16_supported", lambda: True)
     monkeypatch.setattr(nets, "bf16_supported", lambda: True)
-    assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--amp-pair"]) == 0
+    assert bench_train.main([*TINY, "--variants", "md2", "--amp-pair"]) == 0
     out = capsys.readouterr().out
     assert "measured md2:" in out and "measured md2 (amp):" in out
     assert "; bf16 " in out  # the bf16 matmul baseline beside the fp32 one
     assert "md2 (amp): " in out and "x the fp32 step of this run" in out and "of this run's bf16 matmul" in out
+    # without a FLOP count there is no share to print
+    assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--amp-pair"]) == 0
+    out = capsys.readouterr().out
+    assert "x the fp32 step of this run" in out and "bf16 matmul (" not in out
     # without native bf16 the pair is skipped, said so, and the fp32 rows still come
     monkeypatch.setattr(bench_train, "bf16_supported", lambda: False)
     assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--amp-pair"]) == 0
