@@ -465,6 +465,8 @@ stages:
       - notebooks/report.ipynb
       - stages/config.py
       - stages/datasets/schema.py
+      # through stages/training: the engine's engine.amp check asks the depth nets' bf16 probe
+      - stages/depth
       - stages/evaluation/curves.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
