@@ -37,9 +37,10 @@ loss.photometric_resolution=full``. bench/bench_before_after.py times a whole ea
 of one step per variant; ``--profile`` is the params profile, as in every bench script.
 
 ``--amp-pair`` times every variant a second time with ``engine.amp: true`` (bfloat16 autocast on
-the CPU, the same FLOP; skipped on CPUs without native bfloat16, where the engine refuses it), prints its step as a ratio to the fp32 step of the same run and its
-share of a bf16 matmul baseline measured beside the fp32 one; for the paper-size STEPS step it
-chains that ratio onto session 26's same-run fp32 ratio to the release. Whether autocast learns
+the CPU, the same FLOP; skipped on CPUs without native bfloat16, where the engine refuses it),
+prints its step as a ratio to the fp32 step of the same run and its share of a bf16 matmul
+baseline measured beside the fp32 one; for the paper-size STEPS step it chains that ratio onto
+session 26's same-run fp32 ratio to the release. Whether autocast learns
 as fp32 does is a separate measurement (docs/performance.md, *Session 28*).
 """
 from __future__ import annotations
@@ -91,6 +92,7 @@ RELEASE_TARGET = 0.5  # issue 9: at most half the release's step time
 # ours (fp32) / the release's paper-size STEPS step, the two alternated on one Zen 5 host in session 26
 # (docs/performance.md, *Session 26*): the only same-run ratio to the release; --amp-pair chains onto it
 SESSION26_OURS_OVER_RELEASE = (0.66, 0.87)
+AMP_LABEL = " (amp)"  # the label of --amp-pair's bf16 autocast rows
 
 VARIANTS = ("md2", "he", "rnw", "steps", "pretrain_sie", "train_denoiser")
 STAGE_SECTIONS = ("pretrain_sie", "train_denoiser")  # variants that are whole stages
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [("", False, cfg)] + ([(" (before)", True, cfg)] if args.before and variant not in STAGE_SECTIONS else [])
         if args.amp_pair and not cfg.engine.amp:
             # the same work in bfloat16 autocast: the flop counter counts the same ops in either dtype
-            runs.append((" (amp)", False, dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, amp=True))))
+            runs.append((AMP_LABEL, False, dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, amp=True))))
         for label, ref, run_cfg in runs:
             with reference_objective(ref):
                 t = measure(run_cfg, args.warmup)
@@ -368,11 +370,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py; the release itself, "
                   f"timed alternately with this script on one host in session 26: ours / release 0.84-0.87, "
                   f"docs/performance.md, *Session 26*)")
+    step_of = {variant: t for variant, _, t, _ in rows}
     for variant, cfg, t, flops in rows:
-        if not variant.endswith(" (amp)"):
+        plain = variant.removesuffix(AMP_LABEL)
+        if plain == variant:
             continue
-        plain = variant[: -len(" (amp)")]
-        t32 = next(tt for v, _, tt, _ in rows if v == plain)
+        t32 = step_of[plain]
         share = (f"; {flops / t / 1e9 / bf16_peak:.3f} of this run's bf16 matmul ({bf16_peak:.0f} GFLOP/s)"
                  if bf16_peak and flops else "")  # no share without a FLOP count (--no-flops)
         line = f"{variant}: {t / t32:.2f}x the fp32 step of this run{share}"
