@@ -294,6 +294,8 @@ def test_per_scale_resolution_refuses_a_single_K_and_unknown_names():
     ("rnw", {"input_enhancement": "mcie", "loss": {"static_mask": True}}),
     ("steps", {"mask": "muc", "loss": {"static_mask": True}, "sie_init": "scratch"}),
     ("steps", {"mask": "mh", "sie_init": "scratch"}),
+    ("md2", {"loss": {"feature_metric": 0.1}}),
+    ("steps", {"mask": "muc", "sie_init": "scratch", "loss": {"feature_metric": 0.1}}),
 ])
 def test_training_step_is_finite_and_reaches_every_trainable_module(method, overrides):
     task = _task(method, **overrides)

@@ -177,13 +177,18 @@ class ResNetEncoder(nn.Module):
         layers += [block(out, planes, 1, None, activation) for _ in range(count - 1)]
         return nn.Sequential(*layers)
 
+    def stem(self, x: torch.Tensor) -> torch.Tensor:
+        """The first feature map alone: (B, in_channels, H, W) in [0, 1] ->
+        (B, num_ch_enc[0], ceil(H / 2), ceil(W / 2)), the stride-2 7x7 convolution, BatchNorm and
+        ReLU of :meth:`forward`'s first output (the feature-metric loss warps only this level)."""
+        return self.relu(self.bn1(self.conv1((x - INPUT_MEAN) / INPUT_STD)))
+
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         if x.dim() != 4 or x.shape[1] != self.in_channels:
             raise ValueError(
                 f"ResNetEncoder expects (B, {self.in_channels}, H, W), got {tuple(x.shape)}"
             )
-        x = (x - INPUT_MEAN) / INPUT_STD
-        f0 = self.relu(self.bn1(self.conv1(x)))
+        f0 = self.stem(x)
         f1 = self.layer1(f0)
         f2 = self.layer2(f1)
         f3 = self.layer3(f2)

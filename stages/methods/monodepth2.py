@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stages.depth.feature_metric import FeatureAutoencoder, feature_metric_loss, feature_net_loss
 from stages.depth.geometry import (batched_matrix, pose_from_axis_angle, stride_grid_downsample, stride_grid_factor,
                                    stride_grid_intrinsics, warp)
 from stages.depth.losses import (StaticMask, edge_aware_second_order_smoothness, edge_aware_smoothness,
@@ -322,6 +323,9 @@ class Monodepth2Task(TaskBase):
         self.denoiser = denoiser if cfg.denoise else None
         self.protocol = protocol or DepthProtocol()
         self.static = StaticMask(cfg.loss.static_quantile, cfg.loss.static_momentum) if cfg.loss.static_mask else None
+        # built last, so that the other nets draw the same initialisation with and without it
+        self.features = (FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
+                         if cfg.loss.feature_metric > 0 else None)
 
     # ------------------------------------------------------------------ what the method needs
     # (class methods: answered from the stage config, before anything is built; see
@@ -425,6 +429,8 @@ class Monodepth2Task(TaskBase):
         mods: dict[str, nn.Module] = {"depth": self.depth, "pose": self.pose}
         if self.denoiser is not None:
             mods["denoiser"] = self.denoiser
+        if self.features is not None:
+            mods["features"] = self.features
         return mods
 
     def frozen_modules(self) -> set[str]:
@@ -434,7 +440,12 @@ class Monodepth2Task(TaskBase):
         return [*self.depth.parameters(), *self.pose.parameters()]
 
     def param_groups(self) -> dict[str, list[dict]]:
-        return {"G": [{"params": self.depth_params(), "name": "depth_pose"}]}
+        """One optimiser "G": the depth and pose nets, and the feature net (its own loss is added
+        to G's: the two share no parameter and no gradient, see :meth:`depth_loss`)."""
+        groups = [{"params": self.depth_params(), "name": "depth_pose"}]
+        if self.features is not None:
+            groups.append({"params": list(self.features.parameters()), "name": "features"})
+        return {"G": groups}
 
     def setup(self, device: torch.device) -> None:
         super().setup(device)
@@ -472,7 +483,13 @@ class Monodepth2Task(TaskBase):
         return None
 
     def depth_loss(self, prep: Mapping[str, Any], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """Depth + pose forward and :func:`multiscale_photometric_loss`; adds "disps"."""
+        """Depth + pose forward and :func:`multiscale_photometric_loss`; adds "disps".
+
+        With ``loss.feature_metric`` w > 0, "loss" adds w times FeatDepth's feature-metric term
+        (:func:`~stages.depth.feature_metric.feature_metric_loss`, on detached features) and the
+        feature net's own objective (:func:`~stages.depth.feature_metric.feature_net_loss`, which
+        reaches no depth or pose weight), logged as "feature_metric", "feature_reconstruction"
+        and "feature_regularisation"."""
         frames = prep["frames"]
         ids = list(self.cfg.data.frame_ids[1:])
         if frames.shape[1] != len(ids) + 1:
@@ -493,6 +510,15 @@ class Monodepth2Task(TaskBase):
             pixel_weight=self.pixel_weight(prep), identity_mask=identity_mask,
             resolution=loss.photometric_resolution, smoothness_order=loss.smoothness_order,
             mask_out_of_view=loss.mask_out_of_view)
+        if self.features is not None:
+            levels, stems, recon = self.nets["features"](frames)
+            own = feature_net_loss(levels, recon, target, loss.feature_dis, loss.feature_cvt)
+            K = batch["K"]
+            fm = feature_metric_loss(stems, disps[0], poses, K[:, 0] if K.dim() == 4 else K,
+                                     self.cfg.model.min_depth, self.cfg.model.max_depth)
+            out["loss"] = out["loss"] + loss.feature_metric * fm + own["loss"]
+            out.update(feature_metric=fm.detach(), feature_reconstruction=own["reconstruction"],
+                       feature_regularisation=own["regularisation"])
         out["disps"] = disps  # type: ignore[assignment]
         if identity_mask is not None:
             out["static_share"] = identity_mask.mean().detach()

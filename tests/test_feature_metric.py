@@ -1,0 +1,125 @@
+"""FeatDepth's feature-metric loss (stages/depth/feature_metric.py) and its place in the md2
+objective (``loss.feature_metric``): shapes, known values, where gradients go, and that the
+other nets' initialisation does not depend on it."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from stages.config import ConfigError
+from stages.depth.feature_metric import (FeatureAutoencoder, feature_metric_loss, feature_net_loss,
+                                         feature_regularisation)
+from stages.depth.nets import depth_to_disp
+from stages.methods.monodepth2 import Monodepth2Task
+from test_methods_config import batch, tiny_cfg
+
+
+def _textured(h: int, w: int, channels: int = 4, seed: int = 0) -> torch.Tensor:
+    """(1, C, h, w) smooth random texture (bilinearly upsampled noise)."""
+    g = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(1, channels, h // 4, w // 4 + 8, generator=g)
+    return torch.nn.functional.interpolate(coarse, size=(h, w + 32), mode="bilinear", align_corners=False)
+
+
+def test_autoencoder_shapes_and_shared_first_level():
+    net = FeatureAutoencoder(18, 0.125)
+    frames = torch.rand(2, 3, 3, 64, 96)
+    levels, stems, recon = net(frames)
+    assert [tuple(f.shape[-2:]) for f in levels] == [(32, 48), (16, 24), (8, 12), (4, 6), (2, 3)]
+    assert stems.shape == (2, 3, levels[0].shape[1], 32, 48)
+    assert torch.equal(stems[:, 0], levels[0])
+    assert recon.shape == (2, 3, 64, 96) and float(recon.detach().min()) >= 0 and float(recon.detach().max()) <= 1
+    with pytest.raises(ValueError, match="B, F, 3, H, W"):
+        net(torch.rand(2, 3, 64, 96))
+
+
+def test_regularisation_rewards_slopes_and_penalises_curvature():
+    image = torch.full((1, 3, 8, 8), 0.5)  # no edges: every weight exp(0) = 1
+    flat = torch.ones(1, 2, 8, 8)
+    assert float(feature_regularisation(flat, image, 1.0, 1.0)) == pytest.approx(0.0, abs=1e-7)
+    ramp = torch.arange(8.0).view(1, 1, 1, 8).expand(1, 2, 8, 8)  # slope 1 in x, no curvature
+    assert float(feature_regularisation(ramp, image, 1.0, 1.0)) == pytest.approx(-1.0, abs=1e-6)
+    bump = ramp ** 2  # d_x = 2u + 1 (mean 8 over 7 columns), d_xx = 2
+    value = float(feature_regularisation(bump, image, 0.0, 1.0))
+    assert value == pytest.approx(2.0, abs=1e-5)
+    # a 2-pixel side leaves its second difference out instead of averaging an empty tensor
+    assert torch.isfinite(feature_regularisation(torch.rand(1, 2, 2, 6), torch.rand(1, 3, 8, 24)))
+
+
+def test_feature_metric_is_lowest_at_the_true_depth():
+    # a fronto-parallel plane at 10 m, the source camera 0.5 m to the side: on the stride grid
+    # (focal 20 px at h = 32) the source sees it shifted by 20 * 0.5 / 10 = 1 feature pixel
+    h, w = 32, 48
+    wide = _textured(h, w)
+    target, source = wide[..., 16:16 + w], wide[..., 17:17 + w]
+    stems = torch.stack([target, source], dim=1)  # (1, 2, C, h, w)
+    K0 = torch.tensor([[[40.0, 0, 47.0], [0, 40.0, 31.0], [0, 0, 1]]])  # full size 64 x 96
+    T = torch.eye(4)[None].clone()
+    T[0, 0, 3] = -0.5  # p_src = p_tgt - (0.5, 0, 0): the source camera sits at x = +0.5 m
+
+    def loss_at(depth_m: float) -> float:
+        disp = torch.full((1, 1, 2 * h, 2 * w), float(depth_to_disp(depth_m, 0.1, 100.0)))
+        return float(feature_metric_loss(stems, disp, [T], K0, 0.1, 100.0))
+
+    true, near, far = loss_at(10.0), loss_at(5.0), loss_at(40.0)
+    assert true < 0.5 * min(near, far)
+    identical = torch.stack([target, target], dim=1)
+    disp = torch.full((1, 1, 2 * h, 2 * w), 0.5)
+    floor = float(feature_metric_loss(identical, disp, [torch.eye(4)[None]], K0, 0.1, 100.0))
+    assert floor == pytest.approx(1e-3, rel=1e-3)  # robust L1's floor, sqrt(1e-6)
+
+
+def test_feature_metric_moves_the_depth_not_the_features():
+    stems = torch.rand(2, 3, 4, 16, 24, requires_grad=True)
+    disp = torch.rand(2, 1, 32, 48, requires_grad=True)
+    K0 = torch.tensor([[20.0, 0, 23.5], [0, 20.0, 15.5], [0, 0, 1]]).expand(2, 3, 3)
+    T = torch.eye(4).expand(2, 4, 4).clone()
+    T[:, 2, 3] = -0.3
+    feature_metric_loss(stems, disp, [T, T.clone()], K0, 0.1, 100.0).backward()
+    assert stems.grad is None
+    assert disp.grad is not None and float(disp.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="need 2 poses"):
+        feature_metric_loss(stems, disp, [T], K0, 0.1, 100.0)
+    with pytest.raises(ValueError, match="not twice"):
+        feature_metric_loss(stems, disp[..., :16, :], [T, T], K0, 0.1, 100.0)
+
+
+def test_feature_net_loss_parts():
+    net = FeatureAutoencoder(18, 0.125)
+    frames = torch.rand(1, 2, 3, 64, 64)
+    levels, _, recon = net(frames)
+    out = feature_net_loss(levels, recon, frames[:, 0])
+    assert float(out["loss"]) == pytest.approx(float(out["reconstruction"] + out["regularisation"]), rel=1e-6)
+    assert 0 < float(out["reconstruction"]) <= 1.0
+
+
+def test_md2_objective_with_the_feature_metric_term():
+    torch.manual_seed(0)
+    plain = Monodepth2Task(tiny_cfg(method="md2"))
+    torch.manual_seed(0)
+    task = Monodepth2Task(tiny_cfg(method="md2", loss={"feature_metric": 0.5}))
+    # the feature net is drawn after the depth and pose nets, which start as without it
+    for a, b in zip([*plain.depth.parameters(), *plain.pose.parameters()],
+                    [*task.depth.parameters(), *task.pose.parameters()]):
+        assert torch.equal(a, b)
+    assert "features" in task.modules() and "features" not in plain.modules()
+    assert [g["name"] for g in task.param_groups()["G"]] == ["depth_pose", "features"]
+    task.bind(task.modules())
+    b = batch(2, dark=0.0)
+    d = task.depth_loss(task.prepare(b), b)
+    fm = d["feature_metric"]
+    assert float(d["loss"]) == pytest.approx(
+        float(d["photometric"] + d["smoothness"] + 0.5 * fm + d["feature_reconstruction"]
+              + d["feature_regularisation"]), rel=1e-5)
+    # the feature net is trained by its own loss only: the feature-metric term, rebuilt from
+    # the same nets with its graph, reaches no weight of it
+    _, stems, _ = task.features(task.prepare(b)["frames"])
+    poses = task.relative_poses(b["color"][:, 0], [b["color"][:, 1], b["color"][:, 2]], [-1, 1], b)
+    fm_graph = feature_metric_loss(stems, d["disps"][0], poses, b["K"][:, 0], 0.1, 100.0)
+    grads = torch.autograd.grad(fm_graph, list(task.features.parameters()), allow_unused=True)
+    assert all(g is None for g in grads)
+
+
+def test_negative_feature_metric_weight_is_refused():
+    with pytest.raises(ConfigError, match="feature_metric"):
+        tiny_cfg(method="md2", loss={"feature_metric": -0.1})
