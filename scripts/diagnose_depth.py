@@ -50,6 +50,17 @@ night runs: how much of what night training buys is its BatchNorm statistics
         artifacts/train_day/seed1 artifacts/train_day/seed2 --split night_test \
         --compare artifacts/scores/synthnight/md2/seed{1024,1,2}
 
+``features``: for a run trained with FeatDepth's feature-metric term (``loss.feature_metric`` > 0),
+what its feature net learned (docs/diagnostics.md section 27): a figure (``--out``) of a few
+frames with the feature net's reconstruction, its first feature map (the level the loss warps,
+unit-scaled per channel as the loss sees it) as its first three principal components in RGB,
+and that map's gradient magnitude beside the image's; and, over the split, the mean gradient
+of the image and of the unit-scaled features in the four texture bins of ``errors``: does the
+feature map have slopes where the image has none (the discriminative term's purpose)?
+
+    .venv/bin/python scripts/diagnose_depth.py features /tmp/fm/seed1024 data/synthnight \
+        --out docs/figures/feature_metric.png
+
 ``errors``, ``landscape`` and ``objective`` need a dataset with dense GT, poses (``poses.txt``: one 3x4 camera-to-world matrix per
 line) and, for ``errors``, the ``moving`` layer: SynthNight has all three.
 """
@@ -395,9 +406,89 @@ def night_statistics(args: argparse.Namespace) -> None:
               f"{d.difference:+.3f} [{d.low:+.3f}, {d.high:+.3f}] (paired over seeds and images)")
 
 
+def features(args: argparse.Namespace) -> None:
+    """The feature net of a ``loss.feature_metric`` run on the split (see the module docstring)."""
+    from stages.depth.feature_metric import CHANNEL_SCALE_EPS, FeatureAutoencoder
+    from stages.methods.checkpoints import checkpoint_config, resolve_checkpoint
+    from stages.training import load_weights
+    from stages.training.checkpoint import load_checkpoint
+
+    file = resolve_checkpoint(args.checkpoint, "checkpoint of a depth run with loss.feature_metric > 0")
+    state = load_checkpoint(file)
+    cfg = checkpoint_config(state, file)
+    if cfg.loss.feature_metric <= 0 or "features" not in state.get("modules", {}):
+        raise SystemExit(f"{file}: trained without the feature-metric term (loss.feature_metric "
+                         f"{cfg.loss.feature_metric}): it has no feature net")
+    net = FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
+    load_weights(file, {"features": net})
+    net.eval()
+    reader = DatasetReader(args.data_dir)
+    entries = split_entries(reader, args.split)[:: args.stride]
+    size = (cfg.data.height, cfg.data.width)
+    textures, image_grads, feature_grads, rows = [], [], [], []
+    shown = set(np.linspace(0, len(entries) - 1, 3).round().astype(int).tolist())
+    for k, (seq, frame) in enumerate(entries):
+        small = cv2.resize(reader.rgb(seq, frame), (size[1], size[0]), interpolation=cv2.INTER_AREA)
+        x = torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255.0
+        with torch.no_grad():
+            _, stems, recon = net(x[:, None])
+        f = stems[0, 0]
+        f = f / f.abs().mean(dim=(1, 2), keepdim=True).clamp(min=CHANNEL_SCALE_EPS)  # as the loss sees it
+        # gradient magnitudes on the feature grid (h, w); the image area-resized to it
+        i_grad = _gradient_magnitude(F.interpolate(x, size=f.shape[-2:], mode="area")[0])
+        f_grad = _gradient_magnitude(f)
+        texture = cv2.resize(local_texture(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY) / 255.0, size),
+                             (f.shape[-1], f.shape[-2]), interpolation=cv2.INTER_AREA)
+        textures.append(texture.ravel())
+        image_grads.append(i_grad.ravel())
+        feature_grads.append(f_grad.ravel())
+        if k in shown:
+            top_i, top_f = (max(float(np.quantile(g, 0.99)), 1e-6) for g in (i_grad, f_grad))
+            rows.append([(f"{seq} {frame}", small),
+                         ("feature net's reconstruction", (recon[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)),
+                         ("first feature map, 3 PCs", _principal_rgb(f)),
+                         ("|grad image|", colorize(i_grad, 0, top_i, "gray")),
+                         ("|grad features| (unit scale)", colorize(f_grad, 0, top_f, "gray"))])
+    texture, i_all, f_all = (np.concatenate(v) for v in (textures, image_grads, feature_grads))
+    edges = np.quantile(texture, np.linspace(0, 1, TEXTURE_BINS + 1))
+    bins = np.clip(np.searchsorted(edges, texture, side="right") - 1, 0, TEXTURE_BINS - 1)
+    print(f"{file}: mean gradient magnitude on the first feature map's grid, {len(entries)} frames of {args.split}, "
+          f"by texture quarter of the frame (flattest first)")
+    print(f"{'texture bin':<12} {'image':>8} {'features':>9} {'ratio':>7}")
+    for b in range(TEXTURE_BINS):
+        img_mean, f_mean = float(i_all[bins == b].mean()), float(f_all[bins == b].mean())
+        print(f"{b:<12} {img_mean:8.4f} {f_mean:9.4f} {f_mean / max(img_mean, 1e-9):7.1f}")
+    if args.out:
+        image_grid(rows, args.out, title=f"{file}: feature net on {args.split}")
+        print(f"wrote {args.out}")
+
+
+def _gradient_magnitude(x: torch.Tensor) -> np.ndarray:
+    """(h, w) channel-mean of |forward difference| in u and v (0 at the last column / row) of a
+    (C, h, w) map."""
+    gx = torch.zeros_like(x)
+    gy = torch.zeros_like(x)
+    gx[:, :, :-1] = (x[:, :, 1:] - x[:, :, :-1]).abs()
+    gy[:, :-1, :] = (x[:, 1:, :] - x[:, :-1, :]).abs()
+    return (gx + gy).mean(0).numpy()
+
+
+def _principal_rgb(f: torch.Tensor) -> np.ndarray:
+    """(h, w, 3) uint8: a (C, h, w) map's first three principal components over its pixels, each
+    stretched to its 1-99% range."""
+    c, h, w = f.shape
+    flat = f.reshape(c, -1).T.double()
+    flat = flat - flat.mean(0, keepdim=True)
+    _, _, v = torch.linalg.svd(flat, full_matrices=False)
+    pcs = (flat @ v[:3].T).numpy()
+    lo, hi = np.quantile(pcs, 0.01, axis=0), np.quantile(pcs, 0.99, axis=0)
+    pcs = np.clip((pcs - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
+    return (pcs.reshape(h, w, 3) * 255).round().astype(np.uint8)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("errors", "landscape", "masks", "objective", "night_statistics"))
+    parser.add_argument("what", choices=("errors", "landscape", "masks", "objective", "night_statistics", "features"))
     parser.add_argument("checkpoint", help="best.pt of a depth stage, or its output folder")
     parser.add_argument("data_dir")
     parser.add_argument("more", nargs="*", help="objective: further checkpoints to compare")
@@ -405,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=0, help="every n-th frame (default: landscape 8, else 1)")
     parser.add_argument("--cap-m", type=float, default=40.0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", default="", help="masks: the figure to write (PNG)")
+    parser.add_argument("--out", default="", help="masks, features: the figure to write (PNG)")
     parser.add_argument("--params", default="params.yaml", help="night_statistics: the params of the night runs")
     parser.add_argument("--compare", nargs="*", default=[], help="night_statistics: the night runs' score folders, one per seed")
     args = parser.parse_args(argv)
@@ -413,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
     args.split = args.split or ("day_train" if args.what == "objective" else "day_test")
     torch.set_num_threads(args.threads)
     {"errors": errors, "landscape": landscape, "masks": masks, "objective": objective,
-     "night_statistics": night_statistics}[args.what](args)
+     "night_statistics": night_statistics, "features": features}[args.what](args)
     return 0
 
 

@@ -105,3 +105,32 @@ def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statist
     assert f"AbsRel 0.250; minus the day priors with night statistics: {0.25 - night:+.3f}" in out
     with pytest.raises(SystemExit, match="2 score folders for 1 day priors"):
         script.main(["night_statistics", *args, "--compare", str(tmp_path / "scores"), str(tmp_path / "scores")])
+
+
+def test_features_shows_what_the_feature_net_learned(script, tmp_path, capsys):
+    import yaml
+
+    from stages.dag.generate import run as generate, smoke_config
+    from stages.dag.train import run as train
+    from stages.tooling import pipeline, profiles
+
+    data = tmp_path / "data"
+    generate(smoke_config(), data, tmp_path / "fig")
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(profiles.render("smoke")))
+    run = tmp_path / "fm"
+    cfg = pipeline.load_stage_config("train_day", params, {"loss": {"feature_metric": 0.01}}, seed=3)
+    train(cfg, data, run, progress=False)
+    figure = tmp_path / "features.png"
+    assert script.main(["features", str(run), str(data), "--out", str(figure)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "by texture quarter of the frame (flattest first)" in lines[0]
+    table = [line.split() for line in lines[2:6]]
+    assert [row[0] for row in table] == ["0", "1", "2", "3"]
+    image_means = [float(row[1]) for row in table]
+    assert image_means == sorted(image_means) and all(float(row[2]) > 0 for row in table)
+    assert figure.is_file() and figure.stat().st_size > 0
+    plain = tmp_path / "plain"
+    train(pipeline.load_stage_config("train_day", params, seed=3), data, plain, progress=False)
+    with pytest.raises(SystemExit, match="has no feature net"):
+        script.main(["features", str(plain), str(data)])

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from stages.config import ConfigError
+from stages.training import CheckpointError
 from stages.depth.feature_metric import (FeatureAutoencoder, feature_metric_loss, feature_net_loss,
                                          feature_regularisation)
 from stages.depth.nets import depth_to_disp
@@ -123,3 +124,60 @@ def test_md2_objective_with_the_feature_metric_term():
 def test_negative_feature_metric_weight_is_refused():
     with pytest.raises(ConfigError, match="feature_metric"):
         tiny_cfg(method="md2", loss={"feature_metric": -0.1})
+
+
+def _trained_feature_net(tmp_path):
+    """A FeatureNetTask run of two steps on tiny frames: its folder (checkpoints/best.pt)."""
+    from stages.methods.feature_net_training import FeatureNetTask
+    from stages.training import Trainer
+    from test_methods_config import TinyTriplets
+
+    cfg = tiny_cfg(method="feature_net", data={"frame_ids": [0, -1, 1]})
+    task = FeatureNetTask.build(cfg, {})
+    out = tmp_path / "features"
+    Trainer(task, cfg.engine, out, TinyTriplets(4), TinyTriplets(2), logger="none", progress=False).fit()
+    return out, task
+
+
+def test_feature_net_pretraining_task(tmp_path):
+    from stages.methods.registry import method_class
+
+    assert method_class("feature_net").train_frame_ids(tiny_cfg(method="feature_net")) == (0,)
+    out, task = _trained_feature_net(tmp_path)
+    assert set(task.modules()) == {"features"} and not task.is_depth
+    b = batch(2)
+    step = task.training_step(b, 0)
+    assert torch.isfinite(step["G"]) and float(step["G"]) > 0
+    metrics = task.validate([b])
+    assert set(metrics) == {"loss", "reconstruction", "regularisation"}
+    assert metrics["loss"] == pytest.approx(metrics["reconstruction"] + metrics["regularisation"], rel=1e-6)
+    assert (out / "checkpoints" / "best.pt").is_file()
+    with pytest.raises(ConfigError, match="trains the feature net"):
+        tiny_cfg(method="feature_net", loss={"feature_metric": 0.1, "feature_net_weights": str(out)})
+
+
+def test_frozen_pretrained_feature_net(tmp_path):
+    out, pretrained = _trained_feature_net(tmp_path)
+    cfg = tiny_cfg(method="md2", loss={"feature_metric": 0.1, "feature_net_weights": str(out)})
+    task = Monodepth2Task(cfg)
+    for a, b in zip(pretrained.features.state_dict().values(), task.features.state_dict().values()):
+        assert torch.equal(a, b)  # loaded from the run's best.pt (its last weights: 2 steps, selected at 2)
+    assert "features" in task.frozen_modules()
+    assert [g["name"] for g in task.param_groups()["G"]] == ["depth_pose"]
+    for name in task.frozen_modules():
+        task.modules()[name].requires_grad_(False).eval()
+    task.bind(task.modules())
+    b = batch(2)
+    d = task.depth_loss(task.prepare(b), b)
+    assert "feature_reconstruction" not in d  # a frozen net adds no loss of its own
+    assert float(d["loss"]) == pytest.approx(float(d["photometric"] + d["smoothness"] + 0.1 * d["feature_metric"]),
+                                             rel=1e-5)
+    d["loss"].backward()
+    assert all(p.grad is None for p in task.features.parameters())
+    with pytest.raises(ConfigError, match="feature_metric > 0"):
+        tiny_cfg(method="md2", loss={"feature_net_weights": str(out)})
+    with pytest.raises(CheckpointError, match="feature_net_weights"):
+        Monodepth2Task(tiny_cfg(method="md2", loss={"feature_metric": 0.1, "feature_net_weights": str(tmp_path / "x.pt")}))
+    wider = tiny_cfg(method="md2", model={"encoder_width": 0.25}, loss={"feature_metric": 0.1, "feature_net_weights": str(out)})
+    with pytest.raises(CheckpointError, match="encoder_width"):
+        Monodepth2Task(wider)

@@ -84,22 +84,25 @@ class FeatureAutoencoder(nn.Module):
             for i in range(5))
         self.out = nn.Conv2d(dec[0], 3, 3, padding=1, padding_mode="reflect")
 
-    def forward(self, frames: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    def stems(self, frames: torch.Tensor) -> torch.Tensor:
+        """The first feature map of every frame alone: (B, F, 3, H, W) -> (B, F, C0, H / 2, W / 2),
+        all frames through BatchNorm in one batch (what a frozen feature net needs)."""
         if frames.dim() != 5 or frames.shape[2] != 3:
             raise ValueError(f"FeatureAutoencoder expects (B, F, 3, H, W) frames, got {tuple(frames.shape)}")
         b, n = frames.shape[:2]
+        stems = self.encoder.stem(frames.transpose(0, 1).reshape(n * b, *frames.shape[2:]))  # frame-major
+        return stems.view(n, b, *stems.shape[1:]).transpose(0, 1)
+
+    def forward(self, frames: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+        stems = self.stems(frames)
         enc = self.encoder
-        stems = enc.stem(frames.transpose(0, 1).reshape(n * b, *frames.shape[2:]))  # frame-major
-        f0 = stems[:b]
-        levels = [f0]
+        levels = [stems[:, 0]]
         for layer in (enc.layer1, enc.layer2, enc.layer3, enc.layer4):
             levels.append(layer(levels[-1]))
         x = levels[4]
         for i in range(4, -1, -1):
             x = F.interpolate(F.elu(self.convs[i](x)), scale_factor=2, mode="nearest")
-        recon = torch.sigmoid(self.out(x))
-        stems = stems.view(n, b, *stems.shape[1:]).transpose(0, 1)
-        return levels, stems, recon
+        return levels, stems, torch.sigmoid(self.out(x))
 
 
 def _diffs(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -85,11 +85,12 @@ def checkpoint_config(state: Mapping[str, Any], path: Path) -> TrainStageConfig:
 
 
 def without_weight_files(cfg: TrainStageConfig) -> TrainStageConfig:
-    """The config with ImageNet / init weight files removed: rebuilt nets get their weights
+    """The config with ImageNet / init / feature-net weight files removed: rebuilt nets get their weights
     from the checkpoint, and the files need not exist on this machine."""
     model = dataclasses.replace(cfg.model, imagenet_weights="", pose_imagenet_weights="")
     den = dataclasses.replace(cfg.denoiser, init_weights="")
-    return dataclasses.replace(cfg, model=model, denoiser=den)
+    loss = dataclasses.replace(cfg.loss, feature_net_weights="")
+    return dataclasses.replace(cfg, model=model, denoiser=den, loss=loss)
 
 
 def load_day_prior(path: PathLike) -> tuple[DepthNet, Path, TrainStageConfig]:
@@ -136,3 +137,20 @@ def load_denoiser(path: PathLike, cfg: TrainStageConfig) -> nn.Module:
     else:
         denoiser_mod.load_weights(model, file, cfg.denoiser.init_weights_key)
     return model
+
+
+def load_feature_net(net: nn.Module, path: PathLike) -> Path:
+    """Load the feature net ("features") of a ``feature_net`` run (or of any run trained with the
+    feature-metric term) into ``net`` (a :class:`~stages.depth.feature_metric.FeatureAutoencoder`
+    of the same depth and width); returns the file read.
+
+    Raises:
+        CheckpointError: the file is missing, holds no feature net, or one of another shape.
+    """
+    file = resolve_checkpoint(path, "loss.feature_net_weights (a feature_net run's checkpoint)")
+    try:
+        load_weights(file, {"features": net})
+    except CheckpointError as exc:
+        raise CheckpointError(f"loss.feature_net_weights: {exc} (the feature net follows model.encoder_layers "
+                              f"and model.encoder_width)") from exc
+    return file

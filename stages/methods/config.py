@@ -122,10 +122,16 @@ class LossConfig:
                           "a feature autoencoder beside the depth net, stages/depth/feature_metric.py)"})
     feature_dis: float = field(default=1e-3, metadata={"min": 0, "help": "feature net: discriminative weight (FeatDepth: 1e-3)"})
     feature_cvt: float = field(default=1e-3, metadata={"min": 0, "help": "feature net: convergent weight (FeatDepth: 1e-3)"})
+    feature_net_weights: str = field(default="", metadata={
+        "help": "feature_metric > 0: a checkpoint (or run folder) of method feature_net whose feature net is used "
+                "frozen, as FeatDepth's mono_fm does ('' = train one beside the depth net)"})
 
     def validate(self, section: str) -> None:
         if self.mh_low > self.mh_high:
             raise ConfigError(f"{section}.mh_low ({self.mh_low}) must not exceed mh_high ({self.mh_high})")
+        if self.feature_net_weights and self.feature_metric <= 0:
+            raise ConfigError(f"{section}.feature_net_weights: a frozen feature net ({self.feature_net_weights!r}) "
+                              f"is used only by the feature-metric term; set {section}.feature_metric > 0 or leave it ''")
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from stages.depth.losses import (StaticMask, edge_aware_second_order_smoothness,
 from stages.config import ConfigError
 from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError, aggregate, evaluate_image
-from stages.methods.checkpoints import PathLike, load_denoiser, resolve_checkpoint
+from stages.methods.checkpoints import PathLike, load_denoiser, load_feature_net, resolve_checkpoint
 from stages.methods.common import (build_denoiser, build_depth_net, build_pose_net, depth_prediction, frame0_input,
                                    frames_of, preprocess)
 from stages.methods.config import PHOTOMETRIC_RESOLUTIONS, SMOOTHNESS_ORDERS, TrainStageConfig, task_hparams
@@ -326,6 +326,9 @@ class Monodepth2Task(TaskBase):
         # built last, so that the other nets draw the same initialisation with and without it
         self.features = (FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
                          if cfg.loss.feature_metric > 0 else None)
+        self.features_frozen = bool(self.features is not None and cfg.loss.feature_net_weights)
+        if self.features_frozen:
+            load_feature_net(self.features, cfg.loss.feature_net_weights)
 
     # ------------------------------------------------------------------ what the method needs
     # (class methods: answered from the stage config, before anything is built; see
@@ -434,7 +437,8 @@ class Monodepth2Task(TaskBase):
         return mods
 
     def frozen_modules(self) -> set[str]:
-        return {"denoiser"} if self.denoiser is not None else set()
+        frozen = {"denoiser"} if self.denoiser is not None else set()
+        return frozen | {"features"} if self.features_frozen else frozen
 
     def depth_params(self) -> list[nn.Parameter]:
         return [*self.depth.parameters(), *self.pose.parameters()]
@@ -443,7 +447,7 @@ class Monodepth2Task(TaskBase):
         """One optimiser "G": the depth and pose nets, and the feature net (its own loss is added
         to G's: the two share no parameter and no gradient, see :meth:`depth_loss`)."""
         groups = [{"params": self.depth_params(), "name": "depth_pose"}]
-        if self.features is not None:
+        if self.features is not None and not self.features_frozen:
             groups.append({"params": list(self.features.parameters()), "name": "features"})
         return {"G": groups}
 
@@ -489,7 +493,8 @@ class Monodepth2Task(TaskBase):
         (:func:`~stages.depth.feature_metric.feature_metric_loss`, on detached features) and the
         feature net's own objective (:func:`~stages.depth.feature_metric.feature_net_loss`, which
         reaches no depth or pose weight), logged as "feature_metric", "feature_reconstruction"
-        and "feature_regularisation"."""
+        and "feature_regularisation"; a frozen feature net (``loss.feature_net_weights``) only
+        gives the first feature maps, in eval mode, and adds no loss of its own."""
         frames = prep["frames"]
         ids = list(self.cfg.data.frame_ids[1:])
         if frames.shape[1] != len(ids) + 1:
@@ -511,14 +516,19 @@ class Monodepth2Task(TaskBase):
             resolution=loss.photometric_resolution, smoothness_order=loss.smoothness_order,
             mask_out_of_view=loss.mask_out_of_view)
         if self.features is not None:
-            levels, stems, recon = self.nets["features"](frames)
-            own = feature_net_loss(levels, recon, target, loss.feature_dis, loss.feature_cvt)
+            if self.features_frozen:
+                with torch.no_grad():
+                    stems = self.nets["features"].stems(frames)
+            else:
+                levels, stems, recon = self.nets["features"](frames)
+                own = feature_net_loss(levels, recon, target, loss.feature_dis, loss.feature_cvt)
+                out["loss"] = out["loss"] + own["loss"]
+                out.update(feature_reconstruction=own["reconstruction"], feature_regularisation=own["regularisation"])
             K = batch["K"]
             fm = feature_metric_loss(stems, disps[0], poses, K[:, 0] if K.dim() == 4 else K,
                                      self.cfg.model.min_depth, self.cfg.model.max_depth)
-            out["loss"] = out["loss"] + loss.feature_metric * fm + own["loss"]
-            out.update(feature_metric=fm.detach(), feature_reconstruction=own["reconstruction"],
-                       feature_regularisation=own["regularisation"])
+            out["loss"] = out["loss"] + loss.feature_metric * fm
+            out["feature_metric"] = fm.detach()
         out["disps"] = disps  # type: ignore[assignment]
         if identity_mask is not None:
             out["static_share"] = identity_mask.mean().detach()
