@@ -27,7 +27,8 @@ and the AbsRel error map, and the mean M_uc weight per exposure region over the 
         data/synthnight --split night_test --out docs/figures/steps_masks.png
 
 ``objective``: md2's multi-scale photometric loss (the training loss without smoothness) with
-the true poses, for the GT depth and for each checkpoint's median-scaled depth, on every 20th
+the true poses (and, with ``--features <run>``, FeatDepth's feature-metric term with that run's
+feature net), for the GT depth and for each checkpoint's median-scaled depth, on every 20th
 triplet of day_train at the checkpoint's training size: which depth map the objective prefers
 (docs/diagnostics.md section 12); then scale 0's per-pixel minimum error (the two warped sources
 and the identity automask) averaged by GT region (the depth bins of ``errors``, the pixels
@@ -50,8 +51,8 @@ night runs: how much of what night training buys is its BatchNorm statistics
         artifacts/train_day/seed1 artifacts/train_day/seed2 --split night_test \
         --compare artifacts/scores/synthnight/md2/seed{1024,1,2}
 
-``features``: for a run trained with FeatDepth's feature-metric term (``loss.feature_metric`` > 0),
-what its feature net learned (docs/diagnostics.md section 27): a figure (``--out``) of a few
+``features``: for a run trained with FeatDepth's feature-metric term (``loss.feature_metric`` > 0)
+or a ``feature_net`` pretraining run, what its feature net learned (docs/diagnostics.md section 27): a figure (``--out``) of a few
 frames with the feature net's reconstruction, its first feature map (the level the loss warps,
 unit-scaled per channel as the loss sees it) as its first three principal components in RGB,
 and that map's gradient magnitude beside the image's; and, over the split, the mean gradient
@@ -233,6 +234,8 @@ def objective(args: argparse.Namespace) -> None:
 
     names = ["GT depth", *[str(c) for c in [args.checkpoint, *args.more]]]
     totals = {(mode, n): [] for mode in ("per_scale_sfm", "full") for n in names}
+    feature_net = _feature_net(args.features)[0] if args.features else None
+    feature_terms: dict[str, list[float]] = {n: [] for n in names}
     # scale 0's per-pixel minimum error, summed per GT-depth region: [sum, pixels] per (region, name)
     region_names = objective_region_names(args.cap_m)
     regions = {(r, n): [0.0, 0] for r in region_names for n in names}
@@ -253,6 +256,14 @@ def objective(args: argparse.Namespace) -> None:
                 out = multiscale_photometric_loss(target, sources, disps, poses, item["K"][None], smoothness=0.0,
                                                   resolution=mode)
                 totals[(mode, name)].append(float(out["photometric"]))
+        if feature_net is not None:
+            from stages.depth.feature_metric import feature_metric_loss
+
+            with torch.no_grad():
+                stems = feature_net.stems(color)
+            for name, disps in zip(names, candidates):
+                feature_terms[name].append(float(feature_metric_loss(stems, disps[0], poses, item["K"][None, 0],
+                                                                     MIN_DEPTH_M, MAX_DEPTH_M)))
         region_of = objective_regions(F.interpolate(gt, size=(height, width), mode="nearest")[0, 0], args.cap_m)
         for name, disps in zip(names, candidates):
             err = scale0_min_error(target, sources, disps[0], poses, item["K"][0])
@@ -263,6 +274,10 @@ def objective(args: argparse.Namespace) -> None:
           f"at {height}x{width} (lower = preferred by the objective)")
     for (mode, name), values in totals.items():
         print(f"{mode:<14} {name:<60} {np.mean(values):.5f}")
+    if feature_net is not None:
+        print(f"FeatDepth's feature-metric term with the true poses, the feature net of {args.features}")
+        for name, values in feature_terms.items():
+            print(f"{'feature_metric':<14} {name:<60} {np.mean(values):.5f}")
     pixels = {r: regions[(r, names[0])][1] for r in region_names}
     total = max(sum(pixels.values()), 1)
     print(f"scale 0 ({height}x{width}): mean per-pixel minimum error (two warped sources and the identity "
@@ -408,20 +423,9 @@ def night_statistics(args: argparse.Namespace) -> None:
 
 def features(args: argparse.Namespace) -> None:
     """The feature net of a ``loss.feature_metric`` run on the split (see the module docstring)."""
-    from stages.depth.feature_metric import CHANNEL_SCALE_EPS, FeatureAutoencoder
-    from stages.methods.checkpoints import checkpoint_config, resolve_checkpoint
-    from stages.training import load_weights
-    from stages.training.checkpoint import load_checkpoint
+    from stages.depth.feature_metric import CHANNEL_SCALE_EPS
 
-    file = resolve_checkpoint(args.checkpoint, "checkpoint of a depth run with loss.feature_metric > 0")
-    state = load_checkpoint(file)
-    cfg = checkpoint_config(state, file)
-    if cfg.loss.feature_metric <= 0 or "features" not in state.get("modules", {}):
-        raise SystemExit(f"{file}: trained without the feature-metric term (loss.feature_metric "
-                         f"{cfg.loss.feature_metric}): it has no feature net")
-    net = FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
-    load_weights(file, {"features": net})
-    net.eval()
+    net, file, cfg = _feature_net(args.checkpoint)
     reader = DatasetReader(args.data_dir)
     entries = split_entries(reader, args.split)[:: args.stride]
     size = (cfg.data.height, cfg.data.width)
@@ -463,6 +467,25 @@ def features(args: argparse.Namespace) -> None:
         print(f"wrote {args.out}")
 
 
+def _feature_net(path: str):
+    """The feature net ("features", eval mode) of a feature_net run or of a depth run with the
+    feature-metric term: a checkpoint file or run folder."""
+    from stages.depth.feature_metric import FeatureAutoencoder
+    from stages.methods.checkpoints import checkpoint_config, resolve_checkpoint
+    from stages.training import load_weights
+    from stages.training.checkpoint import load_checkpoint
+
+    file = resolve_checkpoint(path, "checkpoint of a feature net")
+    state = load_checkpoint(file)
+    cfg = checkpoint_config(state, file)
+    if "features" not in state.get("modules", {}):
+        raise SystemExit(f"{file}: method {cfg.method!r} with loss.feature_metric {cfg.loss.feature_metric}: the "
+                         f"checkpoint has no feature net (a feature_net run, or a depth run with feature_metric > 0)")
+    net = FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
+    load_weights(file, {"features": net})
+    return net.eval(), file, cfg
+
+
 def _gradient_magnitude(x: torch.Tensor) -> np.ndarray:
     """(h, w) channel-mean of |forward difference| in u and v (0 at the last column / row) of a
     (C, h, w) map."""
@@ -499,6 +522,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="", help="masks, features: the figure to write (PNG)")
     parser.add_argument("--params", default="params.yaml", help="night_statistics: the params of the night runs")
     parser.add_argument("--compare", nargs="*", default=[], help="night_statistics: the night runs' score folders, one per seed")
+    parser.add_argument("--features", default="", help="objective: also the feature-metric term, with this run's feature net")
     args = parser.parse_args(argv)
     args.stride = args.stride or {"landscape": 8, "objective": 20}.get(args.what, 1)
     args.split = args.split or ("day_train" if args.what == "objective" else "day_test")

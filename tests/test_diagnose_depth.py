@@ -130,6 +130,12 @@ def test_features_shows_what_the_feature_net_learned(script, tmp_path, capsys):
     image_means = [float(row[1]) for row in table]
     assert image_means == sorted(image_means) and all(float(row[2]) > 0 for row in table)
     assert figure.is_file() and figure.stat().st_size > 0
+    # the objective with the feature-metric term of the same feature net, for the GT and the run
+    assert script.main(["objective", str(run), str(data), "--stride", "8", "--features", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "feature-metric term with the true poses" in out
+    terms = [line for line in out.splitlines() if line.startswith("feature_metric ")]
+    assert len(terms) == 2 and all(float(t.split()[-1]) > 0 for t in terms)
     plain = tmp_path / "plain"
     train(pipeline.load_stage_config("train_day", params, seed=3), data, plain, progress=False)
     with pytest.raises(SystemExit, match="has no feature net"):
