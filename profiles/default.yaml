@@ -153,9 +153,11 @@ train_common:
   # AbsRel 0.322 -> 0.266 [-0.081, -0.033], the day views of night_test and night_val not
   # significantly changed; the pixel-centre K (per_scale) and the stride-grid frames
   # (per_scale_grid) did not pass (docs/diagnostics.md section 7). The paper profiles keep `full`.
-  # feature_metric > 0 adds FeatDepth's feature-metric term (a feature autoencoder trained beside
-  # the depth net, stages/depth/feature_metric.py); at 0.01 (chosen over 0.1 on night_val's day
-  # views) it did not pass section 7's rule on three day-prior seeds (section 27), so it is off.
+  # feature_metric > 0 adds FeatDepth's feature-metric term (stages/depth/feature_metric.py; a
+  # feature net trained beside the depth net, or a feature_net run's used frozen through
+  # feature_net_weights). At 0.01 (chosen over 0.1 on night_val's day views) neither form passed
+  # section 7's rule on three day-prior seeds (day_test +0.023 n.s., frozen +0.030 [+0.006,
+  # +0.059]; docs/diagnostics.md section 27), so it is off.
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9, mask_p: 5.0,
     mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, photometric_resolution: per_scale_sfm,
     mask_lb_floor: 0.92, mh_low: 20.0, mh_high: 200.0, static_mask: false, smoothness_order: 1,
