@@ -74,23 +74,31 @@ def test_the_identity_terms_cap_the_minimum_as_in_training(script):
     assert float(err.mean()) == pytest.approx(float(loss["photometric"]), rel=1e-5)
 
 
-def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statistics(script, tmp_path, capsys):
-    import json
-
+def _smoke_day_run(tmp_path, name: str = "day", **overrides):
+    """The smoke dataset and params in ``tmp_path``, and a smoke train_day run (seed 3) with
+    ``overrides`` of its section: (data, params, run folder)."""
     import yaml
 
     from stages.dag.generate import run as generate, smoke_config
     from stages.dag.train import run as train
-    from stages.datasets.schema import DatasetReader
-    from stages.evaluation.protocol import split_entries
     from stages.tooling import pipeline, profiles
 
-    data = tmp_path / "data"
-    generate(smoke_config(), data, tmp_path / "fig")
-    params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump(profiles.render("smoke")))
-    day = tmp_path / "day"
-    train(pipeline.load_stage_config("train_day", params, seed=3), data, day, progress=False)
+    data, params = tmp_path / "data", tmp_path / "params.yaml"
+    if not data.exists():
+        generate(smoke_config(), data, tmp_path / "fig")
+        params.write_text(yaml.safe_dump(profiles.render("smoke")))
+    run = tmp_path / name
+    train(pipeline.load_stage_config("train_day", params, overrides, seed=3), data, run, progress=False)
+    return data, params, run
+
+
+def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statistics(script, tmp_path, capsys):
+    import json
+
+    from stages.datasets.schema import DatasetReader
+    from stages.evaluation.protocol import split_entries
+
+    data, params, day = _smoke_day_run(tmp_path)
     # a stand-in for a night run's score folder: the same images, AbsRel 0.25 everywhere
     rows = [{"seq": s, "frame": f, "abs_rel": 0.25} for s, f in split_entries(DatasetReader(data), "night_test")]
     (tmp_path / "scores").mkdir()
@@ -108,19 +116,7 @@ def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statist
 
 
 def test_features_shows_what_the_feature_net_learned(script, tmp_path, capsys):
-    import yaml
-
-    from stages.dag.generate import run as generate, smoke_config
-    from stages.dag.train import run as train
-    from stages.tooling import pipeline, profiles
-
-    data = tmp_path / "data"
-    generate(smoke_config(), data, tmp_path / "fig")
-    params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump(profiles.render("smoke")))
-    run = tmp_path / "fm"
-    cfg = pipeline.load_stage_config("train_day", params, {"loss": {"feature_metric": 0.01}}, seed=3)
-    train(cfg, data, run, progress=False)
+    data, _, run = _smoke_day_run(tmp_path, "fm", loss={"feature_metric": 0.01})
     figure = tmp_path / "features.png"
     assert script.main(["features", str(run), str(data), "--out", str(figure)]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -136,7 +132,6 @@ def test_features_shows_what_the_feature_net_learned(script, tmp_path, capsys):
     assert "feature-metric term with the true poses" in out
     terms = [line for line in out.splitlines() if line.startswith("feature_metric ")]
     assert len(terms) == 2 and all(float(t.split()[-1]) > 0 for t in terms)
-    plain = tmp_path / "plain"
-    train(pipeline.load_stage_config("train_day", params, seed=3), data, plain, progress=False)
+    _, _, plain = _smoke_day_run(tmp_path, "plain")
     with pytest.raises(SystemExit, match="has no feature net"):
         script.main(["features", str(plain), str(data)])

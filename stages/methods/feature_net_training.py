@@ -13,15 +13,15 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from stages.config import ConfigError
 from stages.depth.feature_metric import FeatureAutoencoder, feature_net_loss
 from stages.evaluation.metrics import DepthProtocol
 from stages.methods.checkpoints import PathLike
-from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.config import TrainStageConfig
+from stages.methods.network_training import NetworkTrainingTask
 from stages.methods.registry import register
-from stages.training.task import TaskBase
 
 
 def _target_frames(batch: Mapping[str, Any]) -> Tensor:
@@ -35,63 +35,45 @@ def _target_frames(batch: Mapping[str, Any]) -> Tensor:
 
 
 @register("feature_net")
-class FeatureNetTask(TaskBase):
+class FeatureNetTask(NetworkTrainingTask):
     """The feature net (:class:`~stages.depth.feature_metric.FeatureAutoencoder` of
     ``model.encoder_layers`` / ``model.encoder_width``, the depth net's) under the checkpoint
-    name "features"; one optimiser "G" at the engine's learning rate; selection on the
-    validation objective ("loss", min). Not a depth method.
+    name "features", trained on frame 0 of the stage's split; one optimiser "G" at the engine's
+    learning rate; selection on the validation objective ("loss", min). Not a depth method.
     """
 
     selection_metric = "loss"
     selection_mode = "min"
-    is_depth = False
+    module_name = "features"
 
     def __init__(self, cfg: TrainStageConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.features = FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
+        super().__init__(cfg.loss, FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width), cfg)
+        self.features = self.model
 
     @classmethod
     def validate_config(cls, cfg: TrainStageConfig, section: str) -> None:
-        cfg.require_defaults(section, ("input_enhancement", "mask", "denoise"))
+        super().validate_config(cfg, section)
+        cfg.require_defaults(section, ("denoise",))
         if cfg.loss.feature_net_weights:
             raise ConfigError(f"{section}.loss.feature_net_weights: method 'feature_net' trains the feature net; "
                               "it starts from scratch")
-
-    @classmethod
-    def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
-        return {}
-
-    @classmethod
-    def uses_day_frames(cls, cfg: TrainStageConfig) -> bool:
-        return False
-
-    @classmethod
-    def train_frame_ids(cls, cfg: TrainStageConfig) -> tuple[int, ...]:
-        """The target frame only."""
-        return (0,)
 
     @classmethod
     def build(cls, cfg: TrainStageConfig, files: Mapping[str, PathLike],
               protocol: DepthProtocol | None = None) -> "FeatureNetTask":
         return cls(cfg)
 
-    def modules(self) -> dict[str, nn.Module]:
-        return {"features": self.features}
-
     def param_groups(self) -> dict[str, list[dict]]:
-        return {"G": [{"params": list(self.features.parameters()), "name": "features"}]}
-
-    def hparams(self) -> dict:
-        return task_hparams(self.cfg)
+        """The engine's learning rate and weight decay (the feature net has no config of its own)."""
+        return {"G": [{"params": list(self.model.parameters()), "name": self.module_name}]}
 
     def _loss(self, net: Any, frames: Tensor) -> dict[str, Tensor]:
         levels, _, recon = net(frames)
-        return feature_net_loss(levels, recon, frames[:, 0], self.cfg.loss.feature_dis, self.cfg.loss.feature_cvt)
+        return feature_net_loss(levels, recon, frames[:, 0], self.cfg.feature_dis, self.cfg.feature_cvt)
 
     def training_step(self, batch: Mapping[str, Any], step: int) -> dict[str, Tensor]:
         """Returns "G" (:func:`feature_net_loss` of frame 0) and its parts."""
-        out = self._loss(self.nets.get("features", self.features), _target_frames(batch))
+        out = self._loss(self.nets.get("features", self.model), _target_frames(batch))
         return {"G": out["loss"], "reconstruction": out["reconstruction"], "regularisation": out["regularisation"]}
 
     @torch.no_grad()
@@ -101,7 +83,7 @@ class FeatureNetTask(TaskBase):
         count = 0
         for batch in batches:
             frames = _target_frames(batch)
-            out = self._loss(self.features, frames)
+            out = self._loss(self.model, frames)
             for key in sums:
                 sums[key] += float(out[key]) * frames.shape[0]
             count += frames.shape[0]

@@ -1,6 +1,7 @@
-"""The shared frame of the stages that train one image network alone on night frames (SIE
-pretraining, :mod:`stages.methods.sie_pretraining`; the denoiser,
-:mod:`stages.methods.denoiser_training`): not a method itself (nothing is registered here)."""
+"""The shared frame of the stages that train one image network alone (SIE pretraining,
+:mod:`stages.methods.sie_pretraining`, and the denoiser, :mod:`stages.methods.denoiser_training`,
+on night frames; FeatDepth's feature net, :mod:`stages.methods.feature_net_training`, on the
+day prior's): not a method itself (nothing is registered here)."""
 from __future__ import annotations
 
 from typing import Any, Mapping
