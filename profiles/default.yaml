@@ -161,7 +161,8 @@ train_common:
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9, mask_p: 5.0,
     mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, photometric_resolution: per_scale_sfm,
     mask_lb_floor: 0.92, mh_low: 20.0, mh_high: 200.0, static_mask: false, smoothness_order: 1,
-    mask_out_of_view: false, feature_metric: 0.0, feature_dis: 0.001, feature_cvt: 0.001}
+    mask_out_of_view: false, feature_metric: 0.0, feature_dis: 0.001, feature_cvt: 0.001,
+    feature_net_weights: ''}
   data:
     height: 64
     width: 192

@@ -52,10 +52,11 @@ night runs: how much of what night training buys is its BatchNorm statistics
         --compare artifacts/scores/synthnight/md2/seed{1024,1,2}
 
 ``features``: for a run trained with FeatDepth's feature-metric term (``loss.feature_metric`` > 0)
-or a ``feature_net`` pretraining run, what its feature net learned (docs/diagnostics.md section 27): a figure (``--out``) of a few
-frames with the feature net's reconstruction, its first feature map (the level the loss warps,
-unit-scaled per channel as the loss sees it) as its first three principal components in RGB,
-and that map's gradient magnitude beside the image's; and, over the split, the mean gradient
+or a ``feature_net`` pretraining run, what its feature net learned (docs/diagnostics.md section
+27): a figure (``--out``) of a few frames with the feature net's reconstruction, its first
+feature map (the level the loss warps, unit-scaled per channel as the loss sees a batch of that
+one frame) as its first three principal components in RGB, and that map's gradient magnitude
+beside the image's; and, over the split, the mean gradient
 of the image and of the unit-scaled features in the four texture bins of ``errors``: does the
 feature map have slopes where the image has none (the discriminative term's purpose)?
 
@@ -423,7 +424,7 @@ def night_statistics(args: argparse.Namespace) -> None:
 
 def features(args: argparse.Namespace) -> None:
     """The feature net of a ``loss.feature_metric`` run on the split (see the module docstring)."""
-    from stages.depth.feature_metric import CHANNEL_SCALE_EPS
+    from stages.depth.feature_metric import unit_scale
 
     net, file, cfg = _feature_net(args.checkpoint)
     reader = DatasetReader(args.data_dir)
@@ -436,8 +437,7 @@ def features(args: argparse.Namespace) -> None:
         x = torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255.0
         with torch.no_grad():
             _, stems, recon = net(x[:, None])
-        f = stems[0, 0]
-        f = f / f.abs().mean(dim=(1, 2), keepdim=True).clamp(min=CHANNEL_SCALE_EPS)  # as the loss sees it
+        f = unit_scale(stems[:, 0])[0]  # as the loss sees a batch of this one frame
         # gradient magnitudes on the feature grid (h, w); the image area-resized to it
         i_grad = _gradient_magnitude(F.interpolate(x, size=f.shape[-2:], mode="area")[0])
         f_grad = _gradient_magnitude(f)
@@ -468,22 +468,15 @@ def features(args: argparse.Namespace) -> None:
 
 
 def _feature_net(path: str):
-    """The feature net ("features", eval mode) of a feature_net run or of a depth run with the
-    feature-metric term: a checkpoint file or run folder."""
-    from stages.depth.feature_metric import FeatureAutoencoder
-    from stages.methods.checkpoints import checkpoint_config, resolve_checkpoint
-    from stages.training import load_weights
-    from stages.training.checkpoint import load_checkpoint
+    """(net in eval mode, file, its run's config) of a feature_net run or of a depth run with
+    the feature-metric term (stages.methods.checkpoints.load_feature_net), or exit naming the file."""
+    from stages.methods.checkpoints import load_feature_net
+    from stages.training import CheckpointError
 
-    file = resolve_checkpoint(path, "checkpoint of a feature net")
-    state = load_checkpoint(file)
-    cfg = checkpoint_config(state, file)
-    if "features" not in state.get("modules", {}):
-        raise SystemExit(f"{file}: method {cfg.method!r} with loss.feature_metric {cfg.loss.feature_metric}: the "
-                         f"checkpoint has no feature net (a feature_net run, or a depth run with feature_metric > 0)")
-    net = FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
-    load_weights(file, {"features": net})
-    return net.eval(), file, cfg
+    try:
+        return load_feature_net(path)
+    except CheckpointError as exc:
+        raise SystemExit(str(exc)) from exc
 
 
 def _gradient_magnitude(x: torch.Tensor) -> np.ndarray:

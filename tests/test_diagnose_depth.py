@@ -133,5 +133,5 @@ def test_features_shows_what_the_feature_net_learned(script, tmp_path, capsys):
     terms = [line for line in out.splitlines() if line.startswith("feature_metric ")]
     assert len(terms) == 2 and all(float(t.split()[-1]) > 0 for t in terms)
     _, _, plain = _smoke_day_run(tmp_path, "plain")
-    with pytest.raises(SystemExit, match="has no feature net"):
+    with pytest.raises(SystemExit, match="no feature net"):
         script.main(["features", str(plain), str(data)])

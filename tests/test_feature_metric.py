@@ -70,6 +70,45 @@ def test_feature_metric_is_lowest_at_the_true_depth():
     assert floor == pytest.approx(1e-3, rel=1e-3)  # robust L1's floor, sqrt(1e-6)
 
 
+def test_feature_map_warp_pairs_each_source_with_its_pose_and_takes_the_minimum():
+    # a slanted plane, one source moved forward and one sideways, each source's feature map
+    # rendered from the target's with the stride-grid geometry (K with its first two rows halved,
+    # the disparity box-filtered onto that grid): swapping the two sources' poses, or moving K's
+    # principal point by half a feature pixel, raises the term; a second source cannot. (The
+    # stride-grid conventions themselves are pinned where they are defined, by the per_scale_grid
+    # tests of tests/test_methods_tasks.py; a quarter-pixel change of them is below what this
+    # scene resolves.)
+    from stages.depth.geometry import invert, stride_grid_downsample, stride_grid_intrinsics, warp
+    from stages.depth.nets import disp_to_depth
+
+    h, w = 32, 48
+    K0 = torch.tensor([[[50.0, 0, 47.0], [0, 50.0, 31.0], [0, 0, 1]]])
+    rows = torch.linspace(0, 1, 2 * h).view(1, 1, 2 * h, 1).expand(1, 1, 2 * h, 2 * w)
+    disp = depth_to_disp(6.0 + 10.0 * rows, 0.1, 100.0)
+    grid_depth = disp_to_depth(stride_grid_downsample(disp, 2, "box"), 0.1, 100.0)
+    K = stride_grid_intrinsics(K0, 2)
+    forward, side = torch.eye(4)[None].clone(), torch.eye(4)[None].clone()
+    forward[0, 2, 3] = -0.3
+    side[0, 0, 3] = 0.2
+    target = _textured(h, w, seed=1)[..., 8:8 + w]
+    # each source rendered by the inverse warp with the target's depth map: for these small
+    # motions a close stand-in for the source's own depth, so warping it back nearly rebuilds
+    # the target
+    sources = [warp(target, grid_depth, invert(T), K)[0] for T in (forward, side)]
+
+    def term(stems_sources, poses, K_full):
+        return float(feature_metric_loss(torch.stack([target, *stems_sources], dim=1), disp, poses, K_full,
+                                         0.1, 100.0))
+    right = term(sources, [forward, side], K0)
+    swapped = term(sources, [side, forward], K0)
+    K_centre = K0.clone()
+    K_centre[:, :2, 2] += 1.0  # cx, cy half a feature pixel off the stride grid
+    shifted = term(sources, [forward, side], K_centre)
+    assert right < 0.6 * swapped and right < shifted
+    # the per-pixel minimum over the sources: adding the second source cannot raise the term
+    assert right <= term(sources[:1], [forward], K0) + 1e-6
+
+
 def test_feature_metric_moves_the_depth_not_the_features():
     stems = torch.rand(2, 3, 4, 16, 24, requires_grad=True)
     disp = torch.rand(2, 1, 32, 48, requires_grad=True)
@@ -121,22 +160,73 @@ def test_md2_objective_with_the_feature_metric_term():
     assert all(g is None for g in grads)
 
 
+def test_other_nets_start_alike_with_and_without_the_term():
+    # the feature net draws from its own stream: RNW's discriminator, built after it, and the
+    # global stream after construction are the same with the term on or off
+    from stages.depth.nets import DepthNet
+    from stages.methods.rnw import RNWTask
+
+    def build(**loss):
+        torch.manual_seed(0)
+        prior = DepthNet(18, 0.125, 2).eval()
+        torch.manual_seed(1)
+        task = RNWTask(tiny_cfg(method="rnw", loss=loss), day_prior=prior)
+        return task, torch.rand(4)
+
+    (plain, after_plain), (with_term, after_term) = build(), build(feature_metric=0.1)
+    assert "features" in with_term.modules() and "features" not in plain.modules()
+    for name in ("depth", "pose", "disc"):
+        for a, b in zip(plain.modules()[name].state_dict().values(), with_term.modules()[name].state_dict().values()):
+            assert torch.equal(a, b), name
+    assert torch.equal(after_plain, after_term)
+
+
+def test_feature_net_loss_does_not_reach_a_joint_sie(monkeypatch):
+    # STEPS feeds the depth net I' = I / x, which carries the SIE's graph; the feature net's own
+    # loss must see those frames detached, or it would train the enhancer
+    from stages.depth.nets import DepthNet
+    from stages.methods import monodepth2
+    from stages.methods.steps import STEPSTask
+
+    seen = {}
+
+    def recording(levels, recon, target, dis, cvt):
+        seen["target"] = target
+        return feature_net_loss(levels, recon, target, dis, cvt)
+
+    monkeypatch.setattr(monodepth2, "feature_net_loss", recording)
+    torch.manual_seed(0)
+    task = STEPSTask(tiny_cfg(method="steps", sie_init="scratch", loss={"feature_metric": 0.1, "gan_weight": 0.0}),
+                     day_prior=DepthNet(18, 0.125, 2).eval())
+    task.bind(task.modules())
+    b = batch(2, dark=0.3)
+    prep = task.prepare(b)
+    assert prep["frames"].requires_grad  # I' depends on the SIE
+    d = task.depth_loss(prep, b)
+    assert not seen["target"].requires_grad
+    d["loss"].backward()
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in task.sie.parameters())
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in task.features.parameters())
+
+
 def test_negative_feature_metric_weight_is_refused():
     with pytest.raises(ConfigError, match="feature_metric"):
         tiny_cfg(method="md2", loss={"feature_metric": -0.1})
 
 
-def _trained_feature_net(tmp_path):
-    """A FeatureNetTask run of two steps on tiny frames: its folder (checkpoints/best.pt)."""
-    from stages.methods.feature_net_training import FeatureNetTask
+def _trained_feature_net(tmp_path, cfg=None):
+    """A two-step run on tiny frames of FeatureNetTask (or of ``cfg``'s method): (its folder,
+    holding checkpoints/best.pt, its task); with ``cfg``, (None, task, folder)."""
+    from stages.methods.factory import build_task
     from stages.training import Trainer
     from test_methods_config import TinyTriplets
 
-    cfg = tiny_cfg(method="feature_net", data={"frame_ids": [0, -1, 1]})
-    task = FeatureNetTask.build(cfg, {})
+    run_cfg = cfg or tiny_cfg(method="feature_net")
+    task = build_task(run_cfg)
     out = tmp_path / "features"
-    Trainer(task, cfg.engine, out, TinyTriplets(4), TinyTriplets(2), logger="none", progress=False).fit()
-    return out, task
+    val = TinyTriplets(2) if run_cfg.method == "feature_net" else None  # tiny triplets carry no depth GT
+    Trainer(task, run_cfg.engine, out, TinyTriplets(4), val, logger="none", progress=False).fit()
+    return (None, task, out) if cfg is not None else (out, task)
 
 
 def test_feature_net_pretraining_task(tmp_path):
@@ -178,6 +268,32 @@ def test_frozen_pretrained_feature_net(tmp_path):
         tiny_cfg(method="md2", loss={"feature_net_weights": str(out)})
     with pytest.raises(CheckpointError, match="feature_net_weights"):
         Monodepth2Task(tiny_cfg(method="md2", loss={"feature_metric": 0.1, "feature_net_weights": str(tmp_path / "x.pt")}))
-    wider = tiny_cfg(method="md2", model={"encoder_width": 0.25}, loss={"feature_metric": 0.1, "feature_net_weights": str(out)})
-    with pytest.raises(CheckpointError, match="encoder_width"):
-        Monodepth2Task(wider)
+    # the frozen net is built as its own run's config says, whatever the depth net's width
+    wider = Monodepth2Task(tiny_cfg(method="md2", model={"encoder_width": 0.25},
+                                    loss={"feature_metric": 0.1, "feature_net_weights": str(out)}))
+    assert wider.features.encoder.width == pretrained.features.encoder.width != 0.25
+    plain = tiny_cfg(method="md2")
+    _, _, plain_run = _trained_feature_net(tmp_path / "plain_md2", cfg=plain)
+    with pytest.raises(CheckpointError, match="no feature net"):
+        Monodepth2Task(tiny_cfg(method="md2", loss={"feature_metric": 0.1, "feature_net_weights": str(plain_run)}))
+
+
+def test_frozen_feature_net_stays_as_loaded_through_training(tmp_path):
+    from stages.training import Trainer
+    from test_methods_config import TinyTriplets
+
+    out, _ = _trained_feature_net(tmp_path)
+    cfg = tiny_cfg(method="md2", loss={"feature_metric": 0.1, "feature_net_weights": str(out)})
+    task = Monodepth2Task(cfg)
+    before = {k: v.clone() for k, v in task.features.state_dict().items()}
+    depth_before = [p.detach().clone() for p in task.depth.parameters()]
+    Trainer(task, cfg.engine, tmp_path / "md2", TinyTriplets(4), logger="none", progress=False).fit()
+    after = task.features.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # weights and BatchNorm statistics
+    assert not task.features.training
+    assert any(not torch.equal(a, p) for a, p in zip(depth_before, task.depth.parameters()))
+
+
+def test_the_supervised_bound_refuses_the_term():
+    with pytest.raises(ConfigError, match="md2_gt_depth"):
+        tiny_cfg(method="md2_gt_depth", loss={"feature_metric": 0.1})

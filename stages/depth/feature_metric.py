@@ -22,12 +22,13 @@ What is kept from FeatDepth (facts of the method and of its public code):
 
 What differs, and why (docs/method.md, deviations):
 
-* The feature net trains *beside* the depth net, on its own loss (FeatDepth's ``mono_fm`` uses
-  one pretrained beforehand, ``mono_fm_joint`` trains it in the same step): a pretraining stage
-  would be another stage of the DAG for each seed. The depth and pose nets see the features as
-  fixed maps (detached): the feature-metric term moves the depth through the sampling
-  coordinates only, as it does with a frozen feature net, and cannot flatten the features to
-  lower itself.
+* By default the feature net trains *beside* the depth net, on its own loss, on the frames the
+  depth net sees, detached (FeatDepth's ``mono_fm_joint`` trains it in the same step; its
+  ``mono_fm`` uses one pretrained beforehand, which ``method: feature_net`` and
+  ``loss.feature_net_weights`` reproduce): a pretraining stage would be another stage of the DAG
+  for each seed. The depth and pose nets (and a joint SIE) see the features as fixed maps
+  (detached): the feature-metric term moves the depth through the sampling coordinates only, as
+  it does with a frozen feature net, and cannot flatten the features to lower itself.
 * The features entering the feature-metric error are divided by each channel's mean absolute
   value over the batch (detached), so every channel counts at unit scale and the weight of the
   term does not depend on how large the discriminative term has grown the features (FeatDepth's
@@ -56,6 +57,26 @@ FEATDEPTH_CVT = 1e-3
 FEATURE_DECODER_CHANNELS = (16, 32, 64, 128, 256)
 #: floor of a feature channel's mean absolute value in the normalisation (a dead channel)
 CHANNEL_SCALE_EPS = 1e-3
+#: added to the engine seed for the feature net's initialisation, drawn from its own stream
+FEATURE_NET_SEED_OFFSET = 7919
+
+
+def build_feature_net(num_layers: int, width: float, seed: int) -> "FeatureAutoencoder":
+    """A :class:`FeatureAutoencoder` initialised from its own random stream (``seed`` +
+    :data:`FEATURE_NET_SEED_OFFSET`), leaving the global one untouched: every other net of a run
+    draws the same initialisation with and without the feature-metric term."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed + FEATURE_NET_SEED_OFFSET)
+        return FeatureAutoencoder(num_layers, width)
+
+
+def unit_scale(features: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
+    """``features`` (..., C, h, w) divided per channel by the mean absolute value of ``target``
+    (B, C, h, w; default ``features``) over its batch and pixels, floored at
+    :data:`CHANNEL_SCALE_EPS`: every channel at unit scale, as the feature-metric term sees it."""
+    ref = features if target is None else target
+    scale = ref.abs().mean(dim=(0, 2, 3)).clamp(min=CHANNEL_SCALE_EPS)  # (C,)
+    return features / scale.view(-1, 1, 1)
 
 
 class FeatureAutoencoder(nn.Module):
@@ -66,7 +87,8 @@ class FeatureAutoencoder(nn.Module):
         num_layers, width: the encoder's ResNet depth (18, 34, 50) and channel multiplier.
 
     Forward:
-        frames: (B, F, 3, H, W) RGB in [0, 1], frame 0 the target; H, W multiples of 32.
+        frames: (B, F, 3, H, W) RGB in [0, 1], frame 0 the target; H, W multiples of 32 and at
+            least 64 (the deepest level, at 1/32, needs 2 pixels for the decoder's reflect padding).
         returns ``(levels, stems, reconstruction)``: the encoder's five maps of frame 0 (as
         :class:`~stages.depth.resnet.ResNetEncoder`), the first map of every frame
         (B, F, C0, H / 2, W / 2), and frame 0 reconstructed, (B, 3, H, W) in [0, 1]. The first
@@ -89,6 +111,9 @@ class FeatureAutoencoder(nn.Module):
         all frames through BatchNorm in one batch (what a frozen feature net needs)."""
         if frames.dim() != 5 or frames.shape[2] != 3:
             raise ValueError(f"FeatureAutoencoder expects (B, F, 3, H, W) frames, got {tuple(frames.shape)}")
+        if min(frames.shape[-2:]) < 64 or frames.shape[-1] % 32 or frames.shape[-2] % 32:
+            raise ValueError(f"FeatureAutoencoder: frames of {tuple(frames.shape[-2:])} pixels; H and W must be "
+                             "multiples of 32 and at least 64 (data.height, data.width)")
         b, n = frames.shape[:2]
         stems = self.encoder.stem(frames.transpose(0, 1).reshape(n * b, *frames.shape[2:]))  # frame-major
         return stems.view(n, b, *stems.shape[1:]).transpose(0, 1)
@@ -189,8 +214,7 @@ def feature_metric_loss(stems: torch.Tensor, disp0: torch.Tensor, poses: Sequenc
         raise ValueError(f"feature_metric_loss: disparity {tuple(disp0.shape)} is not twice the features' "
                          f"{(h, w)}")
     feats = stems.detach()
-    scale = feats[:, 0].abs().mean(dim=(0, 2, 3), keepdim=True).clamp(min=CHANNEL_SCALE_EPS)  # (1, C, 1, 1)
-    feats = feats / scale.unsqueeze(1)
+    feats = unit_scale(feats, feats[:, 0])
     depth = disp_to_depth(stride_grid_downsample(disp0, 2, "box"), min_depth, max_depth)
     n = n_frames - 1
     K = stride_grid_intrinsics(K0, 2)

@@ -31,6 +31,7 @@ from typing import Any, Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
+from stages.config import ConfigError
 from stages.depth.nets import disp_to_depth
 from stages.methods.monodepth2 import Monodepth2Task
 from stages.methods.registry import register
@@ -74,6 +75,14 @@ class GTDepthBoundTask(Monodepth2Task):
 
     #: training batches carry ``depth_gt`` (stages.dag.train reads this)
     trains_on_gt = True
+
+    @classmethod
+    def validate_config(cls, cfg, section: str) -> None:
+        """md2's checks, and no feature-metric term (this loss has no photometric part to add it to)."""
+        super().validate_config(cfg, section)
+        if cfg.loss.feature_metric > 0:
+            raise ConfigError(f"{section}.loss.feature_metric: method 'md2_gt_depth' is trained on the GT depth "
+                              "alone; the feature-metric term applies to the photometric objective (set it to 0)")
 
     def depth_loss(self, prep: Mapping[str, Any], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """log-L1 to ``batch["depth_gt"]`` ((B, 1, H0, W0) metres, nearest-resized to the frames)."""

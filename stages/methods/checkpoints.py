@@ -139,18 +139,24 @@ def load_denoiser(path: PathLike, cfg: TrainStageConfig) -> nn.Module:
     return model
 
 
-def load_feature_net(net: nn.Module, path: PathLike) -> Path:
-    """Load the feature net ("features") of a ``feature_net`` run (or of any run trained with the
-    feature-metric term) into ``net`` (a :class:`~stages.depth.feature_metric.FeatureAutoencoder`
-    of the same depth and width); returns the file read.
+def load_feature_net(path: PathLike, seed: int = 0) -> tuple[nn.Module, Path, TrainStageConfig]:
+    """The feature net ("features") of a ``feature_net`` run, or of a depth run trained with the
+    feature-metric term, built as that run's config says (its ``model.encoder_layers`` and
+    ``model.encoder_width``; the random initialisation it overwrites comes from its own stream,
+    :func:`~stages.depth.feature_metric.build_feature_net`), in eval mode; with the file read and
+    that run's config.
 
     Raises:
-        CheckpointError: the file is missing, holds no feature net, or one of another shape.
+        CheckpointError: the file is missing or holds no feature net (naming the file).
     """
+    from stages.depth.feature_metric import build_feature_net
+
     file = resolve_checkpoint(path, "loss.feature_net_weights (a feature_net run's checkpoint)")
-    try:
-        load_weights(file, {"features": net})
-    except CheckpointError as exc:
-        raise CheckpointError(f"loss.feature_net_weights: {exc} (the feature net follows model.encoder_layers "
-                              f"and model.encoder_width)") from exc
-    return file
+    state = load_checkpoint(file)
+    cfg = checkpoint_config(state, file)
+    if "features" not in state.get("modules", {}):
+        raise CheckpointError(f"{file}: method {cfg.method!r} with loss.feature_metric {cfg.loss.feature_metric}: no "
+                              "feature net in this checkpoint (a feature_net run, or a depth run with feature_metric > 0)")
+    net = build_feature_net(cfg.model.encoder_layers, cfg.model.encoder_width, seed)
+    load_weights(file, {"features": net})
+    return net.eval(), file, cfg

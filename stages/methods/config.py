@@ -119,7 +119,8 @@ class LossConfig:
     static_momentum: float = field(default=0.98, metadata={"min": 0, "max": 0.9999, "help": "static mask: EWMA momentum"})
     feature_metric: float = field(default=0.0, metadata={
         "min": 0, "help": "weight of FeatDepth's feature-metric term on unit-scale features (0 = none; > 0 trains "
-                          "a feature autoencoder beside the depth net, stages/depth/feature_metric.py)"})
+                          "a feature net beside the depth net, or uses feature_net_weights' frozen; "
+                          "stages/depth/feature_metric.py)"})
     feature_dis: float = field(default=1e-3, metadata={"min": 0, "help": "feature net: discriminative weight (FeatDepth: 1e-3)"})
     feature_cvt: float = field(default=1e-3, metadata={"min": 0, "help": "feature net: convergent weight (FeatDepth: 1e-3)"})
     feature_net_weights: str = field(default="", metadata={

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.depth.feature_metric import FeatureAutoencoder, feature_metric_loss, feature_net_loss
+from stages.depth.feature_metric import build_feature_net, feature_metric_loss, feature_net_loss
 from stages.depth.geometry import (batched_matrix, pose_from_axis_angle, stride_grid_downsample, stride_grid_factor,
                                    stride_grid_intrinsics, warp)
 from stages.depth.losses import (StaticMask, edge_aware_second_order_smoothness, edge_aware_smoothness,
@@ -323,12 +323,15 @@ class Monodepth2Task(TaskBase):
         self.denoiser = denoiser if cfg.denoise else None
         self.protocol = protocol or DepthProtocol()
         self.static = StaticMask(cfg.loss.static_quantile, cfg.loss.static_momentum) if cfg.loss.static_mask else None
-        # built last, so that the other nets draw the same initialisation with and without it
-        self.features = (FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width)
-                         if cfg.loss.feature_metric > 0 else None)
-        self.features_frozen = bool(self.features is not None and cfg.loss.feature_net_weights)
+        # from its own random stream, so that every other net (a subclass's discriminator too)
+        # draws the same initialisation with and without it
+        self.features_frozen = bool(cfg.loss.feature_metric > 0 and cfg.loss.feature_net_weights)
         if self.features_frozen:
-            load_feature_net(self.features, cfg.loss.feature_net_weights)
+            self.features = load_feature_net(cfg.loss.feature_net_weights, cfg.engine.seed)[0]
+        elif cfg.loss.feature_metric > 0:
+            self.features = build_feature_net(cfg.model.encoder_layers, cfg.model.encoder_width, cfg.engine.seed)
+        else:
+            self.features = None
 
     # ------------------------------------------------------------------ what the method needs
     # (class methods: answered from the stage config, before anything is built; see
@@ -444,8 +447,10 @@ class Monodepth2Task(TaskBase):
         return [*self.depth.parameters(), *self.pose.parameters()]
 
     def param_groups(self) -> dict[str, list[dict]]:
-        """One optimiser "G": the depth and pose nets, and the feature net (its own loss is added
-        to G's: the two share no parameter and no gradient, see :meth:`depth_loss`)."""
+        """One optimiser "G": the depth and pose nets, and a feature net trained beside them (its
+        own loss is added to G's; the two share no parameter and no gradient, see
+        :meth:`depth_loss`, but with ``engine.grad_clip`` > 0 one norm clips them together, and a
+        non-finite feature loss skips the depth step too)."""
         groups = [{"params": self.depth_params(), "name": "depth_pose"}]
         if self.features is not None and not self.features_frozen:
             groups.append({"params": list(self.features.parameters()), "name": "features"})
@@ -490,11 +495,15 @@ class Monodepth2Task(TaskBase):
         """Depth + pose forward and :func:`multiscale_photometric_loss`; adds "disps".
 
         With ``loss.feature_metric`` w > 0, "loss" adds w times FeatDepth's feature-metric term
-        (:func:`~stages.depth.feature_metric.feature_metric_loss`, on detached features) and the
-        feature net's own objective (:func:`~stages.depth.feature_metric.feature_net_loss`, which
-        reaches no depth or pose weight), logged as "feature_metric", "feature_reconstruction"
-        and "feature_regularisation"; a frozen feature net (``loss.feature_net_weights``) only
-        gives the first feature maps, in eval mode, and adds no loss of its own."""
+        (:func:`~stages.depth.feature_metric.feature_metric_loss`, on detached features; logged
+        as "feature_metric") and the feature net's own objective
+        (:func:`~stages.depth.feature_metric.feature_net_loss` on the detached frames, so it
+        reaches no depth, pose or SIE weight; logged as "feature_net", with its parts
+        "feature_reconstruction" and "feature_regularisation"), so "loss" (and the logged
+        "depth_loss") includes it. A frozen feature net (``loss.feature_net_weights``) only
+        gives the first feature maps, in eval mode, and adds no loss of its own; it sees the
+        frames this method feeds its depth net (enhanced for HE, RNW and STEPS), whatever
+        frames it was pretrained on."""
         frames = prep["frames"]
         ids = list(self.cfg.data.frame_ids[1:])
         if frames.shape[1] != len(ids) + 1:
@@ -516,14 +525,16 @@ class Monodepth2Task(TaskBase):
             resolution=loss.photometric_resolution, smoothness_order=loss.smoothness_order,
             mask_out_of_view=loss.mask_out_of_view)
         if self.features is not None:
+            seen = frames.detach()  # a joint SIE in front is trained by the depth objective only
             if self.features_frozen:
                 with torch.no_grad():
-                    stems = self.nets["features"].stems(frames)
+                    stems = self.nets["features"].stems(seen)
             else:
-                levels, stems, recon = self.nets["features"](frames)
-                own = feature_net_loss(levels, recon, target, loss.feature_dis, loss.feature_cvt)
+                levels, stems, recon = self.nets["features"](seen)
+                own = feature_net_loss(levels, recon, seen[:, 0], loss.feature_dis, loss.feature_cvt)
                 out["loss"] = out["loss"] + own["loss"]
-                out.update(feature_reconstruction=own["reconstruction"], feature_regularisation=own["regularisation"])
+                out.update(feature_net=own["loss"].detach(), feature_reconstruction=own["reconstruction"],
+                           feature_regularisation=own["regularisation"])
             K = batch["K"]
             fm = feature_metric_loss(stems, disps[0], poses, K[:, 0] if K.dim() == 4 else K,
                                      self.cfg.model.min_depth, self.cfg.model.max_depth)
