@@ -82,6 +82,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
 from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa: E402
 from stages.datasets.triplets import TripletDataset  # noqa: E402
+from stages.depth.feature_metric import feature_metric_loss  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
 from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp, disp_to_depth  # noqa: E402
 from stages.depth.losses import IDENTITY_TIE_OFFSET, photometric_error  # noqa: E402
@@ -258,8 +259,6 @@ def objective(args: argparse.Namespace) -> None:
                                                   resolution=mode)
                 totals[(mode, name)].append(float(out["photometric"]))
         if feature_net is not None:
-            from stages.depth.feature_metric import feature_metric_loss
-
             with torch.no_grad():
                 stems = feature_net.stems(color)
             for name, disps in zip(names, candidates):
