@@ -64,6 +64,7 @@ sys.path.insert(0, str(ROOT))
 from stages.config import build, deep_merge, read_params  # noqa: E402
 from stages.depth.nets import bf16_supported  # noqa: E402
 from stages.datasets.schema import scale_intrinsics  # noqa: E402
+from stages.depth.geometry import full_size_intrinsics  # noqa: E402
 from stages.methods.common import build_depth_net, build_sie  # noqa: E402
 from stages.methods.config import TrainStageConfig  # noqa: E402
 from stages.methods.factory import build_task  # noqa: E402
@@ -220,8 +221,7 @@ def reference_objective(enabled: bool):
         problem = pre_batching_mismatch(resolution, smoothness_order, mask_out_of_view)
         if problem:
             raise ValueError(problem)
-        full_size_K = K[:, 0] if K.ndim == 4 else K  # the dataset's per-scale K: scale 0 is the full size
-        return reference_loss(target, sources, disps, poses, full_size_K, **kwargs)
+        return reference_loss(target, sources, disps, poses, full_size_intrinsics(K), **kwargs)
 
     saved = md2_module.multiscale_photometric_loss
     md2_module.multiscale_photometric_loss = pre_batching_loss

@@ -85,7 +85,7 @@ from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.depth.feature_metric import feature_metric_loss  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
 from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp, disp_to_depth  # noqa: E402
-from stages.depth.losses import IDENTITY_TIE_OFFSET, photometric_error  # noqa: E402
+from stages.depth.losses import per_pixel_min_reprojection, photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
 from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
 from stages.methods.monodepth2 import multiscale_photometric_loss  # noqa: E402
@@ -314,10 +314,8 @@ def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: to
                      poses: list[torch.Tensor], K: torch.Tensor) -> torch.Tensor:
     """Monodepth2's per-pixel minimum at the finest scale: over the warped sources and the
     un-warped ones (the automask, with the training loss's tie offset), as
-    :func:`~stages.methods.monodepth2.multiscale_photometric_loss` takes it at scale 0. The
-    minimum mirrors :func:`~stages.depth.losses.min_reprojection_loss`, which returns only its
-    mean; tests/test_diagnose_depth.py pins the two together (a per-pixel return there would
-    change the training stages' code and so every run's DVC hash).
+    :func:`~stages.methods.monodepth2.multiscale_photometric_loss` takes it at scale 0
+    (:func:`~stages.depth.losses.per_pixel_min_reprojection`, the training loss's own minimum).
 
     Args:
         target: (1, 3, H, W) in [0, 1]; sources: frames like it; disp: (1, 1, H, W) in [0, 1];
@@ -327,9 +325,9 @@ def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: to
         (H, W) error (SSIM + L1 mix of :func:`photometric_error`).
     """
     depth = disp_to_depth(disp)
-    warped = [photometric_error(warp(src, depth, T, K)[0], target) for src, T in zip(sources, poses)]
-    identity = [photometric_error(src, target) + IDENTITY_TIE_OFFSET for src in sources]
-    return torch.cat(warped + identity, dim=1).min(dim=1).values[0]
+    warped = torch.cat([photometric_error(warp(src, depth, T, K)[0], target) for src, T in zip(sources, poses)], dim=1)
+    identity = torch.cat([photometric_error(src, target) for src in sources], dim=1)
+    return per_pixel_min_reprojection(warped, identity)[0][0, 0]
 
 
 def masks(args: argparse.Namespace) -> None:

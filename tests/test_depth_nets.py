@@ -103,10 +103,16 @@ def test_depthnet_release_decoder_channels_at_width_1():
 
 def test_depthnet_size_must_be_multiple_of_32():
     net = DepthNet(18, width=0.125)
-    with pytest.raises(ValueError, match=r"multiples of 32, got 60x96"):
+    with pytest.raises(ValueError, match=r"multiples of 32 and at least 64, got 60x96 \(e.g. use 64x96\)"):
         net(torch.rand(1, 3, 60, 96))
-    with pytest.raises(ValueError, match=r"multiples of 32, got 64x100"):
+    with pytest.raises(ValueError, match=r"got 64x100 \(e.g. use 64x96\)"):
         check_input_size(64, 100)
+    # 32 is a multiple of the stride, but the decoder's reflect padding at 1/32 needs 2 pixels:
+    # the size check names it instead of a padding error from deep inside the decoder
+    with pytest.raises(ValueError, match=r"at least 64, got 32x64 \(e.g. use 64x64\)"):
+        net(torch.rand(1, 3, 32, 64))
+    check_input_size(64, 64)
+    net(torch.rand(1, 3, 64, 64))
     with pytest.raises(ValueError, match="num_scales must be in 1..5"):
         DepthNet(18, width=0.125, num_scales=6)
 

@@ -32,6 +32,9 @@ def test_autoencoder_shapes_and_shared_first_level():
     assert recon.shape == (2, 3, 64, 96) and float(recon.detach().min()) >= 0 and float(recon.detach().max()) <= 1
     with pytest.raises(ValueError, match="B, F, 3, H, W"):
         net(torch.rand(2, 3, 64, 96))
+    for bad in ((32, 96), (64, 100)):  # below the decoder's minimum; not a multiple of the stride
+        with pytest.raises(ValueError, match=rf"FeatureAutoencoder: .* got {bad[0]}x{bad[1]}"):
+            net(torch.rand(1, 3, 3, *bad))
 
 
 def test_regularisation_rewards_slopes_and_penalises_curvature():

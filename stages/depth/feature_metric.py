@@ -47,7 +47,7 @@ from torch import nn
 
 from stages.depth.geometry import stride_grid_downsample, stride_grid_intrinsics, warp
 from stages.depth.losses import photometric_error, robust_l1
-from stages.depth.nets import disp_to_depth
+from stages.depth.nets import check_input_size, disp_to_depth
 from stages.depth.resnet import ResNetEncoder, scaled
 
 #: FeatDepth's weights of the discriminative and convergent terms (its public configs)
@@ -111,9 +111,7 @@ class FeatureAutoencoder(nn.Module):
         all frames through BatchNorm in one batch (what a frozen feature net needs)."""
         if frames.dim() != 5 or frames.shape[2] != 3:
             raise ValueError(f"FeatureAutoencoder expects (B, F, 3, H, W) frames, got {tuple(frames.shape)}")
-        if min(frames.shape[-2:]) < 64 or frames.shape[-1] % 32 or frames.shape[-2] % 32:
-            raise ValueError(f"FeatureAutoencoder: frames of {tuple(frames.shape[-2:])} pixels; H and W must be "
-                             "multiples of 32 and at least 64 (data.height, data.width)")
+        check_input_size(frames.shape[-2], frames.shape[-1], "FeatureAutoencoder")
         b, n = frames.shape[:2]
         stems = self.encoder.stem(frames.transpose(0, 1).reshape(n * b, *frames.shape[2:]))  # frame-major
         return stems.view(n, b, *stems.shape[1:]).transpose(0, 1)

@@ -75,6 +75,12 @@ def batched_matrix(M: torch.Tensor, batch: int, shape: tuple[int, int], name: st
     return M.expand(batch, *shape)
 
 
+def full_size_intrinsics(K: torch.Tensor) -> torch.Tensor:
+    """The intrinsics at the frame's own size: scale 0 of a dataset batch's per-scale K
+    (B, S, 3, 3), or K itself when it is already (B, 3, 3) or (3, 3)."""
+    return K[:, 0] if K.dim() == 4 else K
+
+
 def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Integer pixel-centre coordinates, (1, H, W, 2) holding (u, v) = (column, row)."""
     return create_meshgrid(height, width, normalized_coordinates=False, device=device, dtype=dtype)

@@ -4,8 +4,9 @@ Pure functions on tensors, composable by the method layer:
 
 * :func:`ssim_dissimilarity` and :func:`photometric_error`: the per-pixel appearance error
   ``pe = 0.85 * clamp((1 - SSIM) / 2, 0, 1) + 0.15 * sqrt(diff^2 + 1e-6)``;
-* :func:`min_reprojection_loss`: the per-pixel minimum over source frames with identity
-  automasking, optionally weighted per pixel by the bridge mask M_uc;
+* :func:`per_pixel_min_reprojection`: the per-pixel minimum over source frames with identity
+  automasking, optionally weighted per pixel by the bridge mask M_uc, and its mean
+  :func:`min_reprojection_loss`;
 * :func:`static_mask`, :func:`update_static_threshold` and :class:`StaticMask`: RNW's mask
   on the identity errors (pixels that hardly change between frames);
 * :func:`edge_aware_smoothness`: the edge-aware first-order disparity smoothness.
@@ -124,7 +125,27 @@ def min_reprojection_loss(
     pixel_weight: torch.Tensor | None = None,
     identity_mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Monodepth2's per-pixel minimum reprojection loss with identity automasking.
+    """Monodepth2's minimum reprojection loss: the mean over B, H, W of
+    :func:`per_pixel_min_reprojection`, and its automask. Arguments as there.
+
+    Example:
+        >>> rep = torch.tensor([[[[0.2]], [[0.5]]]])     # B=1, N=2, 1x1
+        >>> idt = torch.tensor([[[[0.1]], [[0.9]]]])
+        >>> loss, auto = min_reprojection_loss(rep, idt)
+        >>> round(float(loss), 6), float(auto)
+        (0.10001, 0.0)
+    """
+    best, automask = per_pixel_min_reprojection(reprojection_errors, identity_errors, pixel_weight, identity_mask)
+    return best.mean(), automask
+
+
+def per_pixel_min_reprojection(
+    reprojection_errors: torch.Tensor,
+    identity_errors: torch.Tensor | None = None,
+    pixel_weight: torch.Tensor | None = None,
+    identity_mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Monodepth2's per-pixel minimum over the reprojection errors, with identity automasking.
 
     For every pixel the loss is the minimum over the N warped sources' errors and (when
     given) the N un-warped ("identity") errors. A pixel whose identity error is smallest
@@ -149,16 +170,9 @@ def min_reprojection_loss(
             identity term is 0, so the pixel is excluded. None means 1.
 
     Returns:
-        ``(loss, automask)``: the scalar mean over B, H, W of the per-pixel minimum, and a
-        (B, 1, H, W) float mask, 1 where a warped source gave the minimum (the pixel is
-        learned from), 0 where an identity term did.
-
-    Example:
-        >>> rep = torch.tensor([[[[0.2]], [[0.5]]]])     # B=1, N=2, 1x1
-        >>> idt = torch.tensor([[[[0.1]], [[0.9]]]])
-        >>> loss, auto = min_reprojection_loss(rep, idt)
-        >>> round(float(loss), 6), float(auto)
-        (0.10001, 0.0)
+        ``(minimum, automask)``: the (B, 1, H, W) per-pixel minimum, and a (B, 1, H, W) float
+        mask, 1 where a warped source gave the minimum (the pixel is learned from), 0 where an
+        identity term did.
     """
     if reprojection_errors.dim() != 4:
         raise ValueError(f"reprojection_errors must be (B, N, H, W), got {tuple(reprojection_errors.shape)}")
@@ -192,7 +206,7 @@ def min_reprojection_loss(
         raise ValueError("identity_mask given without identity_errors")
     best, index = torch.min(terms, dim=1, keepdim=True)
     automask = (index < n).to(reprojection_errors.dtype)
-    return best.mean(), automask
+    return best, automask
 
 
 def frame_difference(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -121,12 +121,20 @@ def init_disparity_heads(decoder: "DepthDecoder", depth: float, min_depth: float
             head.bias.fill_(bias)
 
 
+#: the smallest input side: the decoder's reflect padding needs 2 pixels at 1/32 of it
+MIN_INPUT_SIZE = 64
+
+
 def check_input_size(height: int, width: int, what: str = "DepthNet") -> None:
-    """Raise ValueError unless both sizes are multiples of 32 (the encoder's total stride)."""
-    if height % 32 or width % 32 or height <= 0 or width <= 0:
+    """Raise ValueError unless both sizes are multiples of 32 (the encoder's total stride) and at
+    least :data:`MIN_INPUT_SIZE` (below it the decoder's reflect padding fails at 1/32 with a
+    padding error that names no size)."""
+    if height % 32 or width % 32 or min(height, width) < MIN_INPUT_SIZE:
+        def nearest(n: int) -> int:
+            return max(MIN_INPUT_SIZE, round(n / 32) * 32)
         raise ValueError(
-            f"{what}: input height and width must be positive multiples of 32, got "
-            f"{height}x{width} (e.g. use {max(32, round(height / 32) * 32)}x{max(32, round(width / 32) * 32)})"
+            f"{what}: input height and width must be multiples of 32 and at least {MIN_INPUT_SIZE}, got "
+            f"{height}x{width} (e.g. use {nearest(height)}x{nearest(width)})"
         )
 
 

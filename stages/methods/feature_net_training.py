@@ -47,6 +47,9 @@ class FeatureNetTask(NetworkTrainingTask):
     module_name = "features"
 
     def __init__(self, cfg: TrainStageConfig):
+        # The network config of NetworkTrainingTask is the loss section here: the feature net's
+        # own settings are its regularisation weights (loss.feature_dis, loss.feature_cvt); it has
+        # no lr of its own (param_groups below uses the engine's).
         super().__init__(cfg.loss, FeatureAutoencoder(cfg.model.encoder_layers, cfg.model.encoder_width), cfg)
         self.features = self.model
 

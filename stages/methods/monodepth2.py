@@ -28,8 +28,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from stages.depth.feature_metric import build_feature_net, feature_metric_loss, feature_net_loss
-from stages.depth.geometry import (batched_matrix, pose_from_axis_angle, stride_grid_downsample, stride_grid_factor,
-                                   stride_grid_intrinsics, warp)
+from stages.depth.geometry import (batched_matrix, full_size_intrinsics, pose_from_axis_angle, stride_grid_downsample,
+                                   stride_grid_factor, stride_grid_intrinsics, warp)
 from stages.depth.losses import (StaticMask, edge_aware_second_order_smoothness, edge_aware_smoothness,
                                  min_reprojection_loss, photometric_error)
 from stages.config import ConfigError
@@ -199,7 +199,7 @@ def multiscale_photometric_loss(
     smooth = edge_aware_smoothness if smoothness_order == 1 else edge_aware_second_order_smoothness
     terms = dict(n=n, alpha=alpha, automask=automask, min_depth=min_depth, max_depth=max_depth,
                  pixel_weight=pixel_weight, identity_mask=identity_mask, mask_out_of_view=mask_out_of_view)
-    K0 = batched_matrix(K[:, 0] if K.dim() == 4 else K, b, (3, 3), "K")  # (B, 3, 3) at (H, W)
+    K0 = batched_matrix(full_size_intrinsics(K), b, (3, 3), "K")  # (B, 3, 3) at (H, W)
     if resolution == "full":
         photo, auto = _full_size_photometric(target, src, disps, T, K0, **terms)
     else:
@@ -535,8 +535,7 @@ class Monodepth2Task(TaskBase):
                 out["loss"] = out["loss"] + own["loss"]
                 out.update(feature_net=own["loss"].detach(), feature_reconstruction=own["reconstruction"],
                            feature_regularisation=own["regularisation"])
-            K = batch["K"]
-            fm = feature_metric_loss(stems, disps[0], poses, K[:, 0] if K.dim() == 4 else K,
+            fm = feature_metric_loss(stems, disps[0], poses, full_size_intrinsics(batch["K"]),
                                      self.cfg.model.min_depth, self.cfg.model.max_depth)
             out["loss"] = out["loss"] + loss.feature_metric * fm
             out["feature_metric"] = fm.detach()

@@ -74,15 +74,17 @@ def recalibrated_batchnorm(modules: Mapping[str, nn.Module],
                 batches += ran
             if batches == 0:
                 _restore(layers, saved)
-        for name, flags in modes.items():
-            for m, training in flags:
-                m.training = training
+        _restore_modes(modes)  # the block runs in the caller's modes (the loop set training mode)
         yield batches
     finally:
         _restore(layers, saved)
-        for name, flags in modes.items():
-            for m, training in flags:
-                m.training = training
+        _restore_modes(modes)  # and leaves them so, whatever the block set
+
+
+def _restore_modes(modes: Mapping[str, list[tuple[nn.Module, bool]]]) -> None:
+    for flags in modes.values():
+        for m, training in flags:
+            m.training = training
 
 
 def _restore(layers: Mapping[str, list[_BatchNorm]], saved: Mapping[str, list[tuple]]) -> None:
