@@ -257,6 +257,8 @@ def test_cli_errors_name_the_file(checkpoints, tmp_path, capsys):
 
     err = _error(capsys, [ckpt, ok, *out, "--height", "100"])
     assert "predict.height (--height): 100 is not a multiple of 32" in err
+    err = _error(capsys, [ckpt, ok, *out, "--width", "32"])
+    assert "predict.width (--width): 32 is not a multiple of 32 (the encoder's stride) of at least 64" in err
 
     assert "not a matplotlib colour map" in _error(capsys, [ckpt, ok, *out, "--colormap", "nocmap"])
     assert not (tmp_path / "out").exists(), "nothing is written when the inputs or options are wrong"

@@ -66,7 +66,7 @@ from tqdm import tqdm
 
 from stages import io
 from stages.config import ConfigError, build, to_dict
-from stages.depth.nets import disp_to_depth
+from stages.depth.nets import MIN_INPUT_SIZE, disp_to_depth
 from stages.methods.checkpoints import resolve_checkpoint
 from stages.methods.predictor import Predictor, load_predictor
 from stages.training import CheckpointError
@@ -95,8 +95,8 @@ class PredictConfig:
     are made from these fields (``metadata["cli"]``: the argparse settings that differ from
     ``--<name-with-dashes>`` of the field's type)."""
 
-    height: int | None = field(default=None, metadata={"gt": 0, "help": "network input height, multiple of 32 (default: the trained size)"})
-    width: int | None = field(default=None, metadata={"gt": 0, "help": "network input width, multiple of 32 (default: the trained size)"})
+    height: int | None = field(default=None, metadata={"gt": 0, "help": "network input height, multiple of 32, at least 64 (default: the trained size)"})
+    width: int | None = field(default=None, metadata={"gt": 0, "help": "network input width, multiple of 32, at least 64 (default: the trained size)"})
     scale: float | None = field(default=None, metadata={"gt": 0, "help": "metres per model unit: multiplies the up-to-scale depth"})
     median_depth_m: float | None = field(default=None, metadata={
         "gt": 0, "help": "rescale each frame so its median depth is this many metres",
@@ -121,8 +121,9 @@ class PredictConfig:
 
         for key in ("height", "width"):
             value = getattr(self, key)
-            if value is not None and value % 32:
-                raise ConfigError(f"{at(key)}: {value} is not a multiple of 32 (the encoder's stride)")
+            if value is not None and (value % 32 or value < MIN_INPUT_SIZE):
+                raise ConfigError(f"{at(key)}: {value} is not a multiple of 32 (the encoder's stride) of at least "
+                                  f"{MIN_INPUT_SIZE} (the decoder's padding)")
         if self.scale is not None and self.median_depth_m is not None:
             raise ConfigError(f"{section}.scale / median_depth_m: give one of them, not both "
                               f"(scale={self.scale}, median_depth_m={self.median_depth_m})")

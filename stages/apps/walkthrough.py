@@ -34,6 +34,7 @@ from stages import io
 from stages.datasets import realism, schema
 from stages.depth.geometry import warp
 from stages.depth.losses import photometric_error
+from stages.depth.nets import MIN_INPUT_SIZE
 from stages.imaging import REGION_NORMAL, REGION_OVER, REGION_UNDER, luminance, regions_from_intensity
 
 #: the repository root: the folder holding ``dvc.yaml`` above this package, else the cwd
@@ -84,7 +85,7 @@ def ensure_dataset(data_dir: str | os.PathLike, workdir: str | os.PathLike, rend
     return out
 
 
-def network_size(height: int, width: int, multiple: int = 32, minimum: int = 64) -> tuple[int, int]:
+def network_size(height: int, width: int, multiple: int = 32, minimum: int = MIN_INPUT_SIZE) -> tuple[int, int]:
     """The depth-net input size nearest to (height, width): each side rounded to a multiple of
     ``multiple`` (the encoder's stride), at least ``minimum`` (the decoder's padding)."""
     if height < 1 or width < 1:
