@@ -42,6 +42,13 @@ prints its step as a ratio to the fp32 step of the same run and its share of a b
 baseline measured beside the fp32 one; for the paper-size STEPS step it chains that ratio onto
 session 26's same-run fp32 ratio to the release. Whether autocast learns
 as fp32 does is a separate measurement (docs/performance.md, *Session 28*).
+
+``--compile-pair`` times every variant a second time with each of its networks wrapped in
+``torch.compile`` (inductor, CPU: it needs a C++ compiler at run time) and prints the compiled
+step as a ratio to the eager one and the first step's wall time, which holds the compilation
+(inductor's on-disk cache makes a second run's much shorter). Layout optimisation is off:
+with it, torch 2.13's inductor fails an internal stride check in the backward of the depth
+decoder's padding (docs/performance.md, *Session 30*).
 """
 from __future__ import annotations
 
@@ -94,6 +101,7 @@ RELEASE_TARGET = 0.5  # issue 9: at most half the release's step time
 # (docs/performance.md, *Session 26*): the only same-run ratio to the release; --amp-pair chains onto it
 SESSION26_OURS_OVER_RELEASE = (0.66, 0.87)
 AMP_LABEL = " (amp)"  # the label of --amp-pair's bf16 autocast rows
+COMPILED_LABEL = " (compiled)"  # the label of --compile-pair's torch.compile rows
 
 VARIANTS = ("md2", "he", "rnw", "steps", "pretrain_sie", "train_denoiser")
 STAGE_SECTIONS = ("pretrain_sie", "train_denoiser")  # variants that are whole stages
@@ -122,9 +130,11 @@ class SyntheticTriplets(Dataset):
 
 
 class StepClock:
-    """A MetricLogger that only records when each step's logs arrive."""
+    """A MetricLogger that only records when each step's logs arrive (``created``: when it was
+    made, so ``times[0] - created`` is the first step with the set-up before it)."""
 
     def __init__(self):
+        self.created = time.perf_counter()
         self.times: list[float] = []
 
     def start(self, resume_step):
@@ -231,17 +241,33 @@ def reference_objective(enabled: bool):
         md2_module.multiscale_photometric_loss = saved
 
 
-def fit(cfg: TrainStageConfig, logger, max_steps: int | None = None) -> None:
+def compile_networks(task) -> None:
+    """Make ``task`` train torch.compile'd copies of the networks the engine binds to it (the
+    parameters are shared: the compiled module wraps the same nn.Module)."""
+    bind = task.bind
+
+    def compiled_bind(nets):
+        bind({name: torch.compile(net, dynamic=False, options={"layout_optimization": False})
+              for name, net in nets.items()})
+
+    task.bind = compiled_bind
+
+
+def fit(cfg: TrainStageConfig, logger, max_steps: int | None = None, compiled: bool = False) -> None:
     engine = cfg.engine if max_steps is None else dataclasses.replace(cfg.engine, max_steps=max_steps)
+    task = build_task_for(cfg)
+    if compiled:
+        compile_networks(task)
     with tempfile.TemporaryDirectory() as tmp:
-        Trainer(build_task_for(cfg), engine, tmp, SyntheticTriplets(cfg), logger=logger, progress=False).fit()
+        Trainer(task, engine, tmp, SyntheticTriplets(cfg), logger=logger, progress=False).fit()
 
 
-def measure(cfg: TrainStageConfig, warmup: int) -> float:
+def measure(cfg: TrainStageConfig, warmup: int, compiled: bool = False) -> tuple[float, float]:
+    """(median seconds per step after ``warmup`` steps, seconds to the first step's log)."""
     clock = StepClock()
-    fit(cfg, clock)
+    fit(cfg, clock, compiled=compiled)
     diffs = [b - a for a, b in zip(clock.times, clock.times[1:])]
-    return statistics.median(diffs[warmup:])
+    return statistics.median(diffs[warmup:]), clock.times[0] - clock.created
 
 
 def step_flops(cfg: TrainStageConfig) -> int:
@@ -296,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--amp-pair", action="store_true",
                         help="also time every variant with engine.amp=true (bfloat16 autocast on the CPU) in "
                              "the same run, and measure the bf16 matmul baseline beside the fp32 one")
+    parser.add_argument("--compile-pair", action="store_true",
+                        help="also time every variant with its networks torch.compile'd (inductor) in the same run")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -324,11 +352,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.amp_pair and not cfg.engine.amp:
             # the same work in bfloat16 autocast: the flop counter counts the same ops in either dtype
             runs.append((AMP_LABEL, False, dataclasses.replace(cfg, engine=dataclasses.replace(cfg.engine, amp=True))))
+        if args.compile_pair:
+            runs.append((COMPILED_LABEL, False, cfg))
         for label, ref, run_cfg in runs:
             with reference_objective(ref):
-                t = measure(run_cfg, args.warmup)
+                t, first = measure(run_cfg, args.warmup, compiled=label == COMPILED_LABEL)
                 rows.append((variant + label, run_cfg, t, flops))
-                print(f"  measured {variant}{label}: {t * 1e3:.0f} ms/step, {flops / 1e9:.2f} GFLOP", flush=True)
+                print(f"  measured {variant}{label}: {t * 1e3:.0f} ms/step, {flops / 1e9:.2f} GFLOP; first step "
+                      f"{first:.1f} s after the set-up began", flush=True)
                 if args.op_profile:
                     print(f"\n--- torch.profiler, {variant}{label}: one step, top {args.op_profile} ops by self CPU")
                     print(op_profile(run_cfg, args.op_profile), flush=True)
@@ -371,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"timed alternately with this script on one host in session 26: ours / release 0.84-0.87, "
                   f"docs/performance.md, *Session 26*)")
     step_of = {variant: t for variant, _, t, _ in rows}
+    for variant, cfg, t, flops in rows:
+        if variant.endswith(COMPILED_LABEL):
+            print(f"{variant}: {t / step_of[variant.removesuffix(COMPILED_LABEL)]:.2f}x the eager step of this run")
     for variant, cfg, t, flops in rows:
         plain = variant.removesuffix(AMP_LABEL)
         if plain == variant:

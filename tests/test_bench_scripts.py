@@ -47,6 +47,25 @@ def test_amp_pair_times_each_variant_again_in_bf16_autocast(capsys, monkeypatch)
     assert "--amp-pair skipped" in out and "measured md2:" in out and "(amp)" not in out
 
 
+def test_compile_pair_trains_every_bound_network_compiled(capsys, monkeypatch):
+    import torch
+
+    compiled = []
+
+    def fake_compile(module, **options):  # no C++ compiler needed: record, keep the module eager
+        compiled.append((type(module).__name__, options))
+        return module
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    assert bench_train.main([*TINY, "--variants", "md2", "--no-flops", "--compile-pair"]) == 0
+    out = capsys.readouterr().out
+    assert "measured md2:" in out and "measured md2 (compiled):" in out and "first step" in out
+    assert "md2 (compiled): " in out and "x the eager step of this run" in out
+    # the compiled run, and only it, wrapped the depth and the pose net the engine binds
+    assert sorted(name for name, _ in compiled) == ["DepthNet", "PoseNet"]
+    assert all(o == {"dynamic": False, "options": {"layout_optimization": False}} for _, o in compiled)
+
+
 def test_before_refuses_a_loss_the_pre_batching_code_never_had(capsys):
     # the default profile's per-scale loss has no pre-batching version: refused before any timing
     with pytest.raises(SystemExit):
