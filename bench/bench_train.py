@@ -243,7 +243,9 @@ def reference_objective(enabled: bool):
 
 def compile_networks(task) -> None:
     """Make ``task`` train torch.compile'd copies of the networks the engine binds to it (the
-    parameters are shared: the compiled module wraps the same nn.Module)."""
+    parameters are shared: the compiled module wraps the same nn.Module). Only each network's
+    ``forward`` is compiled: a method called on the wrapper (a frozen feature net's ``stems``)
+    runs eagerly."""
     bind = task.bind
 
     def compiled_bind(nets):
@@ -279,8 +281,9 @@ def step_flops(cfg: TrainStageConfig) -> int:
     return counter.get_total_flops()
 
 
-def op_profile(cfg: TrainStageConfig, rows: int) -> str:
-    """torch.profiler's top ops by self CPU time over one step after two warm-up steps."""
+def op_profile(cfg: TrainStageConfig, rows: int, compiled: bool = False) -> str:
+    """torch.profiler's top ops by self CPU time over one step after two warm-up steps
+    (``compiled``: of the torch.compile'd networks, as :func:`fit`)."""
     from torch.profiler import ProfilerActivity, profile, schedule
 
     class Profiled(StepClock):
@@ -294,7 +297,7 @@ def op_profile(cfg: TrainStageConfig, rows: int) -> str:
 
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True, with_flops=True,
                  schedule=schedule(wait=0, warmup=2, active=1, repeat=1)) as prof:
-        fit(cfg, Profiled(prof), max_steps=4)
+        fit(cfg, Profiled(prof), max_steps=4, compiled=compiled)
     return prof.key_averages(group_by_input_shape=False).table(sort_by="self_cpu_time_total", row_limit=rows,
                                                                 max_name_column_width=40)
 
@@ -362,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{first:.1f} s after the set-up began", flush=True)
                 if args.op_profile:
                     print(f"\n--- torch.profiler, {variant}{label}: one step, top {args.op_profile} ops by self CPU")
-                    print(op_profile(run_cfg, args.op_profile), flush=True)
+                    print(op_profile(run_cfg, args.op_profile, compiled=label == COMPILED_LABEL), flush=True)
     peak_after = matmul_gflops()
     peak = (peak_before + peak_after) / 2
     bf16_peak = (bf16_before + matmul_gflops(dtype=torch.bfloat16)) / 2 if bf16_before else 0.0

@@ -256,9 +256,9 @@ def test_cli_errors_name_the_file(checkpoints, tmp_path, capsys):
     assert f"input not found: {tmp_path / 'gone.png'}" in _error(capsys, [ckpt, str(tmp_path / "gone.png"), *out])
 
     err = _error(capsys, [ckpt, ok, *out, "--height", "100"])
-    assert "predict.height (--height): 100 is not a multiple of 32" in err
+    assert "predict.height (--height): 100 must be a multiple of 32" in err
     err = _error(capsys, [ckpt, ok, *out, "--width", "32"])
-    assert "predict.width (--width): 32 is not a multiple of 32 (the encoder's stride) of at least 64" in err
+    assert "predict.width (--width): 32 must be a multiple of 32 (the encoder's stride) and at least 64" in err
 
     assert "not a matplotlib colour map" in _error(capsys, [ckpt, ok, *out, "--colormap", "nocmap"])
     assert not (tmp_path / "out").exists(), "nothing is written when the inputs or options are wrong"

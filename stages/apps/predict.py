@@ -122,7 +122,7 @@ class PredictConfig:
         for key in ("height", "width"):
             value = getattr(self, key)
             if value is not None and (value % 32 or value < MIN_INPUT_SIZE):
-                raise ConfigError(f"{at(key)}: {value} is not a multiple of 32 (the encoder's stride) of at least "
+                raise ConfigError(f"{at(key)}: {value} must be a multiple of 32 (the encoder's stride) and at least "
                                   f"{MIN_INPUT_SIZE} (the decoder's padding)")
         if self.scale is not None and self.median_depth_m is not None:
             raise ConfigError(f"{section}.scale / median_depth_m: give one of them, not both "

@@ -24,7 +24,7 @@ SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 # The release's robust L1: sqrt(diff^2 + eps^2) with eps = 1e-3, smooth at diff = 0.
 ROBUST_L1_EPS2 = 1e-6
-# Added to identity errors so a warped source wins exact ties (see min_reprojection_loss).
+# Added to identity errors so a warped source wins exact ties (see per_pixel_min_reprojection).
 IDENTITY_TIE_OFFSET = 1e-5
 
 

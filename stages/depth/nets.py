@@ -275,7 +275,7 @@ class DepthNet(nn.Module):
             fewer multiply-adds there); False runs it literally, as released.
 
     Forward:
-        x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
+        x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32, at least 64.
         returns ``[disp_s for s in range(num_scales)]``, disp_s (B, 1, H / 2^s, W / 2^s) in [0, 1].
 
     Example:
@@ -551,7 +551,7 @@ class InferenceDepthNet(nn.Module):
     (docs/performance.md, *Session 26*). The input may be float32 and the outputs are float32.
 
     Forward:
-        x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
+        x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32, at least 64.
         returns ``[disp_s for s in scales]`` in the order given at construction, each
         (B, 1, H / 2^s, W / 2^s) float32 in [0, 1] (contiguous, channels-first).
     """

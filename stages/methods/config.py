@@ -37,7 +37,7 @@ from typing import Any, Mapping
 
 from stages.config import ConfigError, build, to_dict
 from stages.datasets.triplets import VIEWS
-from stages.depth.nets import MAX_SCALES
+from stages.depth.nets import MAX_SCALES, MIN_INPUT_SIZE
 from stages.enhance.denoiser import DenoiserConfig
 from stages.enhance.sie import SIEConfig
 from stages.methods.registry import method_class
@@ -161,10 +161,10 @@ class DataConfig:
     def validate(self, section: str) -> None:
         if not self.frame_ids or self.frame_ids[0] != 0 or len(set(self.frame_ids)) != len(self.frame_ids):
             raise ConfigError(f"{section}.frame_ids: {list(self.frame_ids)} must start with 0 and have no repeats")
-        if self.height % 32 or self.width % 32 or self.height < 64 or self.width < 64:
+        if self.height % 32 or self.width % 32 or min(self.height, self.width) < MIN_INPUT_SIZE:
             raise ConfigError(
                 f"{section}.height/width: {self.height}x{self.width} must be multiples of 32 (the encoder's stride) "
-                "and at least 64 (the decoder's reflect padding needs 2 pixels at 1/32)"
+                f"and at least {MIN_INPUT_SIZE} (the decoder's reflect padding needs 2 pixels at 1/32)"
             )
 
 
