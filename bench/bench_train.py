@@ -361,7 +361,8 @@ def main(argv: list[str] | None = None) -> int:
             with reference_objective(ref):
                 t, first = measure(run_cfg, args.warmup, compiled=label == COMPILED_LABEL)
                 rows.append((variant + label, run_cfg, t, flops))
-                print(f"  measured {variant}{label}: {t * 1e3:.0f} ms/step, {flops / 1e9:.2f} GFLOP; first step "
+                counted = f", {flops / 1e9:.2f} GFLOP" if flops else ""  # none with --no-flops
+                print(f"  measured {variant}{label}: {t * 1e3:.0f} ms/step{counted}; first step "
                       f"{first:.1f} s after the set-up began", flush=True)
                 if args.op_profile:
                     print(f"\n--- torch.profiler, {variant}{label}: one step, top {args.op_profile} ops by self CPU")
@@ -402,7 +403,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"issue 9's host ran {ISSUE9_COMMIT}'s steps 1.6-2.2x slower than its matmul predicts. The better "
                   f"transfer is issue 9's same-host ratio at {ISSUE9_COMMIT}, {ours_then / hi:.2f}-{ours_then / lo:.2f}, times "
                   f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py; the release itself, "
-                  f"timed alternately with this script on one host in session 26: ours / release 0.84-0.87, "
+                  f"timed alternately with this script on one host in session 26: ours / release "
+                  f"{SESSION26_OURS_OVER_RELEASE[0]:.2f}-{SESSION26_OURS_OVER_RELEASE[1]:.2f}, "
                   f"docs/performance.md, *Session 26*)")
     step_of = {variant: t for variant, _, t, _ in rows}
     for variant, cfg, t, flops in rows:
