@@ -97,15 +97,24 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     for row, split, label in COMPARISONS:
         values: dict[str, list[np.ndarray]] = {}
+        seeds: dict[str, list] = {}
         keys = None
         for arm, runs in arms.items():
             for k, run in enumerate(runs):
                 out = args.out / arm / row / f"run{k}"
-                image_keys, abs_rel = per_image_abs_rel(scored(cfg, args.data_dir, run, out, row), split, out)
+                per_image = scored(cfg, args.data_dir, run, out, row)
+                seeds.setdefault(arm, []).append(per_image.get("seed"))
+                image_keys, abs_rel = per_image_abs_rel(per_image, split, out)
                 if keys is not None and image_keys != keys:
                     raise SystemExit(f"compare_day_priors: {out} scored other images of {split} than the first run")
                 keys = image_keys
                 values.setdefault(arm, []).append(abs_rel)
+        unpaired = [f"run {k}: candidate {c} seed {sc}, baseline {bl} seed {sb}"
+                    for k, (c, bl, sc, sb) in enumerate(zip(args.candidate, args.baseline, seeds["candidate"], seeds["baseline"]))
+                    if sc != sb]
+        if unpaired:  # the interval pairs the k-th runs as one seed's two arms
+            raise SystemExit("compare_day_priors: the k-th --candidate and --baseline must share a seed; "
+                             + "; ".join(unpaired))
         a, b = np.stack(values["candidate"]), np.stack(values["baseline"])
         diff = paired_bootstrap(a, b, paired_seeds=True)
         sequences = sequence_differences(a, b, [f"{seq}/{frame}" for seq, frame in keys])

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         # the config the checkpoint stores: a pretrain_sie run, or a STEPS-family night run's
         # joint SIE (the "sie" module of its checkpoint)
         cfg = without_weight_files(checkpoint_config(state, path))
-        sie, step = load_sie(path, cfg), state.get("step")
+        sie, step = load_sie(path, cfg, state), state.get("step")
         h, w = cfg.data.height, cfg.data.width
         print(f"{path} (step {step})")
         for split in ("night_train", "night_val"):

@@ -16,12 +16,13 @@ def compare():
     return load_script("compare_day_priors")
 
 
-def _write_scores(out: Path, arm: str, k: int, offset: float) -> None:
-    """per_image.json files as stages.dag.evaluate.score writes them, for rows day and
-    oracle_day_views: two sequences of 10 frames, AbsRel 0.2 + noise + ``offset``."""
+def _write_scores(out: Path, arm: str, k: int, offset: float, seed: int | None = None) -> None:
+    """per_image.json files of run ``k`` as stages.dag.evaluate.score writes them, for rows day
+    and oracle_day_views: two sequences of 10 frames, AbsRel 0.2 + noise + ``offset``; the run's
+    seed is ``k`` unless given."""
     rng = np.random.default_rng([k, len(arm)])  # the arms differ by noise as well as by the offset
     for row in ("day", "oracle_day_views"):
-        per_image = {"method": row, "seed": k, "dataset": "tiny"}
+        per_image = {"method": row, "seed": k if seed is None else seed, "dataset": "tiny"}
         for split in ("day_test", "night_test"):
             rows = [{"seq": f"{split}_{q:03d}", "frame": f"{f:06d}", "abs_rel": float(0.2 + 0.01 * rng.standard_normal() + offset)}
                     for q in range(2) for f in range(10)]
@@ -49,6 +50,10 @@ def test_unpaired_arms_and_missing_checkpoints_are_named(compare, tmp_path, caps
     with pytest.raises(SystemExit):
         compare.main([str(tmp_path), str(tmp_path / "out"), "--candidate", "a", "b", "--baseline", "a"])
     assert "pair them seed by seed" in capsys.readouterr().err
+    _write_scores(tmp_path / "swapped", "candidate", 0, offset=0.0, seed=0)
+    _write_scores(tmp_path / "swapped", "baseline", 0, offset=0.0, seed=1)
+    with pytest.raises(SystemExit, match=r"must share a seed; run 0: candidate a seed 0, baseline b seed 1"):
+        compare.main([str(tmp_path), str(tmp_path / "swapped"), "--candidate", "a", "--baseline", "b"])
     run = tmp_path / "no_run"
     with pytest.raises(SystemExit, match=r"no_run/checkpoints/best\.pt does not exist"):
         compare.main([str(tmp_path), str(tmp_path / "out"), "--candidate", str(run), "--baseline", str(run)])

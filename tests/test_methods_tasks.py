@@ -401,6 +401,18 @@ def test_rnw_extra_state_round_trips():
     assert len(other.pool) == 2
 
 
+@pytest.mark.parametrize("num_scales", [1, 2])
+def test_static_threshold_folds_each_source_once_per_step_at_any_scale_count(monkeypatch, num_scales):
+    """docs/release_configs.md: the release updates its EWMA inside the per-scale loop (scales x
+    sources updates per step); here each source once per step, one mask for every scale."""
+    task = _task("rnw", loss={"static_mask": True}, model={"num_scales": num_scales})
+    calls = []
+    update = type(task.static).update
+    monkeypatch.setattr(type(task.static), "update", lambda self, sources, target: calls.append(len(sources)) or update(self, sources, target))
+    task.training_step(batch(2), 0)
+    assert calls == [len(task.cfg.data.frame_ids) - 1]
+
+
 def test_rnw_without_day_frames_says_what_is_missing():
     task = _task("rnw")
     b = batch(2)

@@ -204,7 +204,7 @@ def test_resume_refuses_incompatible_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match=r"(?s)cannot resume from .*last\.pt.*gen\.0\.weight: shape "
                                               r"\(4, 1, 3, 3\) in the checkpoint, \(6, 1, 3, 3\)"):
         Trainer(new_task(width=6), cfg, tmp_path, ToyData(), resume=True, logger="none", progress=False).fit()
-    with pytest.raises(CheckpointError, match=r"train\.lr: 0\.001 in the checkpoint, 0\.002 now"):
+    with pytest.raises(CheckpointError, match=r"engine\.lr: 0\.001 in the checkpoint, 0\.002 now"):
         Trainer(new_task(), make_cfg(max_steps=2, lr=2e-3), tmp_path, ToyData(), resume=True,
                 logger="none", progress=False).fit()
     task = new_task()
@@ -239,7 +239,7 @@ def test_nan_losses_skip_steps_then_fail_keeping_last_good_checkpoint(tmp_path):
     task = new_task(nan_from=3, on_step=on_step)
     cfg = make_cfg(max_steps=10, ckpt_every=2, max_bad_steps=3)
     with pytest.raises(NonFiniteLossError, match=r"loss 'G' was nan at step 5: 3 consecutive non-finite "
-                                                 r"steps \(train.max_bad_steps=3\)"):
+                                                 r"steps \(engine.max_bad_steps=3\)"):
         Trainer(task, cfg, tmp_path, ToyData(), logger="none", progress=False).fit()
     assert sha(last) == seen["sha"]
     assert load_checkpoint(last)["step"] == 2
@@ -272,11 +272,56 @@ def test_best_checkpoint_follows_the_selection_metric(tmp_path, mode, script, be
                 logger="none", progress=False).fit()
     best = load_checkpoint(tmp_path / "checkpoints/best.pt")
     assert best["kind"] == "best" and best["step"] == 2 * best_call
-    assert best["best"] == {"metric": "mse", "mode": mode, "value": script[best_call - 1], "step": 2 * best_call}
+    assert best["best"] == {"metric": "mse", "mode": mode, "value": script[best_call - 1], "step": 2 * best_call,
+                            "validation": {"images": 3}}
     assert s["best"] == best["best"]
     for k, v in task.val_snapshots[best_call].items():
         assert torch.equal(best["modules"]["gen"][k], v)
     assert "optimizers" not in best
+
+
+@pytest.mark.parametrize("same_set", [True, False])
+def test_a_resume_on_another_validation_set_starts_the_best_score_afresh(tmp_path, same_set):
+    # the first run's best (1.0, step 2) was measured on subset "a"; the resumed run scores worse
+    first = Trainer(new_task(val_script=[1.0, 1.5]), make_cfg(max_steps=4, val_every=2), tmp_path, ToyData(),
+                    ToyData(3, name="v"), logger="none", progress=False, val_settings={"subset": "a"}).fit()
+    assert first["best"]["step"] == 2
+    again = Trainer(new_task(val_script=[5.0, 4.0]), make_cfg(max_steps=8, val_every=2), tmp_path, ToyData(),
+                    ToyData(3, name="v"), resume=True, logger="none", progress=False,
+                    val_settings={"subset": "a" if same_set else "b"}).fit()
+    best = load_checkpoint(tmp_path / "checkpoints/best.pt")
+    if same_set:
+        assert again["best"]["step"] == best["step"] == 2 and again["best"]["value"] == 1.0
+    else:  # 4.0 on subset b is not compared with 1.0 on subset a
+        assert again["best"] == best["best"] == {"metric": "mse", "mode": "min", "value": 4.0, "step": 8,
+                                                 "validation": {"images": 3, "subset": "b"}}
+        assert best["step"] == 8
+
+
+def test_a_best_checkpoint_written_after_last_pt_is_kept_on_resume(tmp_path):
+    # killed at step 6 after validating it (best.pt at 6) but before last.pt reached it (at 4): the
+    # resumed run validates again only at 8, worse, so best.pt and the record both stay at step 6
+    val = ToyData(3, name="v")
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        Trainer(new_task(val_script=[2.0, 1.0], crash_at=6), make_cfg(val_every=3, ckpt_every=4), tmp_path,
+                ToyData(), val, logger="none", progress=False).fit()
+    assert load_checkpoint(tmp_path / "checkpoints/last.pt")["best"]["step"] == 3
+    assert load_checkpoint(tmp_path / "checkpoints/best.pt")["step"] == 6
+    s = Trainer(new_task(val_script=[3.0]), make_cfg(val_every=0, ckpt_every=4), tmp_path, ToyData(), val,
+                resume=True, logger="none", progress=False).fit()
+    best = load_checkpoint(tmp_path / "checkpoints/best.pt")
+    assert s["best"] == best["best"] and best["step"] == s["best"]["step"] == 6 and s["best"]["value"] == 1.0
+
+
+def test_a_resume_with_no_step_left_reports_the_finished_run(tmp_path):
+    cfg = make_cfg(max_steps=4, val_every=2)
+    done = Trainer(new_task(), cfg, tmp_path, ToyData(), ToyData(3, name="v"), logger="none", progress=False).fit()
+    again = Trainer(new_task(), cfg, tmp_path, ToyData(), ToyData(3, name="v"), resume=True, logger="none",
+                    progress=False).fit()
+    assert again["start_step"] == again["steps"] == 4
+    assert again["val_metrics"] == done["val_metrics"] is not None
+    assert again["last_losses"] == done["last_losses"] and {"G", "D", "recon"} <= set(done["last_losses"])
+    assert again["best"] == done["best"]
 
 
 def test_selection_metric_missing_from_validation_is_an_error(tmp_path):

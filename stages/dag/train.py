@@ -49,7 +49,7 @@ from stages.config import ConfigError, to_dict
 from stages.datasets.schema import DatasetReader, SchemaError
 from stages.datasets.triplets import TripletDataset
 from stages.evaluation.metrics import DepthProtocol
-from stages.methods.config import TrainStageConfig
+from stages.methods.config import TrainStageConfig, validation_settings
 from stages.methods.factory import build_task
 from stages.methods.registry import method_class
 from stages.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint, seed_everything
@@ -225,7 +225,8 @@ def run(cfg: TrainStageConfig, data_dir: str | os.PathLike, out_dir: str | os.Pa
                       denoiser_checkpoint=denoiser_checkpoint, protocol=protocol)
     io.write_json(out_dir / "config.json", to_dict(cfg))
     trainer = Trainer(task, eng, out_dir, train_ds, val_ds, resume=True, progress=progress,
-                      train_name=f"{data_dir}/{cfg.data.train_split}", val_name=f"{data_dir}/{cfg.data.val_split}")
+                      train_name=f"{data_dir}/{cfg.data.train_split}", val_name=f"{data_dir}/{cfg.data.val_split}",
+                      val_settings=validation_settings(cfg))
     t0 = time.perf_counter()
     result = trainer.fit()
     wall = time.perf_counter() - t0

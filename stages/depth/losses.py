@@ -267,8 +267,12 @@ class StaticMask(nn.Module):
         quantile: per-image quantile of the frame difference feeding the EWMA (0.2 nuScenes).
         momentum: EWMA momentum (0.98).
 
-    Usage per training step (as RNW): ``mask.update(sources, target)`` once per scale with
-    all sources, then ``mask(source, target)`` per source.
+    Usage per training step: ``mask.update(sources, target)`` once with all sources, then
+    ``mask(source, target)`` per source, one mask for every scale (the methods'
+    ``depth_loss``). The release updates inside its per-scale loop instead, scales x sources
+    EWMA steps per step on the same full-resolution differences, masking scale s with the
+    threshold after s + 1 of those rounds: the same fixed point, averaged over fewer steps
+    (docs/release_configs.md, *Lines that hold for all three profiles*).
     """
 
     threshold: torch.Tensor

@@ -68,7 +68,7 @@ class DenoiserConfig:
     refine_steps: int = field(default=0, metadata={"min": 0, "help": "R3 passes at inference, 0 = off (AP-BSN: 8)"})
     refine_prob: float = field(default=0.16, metadata={"min": 0, "max": 1, "help": "R3 share of pixels put back to the noisy input"})
     crop_size: int = field(default=0, metadata={"min": 0, "help": "random square crop per training step (0 = whole frame)"})
-    lr: float = field(default=1e-3, metadata={"gt": 0, "help": "lr of the denoiser's param group (overrides train.lr)"})
+    lr: float = field(default=1e-3, metadata={"gt": 0, "help": "lr of the denoiser's param group (overrides engine.lr)"})
     weight_decay: float = field(default=0.0, metadata={"min": 0, "help": "weight decay of that group"})
     init_weights: str = field(default="", metadata={"help": "local weight file to start from ('' = from scratch)"})
     init_weights_key: str = field(

@@ -11,6 +11,8 @@ self-calibration network Phi_C:
     r^t          = clamp(I / x^t, 0, 1)
     I^{t+1}      = I + (r^t - s(r^t))                       s = sigmoid output of Phi_C
 
+so I^1 lies in [0, 1] and every later stage input in (-1, 2) (r^t - s(r^t) is in (-1, 1)).
+
 Conventions: images are float32 in [0, 1]; grayscale (B, 1, H, W), colour (B, 3, H, W) in RGB
 order. Grayscale is ITU-R BT.601 luma (0.299 R + 0.587 G + 0.114 B, :func:`stages.imaging.to_gray`).
 
@@ -18,7 +20,8 @@ Decisions (documented because the release is silent or quirky here):
 
 * **Which illumination the bridge mask M_uc reads.** :attr:`SIEOutput.mask_illumination` is
   the *last computed stage's* Phi_E output clamped only from below at 1e-4 (no upper clamp),
-  so its range is [1e-4, 2): the release takes stage 3's unclamped sum sigmoid + input and
+  so its range is [1e-4, 2) at stage 1 and [1e-4, 3) at later stages (Phi_E(v) lies in
+  (v, v + 1) and their inputs in (-1, 2)): the release takes stage 3's unclamped sum sigmoid + input and
   applies ``clamp(min=1e-4)`` before fitting the bridge; we do the same. With 3 stages (the
   training default) that is stage 3; in the stage-1 inference mode it is stage 1.
 * **Enhancement uses stage 1** (:func:`enhance`), as released, and is not detached, so depth
@@ -85,7 +88,7 @@ class SIEConfig:
         default=1.0,
         metadata={"gt": 0, "help": "units of d: stage input times this (1 = as released, weights ~1; 255 = edge-aware)"},
     )
-    lr: float = field(default=1e-4, metadata={"gt": 0, "help": "lr of the SIE param group, overrides train.lr (released: 1e-4)"})
+    lr: float = field(default=1e-4, metadata={"gt": 0, "help": "lr of the SIE param group, overrides engine.lr (released: 1e-4)"})
     weight_decay: float = field(default=3e-4, metadata={"min": 0, "help": "weight decay of the SIE group (released: 3e-4)"})
     train_frames: str = field(
         default="target",
@@ -172,7 +175,8 @@ def smoothness_loss(illumination: Tensor, guide: Tensor, sigma: float = 10.0, va
 
     Args:
         illumination: (B, C, H, W), x^t.
-        guide: (B, Cg, H, W) in [0, 1], the image the weights come from (the stage input I^t).
+        guide: (B, Cg, H, W), the image the weights come from (the stage input I^t: [0, 1] at
+            stage 1, (-1, 2) later).
         sigma: Gaussian width of the weight, in the units of ``value_scale * guide``.
         value_scale: multiplier of the guide before differencing (1 = [0, 1] units, as released).
 
@@ -232,7 +236,7 @@ class IlluminationEstimator(nn.Module):
         three of eight 250-step pretraining runs; three units in none of eight).
 
         Args:
-            stage_input: (B, 1, H, W) in [0, 1].
+            stage_input: (B, 1, H, W), a stage input I^t ([0, 1] at stage 1, (-1, 2) later).
 
         Returns:
             scalar tensor.
@@ -275,7 +279,8 @@ class SIEOutput:
             enhances (:func:`enhance`).
         inputs: I^t per stage; ``inputs[0]`` is the grayscale input itself.
         mask_illumination: the last stage's Phi_E output clamped below at 1e-4 only, in
-            [1e-4, 2): the x that the bridge mask M_uc is fitted to (detach it there).
+            [1e-4, 2) when that is stage 1, [1e-4, 3) for a later stage: the x that the bridge
+            mask M_uc is fitted to (detach it there).
     """
 
     illumination: list[Tensor]

@@ -101,15 +101,16 @@ def load_day_prior(path: PathLike) -> tuple[DepthNet, Path, TrainStageConfig]:
     if not cfg.is_depth:
         raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not a depth model (expected train_day)")
     net = build_depth_net(cfg.model)
-    load_weights(file, {"depth": net})
+    load_weights(file, {"depth": net}, state=state)
     return net, file, cfg
 
 
-def load_sie(path: PathLike, cfg: TrainStageConfig) -> SIE:
-    """The pretrained SIE (pretrain_sie checkpoint) built with ``cfg.sie``."""
+def load_sie(path: PathLike, cfg: TrainStageConfig, state: Mapping[str, Any] | None = None) -> SIE:
+    """The pretrained SIE (pretrain_sie checkpoint) built with ``cfg.sie``; ``state``: the
+    checkpoint file as already read by :func:`load_checkpoint` (read here when None)."""
     file = resolve_checkpoint(path, "SIE checkpoint (stage pretrain_sie)")
     sie = build_sie(cfg.sie)
-    load_weights(file, {"sie": sie})
+    load_weights(file, {"sie": sie}, state=state)
     return sie
 
 
@@ -118,10 +119,11 @@ def load_pretrained_sie(path: PathLike) -> tuple[SIE, TrainStageConfig]:
     stores (no params file needed) and that config (its ``data.height`` x ``data.width`` is
     the resolution the SIE trained at)."""
     file = resolve_checkpoint(path, "SIE checkpoint (stage pretrain_sie)")
-    cfg = without_weight_files(checkpoint_config(load_checkpoint(file), file))
+    state = load_checkpoint(file)
+    cfg = without_weight_files(checkpoint_config(state, file))
     if cfg.method != "sie":
         raise CheckpointError(f"{file}: holds a '{cfg.method}' model, not the SIE (expected stage pretrain_sie)")
-    return load_sie(file, cfg), cfg
+    return load_sie(file, cfg, state), cfg
 
 
 def load_denoiser(path: PathLike, cfg: TrainStageConfig) -> nn.Module:
@@ -129,11 +131,11 @@ def load_denoiser(path: PathLike, cfg: TrainStageConfig) -> nn.Module:
     file = resolve_checkpoint(path, "denoiser checkpoint (stage train_denoiser)")
     model = build_denoiser(without_weight_files(cfg).denoiser)
     try:
-        is_ours = torch.load(file, map_location="cpu", weights_only=True).get("format") == FORMAT
+        state = torch.load(file, map_location="cpu", weights_only=True)
     except Exception:  # unreadable files get the denoiser loader's message
-        is_ours = False
-    if is_ours:
-        load_weights(file, {"denoiser": model})
+        state = None
+    if isinstance(state, dict) and state.get("format") == FORMAT:
+        load_weights(file, {"denoiser": model}, state=state)
     else:
         denoiser_mod.load_weights(model, file, cfg.denoiser.init_weights_key)
     return model
@@ -158,5 +160,5 @@ def load_feature_net(path: PathLike, seed: int = 0) -> tuple[nn.Module, Path, Tr
         raise CheckpointError(f"{file}: method {cfg.method!r} with loss.feature_metric {cfg.loss.feature_metric}: no "
                               "feature net in this checkpoint (a feature_net run, or a depth run with feature_metric > 0)")
     net = build_feature_net(cfg.model.encoder_layers, cfg.model.encoder_width, seed)
-    load_weights(file, {"features": net})
+    load_weights(file, {"features": net}, state=state)
     return net.eval(), file, cfg

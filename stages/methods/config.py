@@ -279,6 +279,13 @@ def task_hparams(cfg: TrainStageConfig) -> dict[str, Any]:
     return {k: v for k, v in flat.items() if k not in _FREE_KEYS}
 
 
+def validation_settings(cfg: TrainStageConfig) -> dict[str, Any]:
+    """The ``_FREE_KEYS`` of ``cfg`` (flattened): which validation set the run scores, stored
+    with its best score so that a resume on another set does not compare the two."""
+    flat = flatten(to_dict(cfg))
+    return {k: flat[k] for k in _FREE_KEYS}
+
+
 def config_from_hparams(hparams: Mapping[str, Any], engine: Mapping[str, Any] | None = None,
                         where: str = "checkpoint") -> TrainStageConfig:
     """Rebuild a :class:`TrainStageConfig` from :func:`task_hparams` (+ the engine section)."""

@@ -125,7 +125,7 @@ def check_compatible(path: str | os.PathLike, state: Mapping[str, Any],
     saved_cfg = state.get("config", {})
     for key in resume_keys:
         if key in config and saved_cfg.get(key) != config[key]:
-            problems.append(f"train.{key}: {saved_cfg.get(key)!r} in the checkpoint, "
+            problems.append(f"engine.{key}: {saved_cfg.get(key)!r} in the checkpoint, "
                             f"{config[key]!r} now")
     saved_task = state.get("task", {})
     for key in sorted(set(saved_task) | set(task_hparams)):
@@ -141,16 +141,19 @@ def check_compatible(path: str | os.PathLike, state: Mapping[str, Any],
 
 
 def load_weights(path: str | os.PathLike, modules: Mapping[str, nn.Module],
-                 strict: bool = True) -> dict:
+                 strict: bool = True, state: Mapping[str, Any] | None = None) -> dict:
     """Load module weights from a training checkpoint (``last.pt`` or ``best.pt``) into
     ``modules`` (only the names given; other saved modules are ignored). Returns the
     checkpoint's metadata (step, best, config, metrics) without the tensors.
+
+    ``state``: what :func:`load_checkpoint` already read from ``path`` (read here when None),
+    so that a caller that inspects the checkpoint first reads the file once.
 
     Raises:
         CheckpointError: naming the file and each missing module or shape mismatch.
     """
     path = Path(path)
-    state = load_checkpoint(path)
+    state = load_checkpoint(path) if state is None else state
     saved = state.get("modules", {})
     problems = [f"module '{n}' is not in the checkpoint (it has {sorted(saved)})"
                 for n in modules if n not in saved]

@@ -64,7 +64,7 @@ def resolve_device(preference: str, local_rank: int = 0) -> torch.device:
     if not use_cuda:
         return torch.device("cpu")
     if not torch.cuda.is_available():
-        raise RuntimeError("train.device is 'cuda' but torch sees no CUDA device (this build: "
+        raise RuntimeError("engine.device is 'cuda' but torch sees no CUDA device (this build: "
                            f"torch {torch.__version__})")
     count = torch.cuda.device_count()
     if local_rank >= count:

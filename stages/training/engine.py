@@ -292,12 +292,16 @@ class Trainer:
         progress: show a tqdm bar (rank 0).
         train_name, val_name: names used in error messages when a dataset has no ``name`` /
             ``split`` attribute.
+        val_settings: what chooses the validation set beyond its length (e.g. the split and
+            subset settings), plain values; stored with the best score, whose value is only
+            comparable on the same set (a resume with other settings starts the best afresh).
     """
 
     def __init__(self, task: Task, cfg: TrainConfig, out_dir: str | os.PathLike, train_dataset,
                  val_dataset=None, *, resume: bool | str | os.PathLike = False,
                  logger: str | MetricLogger = "dvclive", collate_fn=None, progress: bool = True,
-                 train_name: str = "train", val_name: str = "val"):
+                 train_name: str = "train", val_name: str = "val",
+                 val_settings: Mapping[str, Any] | None = None):
         if not isinstance(cfg, TrainConfig):
             raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
         missing = [m for m in ("modules", "param_groups", "training_step", "frozen_modules",
@@ -319,6 +323,8 @@ class Trainer:
         self.last_path = self.ckpt_dir / "last.pt"
         self.best_path = self.ckpt_dir / "best.pt"
         self.train_dataset, self.val_dataset = train_dataset, val_dataset
+        self.validation_id = ({"images": len(val_dataset), **dict(val_settings or {})}
+                              if val_dataset is not None else None)
         self.resume, self.logger_spec = resume, logger
         self.collate_fn, self.progress = collate_fn, progress
         self.step = 0
@@ -605,7 +611,8 @@ class Trainer:
         old = self.best
         better = old is None or (value < old["value"] if mode == "min" else value > old["value"])
         if better:
-            self.best = {"metric": name, "mode": mode, "value": value, "step": step}
+            self.best = {"metric": name, "mode": mode, "value": value, "step": step,
+                         "validation": self.validation_id}
             save_checkpoint(self.best_path, {
                 "format": FORMAT, "kind": "best", "step": step,
                 "modules": {n: m.state_dict() for n, m in self.modules.items()},
@@ -627,6 +634,8 @@ class Trainer:
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None,
                 "ranks": rank_states, "log_window": self.window, "best": self.best,
                 "bad_steps_total": self.bad_total,
+                # what the summary of a resume that has no step left to run reports
+                "last_results": {"val_metrics": self.val_metrics, "losses": self.last_means},
                 "ema": self.ema.state_dict() if self.ema is not None else None,
                 "config": to_dict(self.cfg), "task": self.task.hparams(),
                 "world_size": self.info.world_size})
@@ -651,7 +660,9 @@ class Trainer:
         self.bad_streak = int(mine.get("bad_steps", 0))
         self.bad_total = int(state.get("bad_steps_total", 0))
         self.window = state.get("log_window") or {"sums": {}, "count": 0}
-        self.best = state.get("best")
+        self.best = self._restored_best(state.get("best"))
+        results = state.get("last_results") or {}
+        self.val_metrics, self.last_means = results.get("val_metrics"), dict(results.get("losses") or {})
         if self.ema is not None:
             if not state.get("ema"):
                 raise CheckpointError(f"cannot resume from {path}: it has no weight average (ema_decay "
@@ -660,12 +671,30 @@ class Trainer:
         log.info("resumed from %s at step %d", path, state["step"])
         return int(state["step"])
 
+    def _restored_best(self, saved: dict | None) -> dict | None:
+        """The best score to continue from: last.pt's, or best.pt's when that was written after
+        last.pt (a kill between the two saves; resume replays the same steps, so the record holds);
+        None when the validation set differs from the one the score was measured on."""
+        if saved is not None and saved.get("validation", self.validation_id) != self.validation_id:
+            log.warning("the validation set differs from the checkpoint's (%s, now %s): the best score "
+                        "%s=%.6g of step %d is not comparable and is dropped; %s is replaced at the next "
+                        "validation", saved.get("validation"), self.validation_id, saved["metric"],
+                        saved["value"], saved["step"], self.best_path)
+            return None
+        if self.best_path.is_file():
+            on_disk = load_checkpoint(self.best_path).get("best")
+            if (on_disk is not None and on_disk.get("validation", self.validation_id) == self.validation_id
+                    and (saved is None or on_disk["step"] > saved["step"])):
+                return on_disk
+        return saved
+
     # ------------------------------------------------------------------ the loop
 
     def fit(self) -> dict:
         """Train to ``cfg.max_steps``. Returns a summary: steps, start_step, resumed_from,
         epochs, bad_steps, last_losses (means over the last log window), val_metrics (last
-        validation), best ({metric, mode, value, step} or None), last_checkpoint,
+        validation; both restored from last.pt when a resume has no step left to run),
+        best ({metric, mode, value, step, validation} or None), last_checkpoint,
         best_checkpoint, world_size, device, amp."""
         info = dist_utils.init_distributed(self.cfg.device)
         det_prev = (torch.are_deterministic_algorithms_enabled(),
@@ -714,6 +743,9 @@ class Trainer:
         self.bad_streak, self.bad_total = 0, 0
         self.window: dict = {"sums": {}, "count": 0}
         self.best: dict | None = None
+        # the latest validation and logged loss means (restored on resume, for the summary)
+        self.val_metrics: dict[str, float] | None = None
+        self.last_means: dict[str, float] = {}
         self._calibration_batches: list | None = None
         self._val_cache: list | None = None  # see _validation_batches
         self._val_cache_fits = True
@@ -760,8 +792,6 @@ class Trainer:
 
         loader = build_loader(self.train_dataset, cfg, info.rank, info.world_size, start,
                               cfg.max_steps, self.collate_fn, pin_memory=self.device.type == "cuda")
-        val_metrics: dict[str, float] | None = None
-        last_means: dict[str, float] = {}
         bar = tqdm(total=cfg.max_steps, initial=start, disable=not (self.progress and info.is_main),
                    desc=f"train {self.out_dir.name}", dynamic_ncols=True)
         try:
@@ -785,22 +815,23 @@ class Trainer:
                     if self.bad_streak >= cfg.max_bad_steps:
                         raise NonFiniteLossError(
                             f"{what} at step {step}: {self.bad_streak} consecutive non-finite steps "
-                            f"(train.max_bad_steps={cfg.max_bad_steps}); the last good checkpoint "
+                            f"(engine.max_bad_steps={cfg.max_bad_steps}); the last good checkpoint "
                             f"{self.last_path} was left as it was")
                 final = done == cfg.max_steps
                 if done % cfg.log_every == 0 or final:
                     logs = self._lr_logs()
                     logs["train/bad_steps"] = float(self.bad_total)
                     if self.window["count"]:
-                        last_means = {k: s / self.window["count"] for k, s in self.window["sums"].items()}
-                        logs.update({f"train/{k}": v for k, v in last_means.items()})
-                        bar.set_postfix({k: f"{v:.4g}" for k, v in list(last_means.items())[:3]})
+                        self.last_means = {k: s / self.window["count"] for k, s in self.window["sums"].items()}
+                        logs.update({f"train/{k}": v for k, v in self.last_means.items()})
+                        bar.set_postfix({k: f"{v:.4g}" for k, v in list(self.last_means.items())[:3]})
                     self.window = {"sums": {}, "count": 0}
                     logger.log(logs, done)
                 if self.val_dataset is not None and ((cfg.val_every and done % cfg.val_every == 0) or final):
-                    val_metrics = self._validate(done)
-                    if val_metrics is not None:
-                        logger.log({f"val/{k}": v for k, v in val_metrics.items()}, done)
+                    metrics = self._validate(done)
+                    if metrics is not None:
+                        self.val_metrics = metrics
+                        logger.log({f"val/{k}": v for k, v in metrics.items()}, done)
                 if (done % cfg.ckpt_every == 0 and self.bad_streak == 0) or final:
                     self._save_last(done)
                 self.step = done
@@ -814,7 +845,7 @@ class Trainer:
             "steps": self.step, "start_step": start,
             "resumed_from": str(ckpt) if ckpt is not None else None,
             "epochs": self.step * cfg.batch_size * info.world_size / n,
-            "bad_steps": self.bad_total, "last_losses": last_means, "val_metrics": val_metrics,
+            "bad_steps": self.bad_total, "last_losses": self.last_means, "val_metrics": self.val_metrics,
             "best": self.best, "last_checkpoint": str(self.last_path),
             "best_checkpoint": str(self.best_path) if self.best is not None else None,
             "world_size": info.world_size, "device": str(self.device), "amp": cfg.amp,
