@@ -87,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if len(args.candidate) != len(args.baseline):
         parser.error(f"--candidate has {len(args.candidate)} runs and --baseline {len(args.baseline)}: pair them seed by seed")
+    for c, b in zip(args.candidate, args.baseline):  # before any scoring, where the runs are here
+        if (c / "config.json").is_file() and (b / "config.json").is_file() and run_seed(c) != run_seed(b):
+            parser.error(f"{c} (seed {run_seed(c)}) is paired with {b} (seed {run_seed(b)}): "
+                         "the k-th --candidate and --baseline must share a seed")
     cfg = build(EvaluateConfig, read_params(args.params).get("evaluate"), "evaluate")
 
     arms = {"candidate": args.candidate, "baseline": args.baseline}

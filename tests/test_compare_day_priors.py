@@ -54,6 +54,12 @@ def test_unpaired_arms_and_missing_checkpoints_are_named(compare, tmp_path, caps
     _write_scores(tmp_path / "swapped", "baseline", 0, offset=0.0, seed=1)
     with pytest.raises(SystemExit, match=r"must share a seed; run 0: candidate a seed 0, baseline b seed 1"):
         compare.main([str(tmp_path), str(tmp_path / "swapped"), "--candidate", "a", "--baseline", "b"])
+    for name, seed in (("s1", 1), ("s2", 2)):  # the runs' own configs, checked before scoring
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps({"engine": {"seed": seed}}))
+    with pytest.raises(SystemExit):
+        compare.main([str(tmp_path), str(tmp_path / "out"), "--candidate", str(tmp_path / "s1"), "--baseline", str(tmp_path / "s2")])
+    assert "(seed 1) is paired with" in capsys.readouterr().err
     run = tmp_path / "no_run"
     with pytest.raises(SystemExit, match=r"no_run/checkpoints/best\.pt does not exist"):
         compare.main([str(tmp_path), str(tmp_path / "out"), "--candidate", str(run), "--baseline", str(run)])

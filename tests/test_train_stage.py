@@ -11,7 +11,7 @@ from stages.config import build, deep_merge
 from stages.datasets.schema import SchemaError
 from stages.datasets.triplets import TripletDataset
 from stages.dag.generate import run as generate, smoke_config
-from stages.methods.config import TrainStageConfig
+from stages.methods.config import TrainStageConfig, validation_settings
 from stages.methods.monodepth2 import Monodepth2Task
 from stages.dag.train import engine_config, run, val_indices
 from stages.training import CheckpointError, load_checkpoint
@@ -71,6 +71,21 @@ def test_run_resumes_from_last(day_run, data, tmp_path):
     assert summary["resumed_from"].endswith("last.pt")
     assert summary["steps"] == 3 and summary["steps_this_run"] == 1
     assert load_checkpoint(copy / "checkpoints" / "last.pt")["step"] == 3
+
+
+def test_a_resume_on_other_validation_images_measures_the_best_afresh_and_a_finished_run_keeps_its_summary(
+        day_run, data, tmp_path):
+    out, first = day_run
+    import shutil
+    copy = tmp_path / "day"
+    shutil.copytree(out, copy)
+    again = run(cfg(DAY), data, copy, progress=False)  # no step left: the finished run's figures
+    assert again["steps_this_run"] == 0 and again["final_val"] == first["final_val"] is not None
+    assert again["best"] == first["best"] and first["best"]["validation"] == {"images": 2, **validation_settings(cfg(DAY))}
+    fewer_cfg = cfg(DAY, {"engine": {"max_steps": 3}, "data": {"max_val_images": 1}})
+    fewer = run(fewer_cfg, data, copy, progress=False)  # 2 images before, 1 now: not comparable
+    assert fewer["best"]["step"] == 3 and fewer["best"]["validation"] == {"images": 1, **validation_settings(fewer_cfg)}
+    assert load_checkpoint(copy / "checkpoints" / "best.pt")["step"] == 3
 
 
 def test_resume_with_other_loss_settings_is_refused(day_run, data, tmp_path):

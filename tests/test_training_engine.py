@@ -313,6 +313,20 @@ def test_a_best_checkpoint_written_after_last_pt_is_kept_on_resume(tmp_path):
     assert s["best"] == best["best"] and best["step"] == s["best"]["step"] == 6 and s["best"]["value"] == 1.0
 
 
+def test_a_resume_from_another_runs_last_pt_ignores_the_best_pt_in_out_dir(tmp_path):
+    # out_dir holds an unrelated run's best.pt (0.1 at step 6); resuming run A's last.pt (step 4)
+    # must not adopt it
+    val = ToyData(3, name="v")
+    Trainer(new_task(val_script=[1.0, 0.5, 0.1]), make_cfg(max_steps=6, val_every=2), tmp_path / "b", ToyData(), val,
+            logger="none", progress=False).fit()
+    Trainer(new_task(val_script=[1.0, 2.0]), make_cfg(max_steps=4, val_every=2), tmp_path / "a", ToyData(), val,
+            logger="none", progress=False).fit()
+    s = Trainer(new_task(val_script=[0.7, 0.6]), make_cfg(max_steps=8, val_every=2), tmp_path / "b", ToyData(), val,
+                resume=tmp_path / "a/checkpoints/last.pt", logger="none", progress=False).fit()
+    assert s["best"]["step"] == 8 and s["best"]["value"] == 0.6
+    assert load_checkpoint(tmp_path / "b/checkpoints/best.pt")["step"] == 8
+
+
 def test_a_resume_with_no_step_left_reports_the_finished_run(tmp_path):
     cfg = make_cfg(max_steps=4, val_every=2)
     done = Trainer(new_task(), cfg, tmp_path, ToyData(), ToyData(3, name="v"), logger="none", progress=False).fit()

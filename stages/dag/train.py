@@ -230,7 +230,8 @@ def run(cfg: TrainStageConfig, data_dir: str | os.PathLike, out_dir: str | os.Pa
     t0 = time.perf_counter()
     result = trainer.fit()
     wall = time.perf_counter() - t0
-    if val_ds is None:
+    main = result["rank"] == 0  # rank 0 alone validates and writes checkpoints (torchrun)
+    if val_ds is None and main:
         _write_best_from_last(out_dir)
     ran = result["steps"] - result["start_step"]
     samples = ran * eng.batch_size * result["world_size"]
@@ -263,5 +264,6 @@ def run(cfg: TrainStageConfig, data_dir: str | os.PathLike, out_dir: str | os.Pa
         "day_checkpoint": str(day_checkpoint) if day_checkpoint else None,
         "sie_checkpoint": str(sie_checkpoint) if sie_checkpoint else None,
     }
-    io.write_json(out_dir / "summary.json", summary)
+    if main:  # another rank's summary has no validation of its own
+        io.write_json(out_dir / "summary.json", summary)
     return summary

@@ -27,11 +27,12 @@ Decisions (documented because the release is silent or quirky here):
 * **Enhancement uses stage 1** (:func:`enhance`), as released, and is not detached, so depth
   losses reach Phi_E.
 * **Smoothness weights.** The weight exp(-diff^2 / (2 sigma^2)) is computed on the stage
-  input in [0, 1] multiplied by ``value_scale``. With the released sigma = 10 and
-  ``value_scale = 1`` (the default: SCI and the release both feed [0, 1] images, the release
-  through a YCbCr conversion that, on a 1-channel input, scrambles neighbouring pixels) every
-  weight lies in [exp(-1/200), 1] = [0.995, 1]: the released smoothness is in effect an
-  unweighted 24-neighbour total variation. ``value_scale = 255`` makes it genuinely
+  input multiplied by ``value_scale``. With the released sigma = 10 and ``value_scale = 1``
+  (the default: SCI and the release both feed [0, 1] images, the release through a YCbCr
+  conversion that, on a 1-channel input, scrambles neighbouring pixels) every weight lies in
+  [exp(-1/200), 1] = [0.995, 1] at stage 1 and above exp(-9/200) = 0.956 at later stages
+  (inputs in (-1, 2)): the released smoothness is in effect an unweighted 24-neighbour total
+  variation. ``value_scale = 255`` makes it genuinely
   edge-aware on 8-bit units (a 10-level step gets weight exp(-0.5)); that is an ablation, not
   the release.
 * The calibration network is not evaluated after the last stage (the release computes it

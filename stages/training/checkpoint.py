@@ -12,7 +12,10 @@ A training checkpoint (``checkpoints/last.pt``) is a dict readable with
     scaler        GradScaler state or None                ("last" only)
     ranks         [{"rng": ..., "extra": task.extra_state(), "bad_steps": int}, ...] per rank
     log_window    running sums of the losses since the last log ("last" only)
-    best          {"metric": name, "mode": "min"|"max", "value": float, "step": int} or None
+    last_results  {"val_metrics": latest validation or None, "losses": latest logged loss
+                  means} ("last" only; what a resume with no step left reports)
+    best          {"metric": name, "mode": "min"|"max", "value": float, "step": int,
+                  "validation": {"images": n, ...the Trainer's val_settings} or None} or None
     config        the TrainConfig as plain data
     task          the task's hparams() (compared on resume)
     world_size    number of processes that trained it

@@ -3,7 +3,7 @@ pretraining, STEPS).
 
 Interface::
 
-    cfg = build(TrainConfig, params["train_night"]["train"], "train_night.train")
+    cfg = build(TrainConfig, params["train_day"]["engine"], "train_day.engine")
     seed_everything(cfg.seed)                    # before building the networks
     task = MyTask(...)                           # a stages.training.task.TaskBase subclass
     trainer = Trainer(task, cfg, out_dir, train_dataset, val_dataset, resume=True)
@@ -33,7 +33,11 @@ and the best-so-far are restored, the data order is a function of the step (see
 that would change the trajectory (:attr:`TrainConfig.RESUME_KEYS`, plus ``max_steps`` under
 the cosine schedule), the task's ``hparams()``, module names and shapes, optimiser names and
 the world size must match; anything else (``max_steps``, cadence, ``device``,
-``num_workers``) may change.
+``num_workers``) may change. The best-so-far is only comparable on one validation set: it
+carries the set's size and the ``val_settings`` given, and a resume on another set drops it
+(best.pt is replaced at the next validation); a best.pt written after last.pt (a kill
+between the two saves) is kept with its record. A resume with no step left reports the
+finished run's last validation and loss means, stored in last.pt.
 
 Non-finite losses: the step is skipped and logged; after ``max_bad_steps`` consecutive
 skipped steps :class:`NonFiniteLossError` names the loss, its value and the step. No
@@ -660,7 +664,7 @@ class Trainer:
         self.bad_streak = int(mine.get("bad_steps", 0))
         self.bad_total = int(state.get("bad_steps_total", 0))
         self.window = state.get("log_window") or {"sums": {}, "count": 0}
-        self.best = self._restored_best(state.get("best"))
+        self.best = self._restored_best(state.get("best"), path)
         results = state.get("last_results") or {}
         self.val_metrics, self.last_means = results.get("val_metrics"), dict(results.get("losses") or {})
         if self.ema is not None:
@@ -671,20 +675,26 @@ class Trainer:
         log.info("resumed from %s at step %d", path, state["step"])
         return int(state["step"])
 
-    def _restored_best(self, saved: dict | None) -> dict | None:
-        """The best score to continue from: last.pt's, or best.pt's when that was written after
-        last.pt (a kill between the two saves; resume replays the same steps, so the record holds);
-        None when the validation set differs from the one the score was measured on."""
-        if saved is not None and saved.get("validation", self.validation_id) != self.validation_id:
+    def _restored_best(self, saved: dict | None, resumed_from: Path) -> dict | None:
+        """The best score to continue from.
+
+        last.pt's record, with two exceptions. It is dropped (None) when this run validates on
+        another set than the one it was measured on. It gives way to best.pt's record when this
+        run resumes its own last.pt and best.pt is later (a kill between the two saves), within
+        ``max_steps``, on the same set: the resumed run replays those steps (bit for bit on one
+        machine with deterministic kernels), so the record describes the weights in best.pt.
+        """
+        if (saved is not None and self.validation_id is not None
+                and saved.get("validation", self.validation_id) != self.validation_id):
             log.warning("the validation set differs from the checkpoint's (%s, now %s): the best score "
                         "%s=%.6g of step %d is not comparable and is dropped; %s is replaced at the next "
-                        "validation", saved.get("validation"), self.validation_id, saved["metric"],
-                        saved["value"], saved["step"], self.best_path)
+                        "validation (and kept as it is if none follows)", saved.get("validation"),
+                        self.validation_id, saved["metric"], saved["value"], saved["step"], self.best_path)
             return None
-        if self.best_path.is_file():
+        if resumed_from.resolve() == self.last_path.resolve() and self.best_path.is_file():
             on_disk = load_checkpoint(self.best_path).get("best")
             if (on_disk is not None and on_disk.get("validation", self.validation_id) == self.validation_id
-                    and (saved is None or on_disk["step"] > saved["step"])):
+                    and (saved is None or on_disk["step"] > saved["step"]) and on_disk["step"] <= self.cfg.max_steps):
                 return on_disk
         return saved
 
@@ -695,7 +705,8 @@ class Trainer:
         epochs, bad_steps, last_losses (means over the last log window), val_metrics (last
         validation; both restored from last.pt when a resume has no step left to run),
         best ({metric, mode, value, step, validation} or None), last_checkpoint,
-        best_checkpoint, world_size, device, amp."""
+        best_checkpoint, world_size, rank (this process's; only rank 0 validates, so only its
+        val_metrics and best are the run's), device, amp."""
         info = dist_utils.init_distributed(self.cfg.device)
         det_prev = (torch.are_deterministic_algorithms_enabled(),
                     torch.is_deterministic_algorithms_warn_only_enabled(),
@@ -848,5 +859,5 @@ class Trainer:
             "bad_steps": self.bad_total, "last_losses": self.last_means, "val_metrics": self.val_metrics,
             "best": self.best, "last_checkpoint": str(self.last_path),
             "best_checkpoint": str(self.best_path) if self.best is not None else None,
-            "world_size": info.world_size, "device": str(self.device), "amp": cfg.amp,
+            "world_size": info.world_size, "rank": info.rank, "device": str(self.device), "amp": cfg.amp,
         }
