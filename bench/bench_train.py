@@ -322,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any key of every variant's stage config, dotted, e.g. sie.train_frames=all")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one extra step each)")
+    parser.add_argument("--matmul-size", type=int, default=2048, metavar="N",
+                        help="side of the square matmul timed as this run's baseline (default 2048; the tests "
+                             "pass a tiny one, since an emulated bf16 matmul of 2048^2 takes minutes)")
     parser.add_argument("--amp-pair", action="store_true",
                         help="also time every variant with engine.amp=true (bfloat16 autocast on the CPU) in "
                              "the same run, and measure the bf16 matmul baseline beside the fp32 one")
@@ -337,9 +340,12 @@ def main(argv: list[str] | None = None) -> int:
         print("  --amp-pair skipped: this CPU has no native bfloat16 (AVX512-BF16 or AMX), and the engine "
               "refuses engine.amp there (oneDNN would emulate it)", flush=True)
         args.amp_pair = False
-    peak_before = matmul_gflops()
-    bf16_before = matmul_gflops(dtype=torch.bfloat16) if args.amp_pair and args.device != "cuda" else 0.0
-    print(f"  fp32 matmul 2048^2 before: {peak_before:.0f} GFLOP/s"
+    if args.matmul_size < 1:
+        parser.error(f"--matmul-size must be positive, got {args.matmul_size}")
+    side = args.matmul_size
+    peak_before = matmul_gflops(side)
+    bf16_before = matmul_gflops(side, dtype=torch.bfloat16) if args.amp_pair and args.device != "cuda" else 0.0
+    print(f"  fp32 matmul {side}^2 before: {peak_before:.0f} GFLOP/s"
           + (f"; bf16 {bf16_before:.0f}" if bf16_before else ""), flush=True)
     rows = []
     configs = {variant: variant_config(params, variant, args) for variant in args.variants.split(",")}
@@ -367,9 +373,9 @@ def main(argv: list[str] | None = None) -> int:
                 if args.op_profile:
                     print(f"\n--- torch.profiler, {variant}{label}: one step, top {args.op_profile} ops by self CPU")
                     print(op_profile(run_cfg, args.op_profile, compiled=label == COMPILED_LABEL), flush=True)
-    peak_after = matmul_gflops()
+    peak_after = matmul_gflops(side)
     peak = (peak_before + peak_after) / 2
-    bf16_peak = (bf16_before + matmul_gflops(dtype=torch.bfloat16)) / 2 if bf16_before else 0.0
+    bf16_peak = (bf16_before + matmul_gflops(side, dtype=torch.bfloat16)) / 2 if bf16_before else 0.0
     base = next((t for v, _, t, _ in rows if v == "md2"), rows[0][2])
     c0 = rows[0][1]
     device = torch.cuda.get_device_name() if args.device == "cuda" else f"CPU, {args.threads} threads"

@@ -12,7 +12,10 @@ sys.path.insert(0, str(ROOT / "bench"))
 import bench_before_after  # noqa: E402
 import bench_train  # noqa: E402
 
-TINY = ["--threads", "1", "--steps", "1", "--warmup", "0", "--batch", "1", "--height", "64", "--width", "64"]
+# the matmul baseline at 64^2 too: the bf16 test forces the emulated path on CPUs without native
+# bf16, where a 2048^2 bf16 matmul takes minutes, so no test's cost depends on the instruction set
+TINY = ["--threads", "1", "--steps", "1", "--warmup", "0", "--batch", "1", "--height", "64", "--width", "64",
+        "--matmul-size", "64"]
 
 
 def test_before_times_the_pre_batching_objective_beside_the_batched_one(capsys):
