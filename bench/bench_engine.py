@@ -100,14 +100,14 @@ def engine(data: Dataset, steps: int, batch: int) -> float:
     return clock.per_step()
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--height", type=int, default=64)
     ap.add_argument("--width", type=int, default=192)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     data = Frames(4 * a.batch, a.height, a.width)
     b1 = bare(data, a.steps, a.batch)
@@ -120,4 +120,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from stages.config import run_cli
+
+    raise SystemExit(run_cli(main))

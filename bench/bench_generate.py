@@ -58,13 +58,13 @@ def render_rate(cfg: GenerateConfig, condition: str, look: str, with_day: bool, 
     return float(np.median(times)), float(np.median(base))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", choices=("smoke", "default"), default="default")
     parser.add_argument("--frames", type=int, default=30, help="frames per rate measurement")
     parser.add_argument("--skip-run", action="store_true", help="only measure render rates")
     parser.add_argument("--workers", type=int, default=None, help="override generate.workers for the run")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     overrides = dict(SMOKE) if args.profile == "smoke" else {}
     if args.workers is not None:
@@ -103,4 +103,6 @@ def _cpu_seconds() -> float:
 
 
 if __name__ == "__main__":
-    main()
+    from stages.config import run_cli
+
+    raise SystemExit(run_cli(main))

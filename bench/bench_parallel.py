@@ -136,4 +136,6 @@ def machine_matmul(threads: int) -> float:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from stages.config import run_cli
+
+    raise SystemExit(run_cli(main))

@@ -33,7 +33,7 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 import yaml
 
@@ -51,6 +51,33 @@ class InputError(Exception):
 
 class ConfigError(InputError, ValueError):
     """A parameter is unknown, of the wrong type, or out of range. The message names it."""
+
+
+# OS errors that a command line meets on a path its user gave (a missing dataset folder, a file
+# where a folder is expected): their message names the path, so they end in one line too.
+USER_PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+
+
+def run_cli(main: Callable[..., int | None], argv: Sequence[str] | None = None, prog: str | None = None) -> int:
+    """Run a command line's ``main(argv)`` so that a user error ends in one line, not a traceback.
+
+    An :class:`InputError` (bad config, bad dataset, refused checkpoint) or an OS error on a
+    path prints ``<prog>: error: <message>`` on stderr and returns 2; anything else is a bug and
+    keeps its traceback. ``main``'s own return value (None counts as 0) is returned otherwise.
+    Every entry point of the project ends ``raise SystemExit(run_cli(main))``."""
+    import sys
+
+    name = prog or Path(sys.argv[0]).name
+    try:
+        code = main(argv) if argv is not None else main()
+    except InputError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    except USER_PATH_ERRORS as exc:
+        print(f"{name}: error: {exc.strerror or exc}: {exc.filename}" if exc.filename else f"{name}: error: {exc}",
+              file=sys.stderr)
+        return 2
+    return 0 if code is None else int(code)
 
 
 def _type_name(tp: Any) -> str:

@@ -22,7 +22,7 @@ def test_an_upward_edge_is_caught():
 
 
 def test_the_command_prints_no_upward_edge_and_the_tables(capsys):
-    assert architecture.main() == 0
+    assert architecture.main([]) == 0
     out = capsys.readouterr().out
     assert "upward edges: 0 (none)" in out
     for stage in ("generate", "train_day", "pretrain_sie", "train_night", "evaluate", "report"):

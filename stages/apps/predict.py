@@ -531,7 +531,7 @@ def _parser() -> argparse.ArgumentParser:
         if "type" not in cli:
             kinds = [t for t in typing.get_args(hints[f.name]) if t is not type(None)] or [hints[f.name]]
             cli["type"] = kinds[0] if kinds[0] in (int, float, str) else str
-        p.add_argument(flag, dest=f.name, default=None, help=f.metadata["help"], **cli)
+        p.add_argument(flag, dest=f.name, default=None, help=f.metadata["help"].replace("%", "%%"), **cli)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -549,5 +549,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``nightsteps-predict`` console script: :func:`main` with every user error in one line."""
+    from stages.config import run_cli
+
+    return run_cli(main, prog="nightsteps-predict")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(cli())

@@ -25,11 +25,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stages.config import InputError
+
 CARLA_FAR_M = 1000.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-class CarlaEpeError(ValueError):
+class CarlaEpeError(InputError, ValueError):
     """A CARLA-EPE file is missing or in an unexpected format; the message names it."""
 
 

@@ -35,13 +35,14 @@ from typing import Iterable, Literal, Sequence
 import numpy as np
 
 from stages import io
+from stages.config import InputError
 
 SCHEMA_VERSION = 1
 SPLITS = ("day_train", "night_train", "night_val", "night_test", "day_test")
 OPTIONAL_LAYERS = ("depth", "lidar", "regions", "moving", "day_rgb")
 
 
-class SchemaError(ValueError):
+class SchemaError(InputError, ValueError):
     """A dataset on disk does not follow the schema; the message names the file."""
 
 

@@ -25,6 +25,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from stages.config import InputError
 from stages.io import load_torch
 
 Activation = Literal["leaky_relu", "relu"]
@@ -196,7 +197,7 @@ class ResNetEncoder(nn.Module):
         return [f0, f1, f2, f3, f4]
 
 
-class WeightLoadError(ValueError):
+class WeightLoadError(InputError, ValueError):
     """A weight file is missing, unreadable or does not fit the model; the message names the
     file and the key."""
 

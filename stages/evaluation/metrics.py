@@ -26,7 +26,7 @@ from typing import Literal, Mapping, Sequence
 import cv2
 import numpy as np
 
-from stages.config import ConfigError
+from stages.config import ConfigError, InputError
 from stages.imaging import REGION_NAMES
 
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -35,7 +35,7 @@ METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 
 
-class EvaluationError(ValueError):
+class EvaluationError(InputError, ValueError):
     """An image cannot be scored (no valid GT pixels, a bad prediction); the message names it."""
 
 

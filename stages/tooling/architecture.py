@@ -125,6 +125,9 @@ def method_table() -> list[tuple[str, str, bool]]:
 def main(argv: list[str] | None = None) -> int:
     """Print the layers, the upward import edges, the stage table and the method table;
     exit status 1 when an upward edge exists."""
+    import argparse
+
+    argparse.ArgumentParser(prog="python -m stages.tooling.architecture", description=main.__doc__).parse_args(argv)
     print("layers (lowest first):")
     for level, (name, units) in enumerate(LAYERS):
         print(f"  {level} {name}: {', '.join(units)}")
@@ -147,4 +150,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from stages.config import run_cli
+
+    raise SystemExit(run_cli(main))

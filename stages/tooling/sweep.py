@@ -29,12 +29,13 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from stages.config import InputError
 from stages.tooling.repro import dvc_executable
 
 SHOW = ["exp", "show", "--md", "--only-changed", "--drop", ".*/"]
 
 
-class SweepError(ValueError):
+class SweepError(InputError, ValueError):
     """A ``-S`` value that DVC's override syntax does not accept; the message names it."""
 
 
@@ -113,4 +114,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from stages.config import run_cli
+
+    raise SystemExit(run_cli(main))
