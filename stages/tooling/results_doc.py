@@ -32,6 +32,7 @@ from stages.io import read_json, write_text
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS_DOC = REPO / "docs" / "results.md"
+README = REPO / "README.md"
 ABLATION_REPORT = REPO / "docs" / "ablation_results.md"
 METRICS = REPO / "metrics" / "synthnight.json"
 ENHANCEMENT = REPO / "metrics" / "enhancement_synthnight.json"
@@ -49,7 +50,7 @@ TABLE1_ROWS = (
     ("rnw", "RNW"),
     ("steps", "STEPS"),
 )
-PAPER_TABLE1 = {"rnw": "RNW", "steps": "STEPS"}  # rows the paper reports too
+PAPER_TABLE1 = {"md2": "Monodepth2", "rnw": "RNW", "steps": "STEPS"}  # rows the paper reports too
 DIFFERENCES = (
     ("md2 - oracle_md2", "the night penalty"),
     ("day_night_bn - day", "BatchNorm statistics alone"),
@@ -202,17 +203,69 @@ def render_blocks(metrics: Mapping, enhancement: Mapping, ablation: Mapping, pap
         result = night[name]
         rows.append([f"`{name}`", f"{result['psnr']:.2f}", _f(result["ssim"]), f"{result['dark_lift']:.2f}", _f(result["under"])])
     enhancement_table = markdown_table(["Enhancer", "PSNR (dB)", "SSIM", "dark lift (x)", "under-exposed share"], rows)
-    return {"table1": table1, "differences": differences, "table2": table2, "enhancement": enhancement_table}
+    blocks = {"table1": table1, "differences": differences, "table2": table2, "enhancement": enhancement_table}
+    blocks.update(_readme_blocks(dense, night, ablation, paper))
+    return blocks
 
 
-def fill_blocks(text: str, blocks: Mapping[str, str], source: str = "docs/results.md") -> str:
+def _readme_blocks(dense: Mapping, enhancement: Mapping, ablation: Mapping, paper: Mapping) -> dict[str, str]:
+    """README's compact tables and the one-sentence findings, from the same numbers."""
+    paper_nuscenes = paper["table1"]["nuscenes"]
+    rows = []
+    for name, label in TABLE1_ROWS:
+        paper_row = paper_nuscenes.get(PAPER_TABLE1.get(name, ""), {})
+        rows.append([label, f"{_f(dense[name]['abs_rel'])} ± {_f(dense[name]['abs_rel_std'])}",
+                     _f(paper_row["abs_rel"]) if paper_row else "-"])
+    table1 = markdown_table(["Method", "AbsRel", "paper, nuScenes-night"], rows)
+
+    diffs = ablation["differences"]
+    penalty = diffs["md2 - oracle_md2"]
+    against_md2 = [diffs[f"{m} - md2"] for m in ("he", "rnw", "steps")]
+    best_paired = max(-d["low"] for d in against_md2)
+    best_t = max(-d["t_low"] for d in against_md2)
+    gain = dense["day"]["abs_rel"] - dense["md2"]["abs_rel"]
+    bn_share = (dense["day"]["abs_rel"] - dense["day_night_bn"]["abs_rel"]) / gain
+    lifts = [enhancement[f"sie seed {s}"]["dark_lift"] for s in (1024, 1, 2)]
+    findings = "\n".join([
+        f"- **The night matters**: Monodepth2 scores {_f(dense['md2']['abs_rel'])} on night frames against "
+        f"{_f(dense['oracle_md2']['abs_rel'])} for the same recipe on the matched day views, "
+        f"{_f(penalty['mean'], True)} {_interval_cell(penalty['low'], penalty['high'])} (paired bootstrap).",
+        f"- **No night method is better than Monodepth2 by more than {best_paired:.3f} AbsRel** (paired "
+        f"bootstrap; {best_t:.3f} by the t interval over the seeds): HE, RNW and STEPS are within noise of it.",
+        f"- **Most of what night training gains needs no training**: BatchNorm statistics re-estimated on "
+        f"night frames (`day_night_bn`) give {bn_share:.0%} of Monodepth2's gain over the day prior.",
+        f"- **The SIE enhances without helping depth**: it lifts the dark pixels {min(lifts):.1f} to "
+        f"{max(lifts):.1f} times (HE {enhancement['he']['dark_lift']:.1f} times), and STEPS is no better "
+        f"than Monodepth2.",
+    ]) + "\n"
+
+    rows, denoise = [], None
+    paper_ablation = paper["table2"]["nuscenes"]
+    for step in ablation["table2"]:
+        change = (f"{_f(step['change'], True)} {_interval_cell(step['low'], step['high'])}" if "change" in step else "-")
+        rows.append([step["step"], f"{_f(step['abs_rel'])} ± {_f(step['abs_rel_std'])}", change,
+                     _f(paper_ablation[step["step"]]) if step["step"] in paper_ablation else "-"])
+        if step["variant"] == "steps_denoise":
+            denoise = step
+    table2 = markdown_table(["Step", "AbsRel", "change to the row above [paired 95%]", "paper, nuScenes"], rows)
+    others = [s for s in ablation["table2"] if "change" in s and s is not denoise]
+    widest = max(max(abs(s["low"]), abs(s["high"])) for s in others)
+    verdict = (f"Only the denoiser's step is a finding: it makes the depth worse by {_f(denoise['change'])} "
+               f"{_interval_cell(denoise['low'], denoise['high'])}, excluded from zero by both intervals. "
+               f"No other step has an effect larger than {widest:.3f} by its paired interval.\n")
+    return {"readme_table1": table1, "readme_findings": findings, "readme_table2": table2, "readme_table2_finding": verdict}
+
+
+def fill_blocks(text: str, blocks: Mapping[str, str], source: str) -> str:
     """``text`` with the body of every ``<!-- results_doc:NAME -->`` block replaced by
-    ``blocks[NAME]``; a block in ``text`` without a rendering, or a rendering without a block,
-    is an error naming it."""
+    ``blocks[NAME]``; a block without a rendering or without its closing marker is an error
+    naming it and ``source``."""
     found = set(re.findall(r"<!-- results_doc:(\w+) -->", text))
-    if found != set(blocks):
-        raise ValueError(f"{source}: generated blocks {sorted(found)} but renderings for {sorted(blocks)}")
-    for name, body in blocks.items():
+    unknown = sorted(found - set(blocks))
+    if unknown:
+        raise ValueError(f"{source}: generated blocks {unknown} have no rendering (known: {sorted(blocks)})")
+    for name in sorted(found):
+        body = blocks[name]
         pattern = re.compile(rf"(<!-- results_doc:{name} -->\n).*?(<!-- /results_doc:{name} -->)", re.S)
         if pattern.search(text) is None:
             raise ValueError(f"{source}: block {name!r} has no closing <!-- /results_doc:{name} -->")
@@ -225,7 +278,7 @@ def expected_files() -> dict[Path, str]:
     ablation = extract_ablation_metrics(ABLATION_REPORT.read_text())
     blocks = render_blocks(read_json(METRICS), read_json(ENHANCEMENT), ablation, read_json(PAPER))
     return {ABLATION_METRICS: json.dumps(ablation, indent=2) + "\n",
-            RESULTS_DOC: fill_blocks(RESULTS_DOC.read_text(), blocks)}
+            **{doc: fill_blocks(doc.read_text(), blocks, str(doc.relative_to(REPO))) for doc in (RESULTS_DOC, README)}}
 
 
 def main(argv: list[str] | None = None) -> int:
