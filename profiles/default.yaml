@@ -141,7 +141,7 @@ train_common:
     pose_imagenet_weights: ''
     # the untrained depth net's prediction, consistent with that initial motion: SynthNight's
     # median depth is ~13 m for ~0.85 m of motion per frame (ratio ~15), so 0.1 m <-> 1.5 m. The
-    # released sigmoid(0) start (0.2 m) collapses to the far end of the range (docs/diagnostics.md)
+    # released sigmoid(0) start (0.2 m) collapses to the far end of the range (docs/findings.md#the-day-prior-and-its-bounds)
     init_depth: 1.5
     disc_width: 0.5
     pool_size: 50
@@ -152,12 +152,12 @@ train_common:
   # full-size upsampling; 0.8x the step time. Three seeds of train_day against `full`: day_test
   # AbsRel 0.322 -> 0.266 [-0.081, -0.033], the day views of night_test and night_val not
   # significantly changed; the pixel-centre K (per_scale) and the stride-grid frames
-  # (per_scale_grid) did not pass (docs/diagnostics.md section 7). The paper profiles keep `full`.
+  # (per_scale_grid) did not pass (docs/findings.md#the-day-prior-and-its-bounds). The paper profiles keep `full`.
   # feature_metric > 0 adds FeatDepth's feature-metric term (stages/depth/feature_metric.py; a
   # feature net trained beside the depth net, or a feature_net run's used frozen through
   # feature_net_weights). At 0.01 (chosen over 0.1 on night_val's day views) neither form passed
   # section 7's rule on three day-prior seeds (day_test +0.023 n.s., frozen +0.030 [+0.006,
-  # +0.059]; docs/diagnostics.md section 27), so it is off.
+  # +0.059]; docs/findings.md#the-day-prior-and-its-bounds), so it is off.
   loss: {ssim_alpha: 0.85, smoothness: 0.001, gan_weight: 0.0004, sie_weight: 0.15, mask_a: 0.1, mask_b: 0.9, mask_p: 5.0,
     mask_q: 5.0, static_quantile: 0.2, static_momentum: 0.98, automask: true, photometric_resolution: per_scale_sfm,
     mask_lb_floor: 0.92, mh_low: 20.0, mh_high: 200.0, static_mask: false, smoothness_order: 1,
@@ -166,13 +166,13 @@ train_common:
   data:
     height: 64
     width: 192
-    # two more sources (-2, +2) made the day prior worse on three seeds (docs/diagnostics.md section 20)
+    # two more sources (-2, +2) made the day prior worse on three seeds (docs/findings.md#the-day-prior-and-its-bounds)
     frame_ids: [0, -1, 1]
     # augment (flip + colour jitter) for the day prior: -0.021 [-0.040, +0.004] on day_test over six
-    # seeds, not significant; the protocol of its next test is in docs/diagnostics.md section 20
+    # seeds, not significant; the protocol of its next test is in docs/findings.md#the-day-prior-and-its-bounds
     augment: false
     # 0 = every night_val frame (100): best.pt of a night run is picked on all of them, not on 24,
-    # whose noise was as large as the differences between methods (docs/diagnostics.md section 11)
+    # whose noise was as large as the differences between methods (docs/findings.md#the-sie)
     max_val_images: 0
     train_split: night_train
     train_views: frames
@@ -183,7 +183,7 @@ train_common:
   enhancement: {he_mode: luma, clahe_clip_limit: 2.0, clahe_grid: 8, mcie_clip_ratio: 0.004}
   # train_frames target: stages 2-3 and the SIE loss on frame 0 only. init_offset and
   # smooth_value_scale: the SIE starts near its input and its smoothness follows the image's edges,
-  # so that its illumination tracks the input instead of saturating at 1 (docs/diagnostics.md;
+  # so that its illumination tracks the input instead of saturating at 1 (docs/findings.md#the-sie;
   # the paper profiles keep the released 0.5 and 1). illumination_channels 3 (SCI's width; the
   # released grayscale SIE has 1): Phi_E's one first-layer ReLU closed on all but 0.4-8% of the
   # pixels in 3 of 8 pretraining seeds, leaving x = I + const (section 26; the paper profiles keep 1)
@@ -196,7 +196,7 @@ train_common:
   # every trained stage ends with a tenfold lr decay (Monodepth2's schedule shape: x0.1 for the last
   # quarter) holding at least two validations, so that its last validations measure a settled net
   # rather than one noisy iterate: at a constant lr the night runs' validation AbsRel moved by 2-23%
-  # (median 7%) between checkpoints 40 steps apart (docs/diagnostics.md section 14). Night runs: 160
+  # (median 7%) between checkpoints 40 steps apart (docs/findings.md#the-night-penalty). Night runs: 160
   # steps, x0.1 at 120; the day prior x0.1 at 400 of 500 (its first 400 steps as before).
   # ema_decay 0: an average of the weights (0.99) left the day prior where it was (section 19) and
   # made RNW's night runs worse on night_test while flattening their curves (section 20).
@@ -213,7 +213,7 @@ train_day:
   init: scratch
   # selected on the matched *day* renderings of night_val: a day model chosen on day views;
   # on all 100 of them (not 24): its curve is noisy, and the night runs of its seed start
-  # from the step it selects (docs/diagnostics.md section 9)
+  # from the step it selects (docs/findings.md#seeds-and-intervals)
   data: {train_split: day_train, val_split: night_val, val_views: day_matched, day_split: '', max_val_images: 0}
   engine:
     lr: 0.0005
@@ -228,7 +228,7 @@ pretrain_sie:
   data: {train_split: night_train, val_split: night_val}
   sie: {lr: 0.001}  # the SIE's own group; 1e-4 (as released) barely moves it in a CPU budget
   # 800 steps: the validation loss flattens by step 650-800, and was still falling at 200
-  # (docs/diagnostics.md section 12); x0.1 from step 600 (the common schedule shape above)
+  # (docs/findings.md#the-day-prior-and-its-bounds); x0.1 from step 600 (the common schedule shape above)
   engine: {batch_size: 8, max_steps: 800, val_every: 50, ckpt_every: 50, schedule: step, step_at: [600], gamma: 0.1}
 train_denoiser:
   method: denoiser
@@ -236,7 +236,7 @@ train_denoiser:
   engine: {batch_size: 4, max_steps: 200, val_every: 50, step_at: [150]}
 train_night:
   md2: {method: md2}
-  # the oracle row (docs/diagnostics.md section 15): md2's night run (same day-prior start, steps,
+  # the oracle row (docs/findings.md#the-night-penalty): md2's night run (same day-prior start, steps,
   # schedule and seed) on the matched day renderings of the night training frames, validated and
   # scored on the day renderings of night_val / night_test: the same budget, the night taken away
   oracle_md2:

@@ -15,12 +15,12 @@ AbsRel difference (candidate - baseline) with its 95% interval over images and s
 Scores are written to ``<out>/<arm>/<row>/run<k>/`` (``per_image.json``, ``metrics.json``) and
 reused when they are already there, so an interrupted comparison resumes and a second
 candidate against the same baseline scores only the candidate (use another ``<out>`` after
-retraining a run in place). The decision rule of docs/diagnostics.md section 7 reads off the
+retraining a run in place). The decision rule of docs/findings.md#the-day-prior-and-its-bounds reads off the
 printed table: adopt when day_test improves with an interval that excludes zero and the day
 views of night_test are not significantly worse.
 
 Any training output folder works, not only train_day's: for two arms of a night method (e.g.
-``train_night --variant rnw`` with and without an option, docs/diagnostics.md section 20) the
+``train_night --variant rnw`` with and without an option, docs/findings.md#the-day-prior-and-its-bounds) the
 last row, night_test's night frames, is the night method's own test.
 """
 from __future__ import annotations

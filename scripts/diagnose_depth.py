@@ -1,5 +1,5 @@
 """Where a trained depth net's error sits, and what the photometric loss says there
-(docs/diagnostics.md section 7).
+(docs/findings.md#the-day-prior-and-its-bounds).
 
     .venv/bin/python scripts/diagnose_depth.py errors artifacts/train_day/seed1024 data/synthnight
     .venv/bin/python scripts/diagnose_depth.py landscape artifacts/train_day/seed1024 data/synthnight
@@ -30,7 +30,7 @@ and the AbsRel error map, and the mean M_uc weight per exposure region over the 
 the true poses (and, with ``--features <run>``, FeatDepth's feature-metric term with that run's
 feature net), for the GT depth and for each checkpoint's median-scaled depth, on every 20th
 triplet of day_train at the checkpoint's training size: which depth map the objective prefers
-(docs/diagnostics.md section 12); then scale 0's per-pixel minimum error (the two warped sources
+(docs/findings.md#the-day-prior-and-its-bounds); then scale 0's per-pixel minimum error (the two warped sources
 and the identity automask) averaged by GT region (the depth bins of ``errors``, the pixels
 beyond the cap, the sky): where each map wins or loses it (section 22). ``errors --split
 day_train`` scores a run on the frames it trained on: fit against generalisation (section 22).
@@ -44,7 +44,7 @@ training frames, over the 16 x 4 fixed batches the md2 night run of its seed cal
 (precise BN, no weight changed: AdaBN, Li et al. 2016); with ``--compare`` (a score folder per
 seed, e.g. artifacts/scores/synthnight/md2/seed1024 ...) a paired bootstrap of each against the
 night runs: how much of what night training buys is its BatchNorm statistics
-(docs/diagnostics.md section 24). The DAG scores the same statistics as the report's row
+(docs/findings.md#the-night-penalty). The DAG scores the same statistics as the report's row
 ``day_night_bn`` (stage score_day, with the fused inference net: equal up to float rounding).
 
     .venv/bin/python scripts/diagnose_depth.py night_statistics artifacts/train_day/seed1024 data/synthnight \
@@ -52,8 +52,7 @@ night runs: how much of what night training buys is its BatchNorm statistics
         --compare artifacts/scores/synthnight/md2/seed{1024,1,2}
 
 ``features``: for a run trained with FeatDepth's feature-metric term (``loss.feature_metric`` > 0)
-or a ``feature_net`` pretraining run, what its feature net learned (docs/diagnostics.md section
-27): a figure (``--out``) of a few frames with the feature net's reconstruction, its first
+or a ``feature_net`` pretraining run, what its feature net learned (docs/findings.md#the-day-prior-and-its-bounds): a figure (``--out``) of a few frames with the feature net's reconstruction, its first
 feature map (the level the loss warps, unit-scaled per channel as the loss sees a batch of that
 one frame) as its first three principal components in RGB, and that map's gradient magnitude
 beside the image's; and, over the split, the mean gradient

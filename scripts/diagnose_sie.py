@@ -1,6 +1,6 @@
 """How an SIE checkpoint behaves with BatchNorm's running statistics (eval mode, what inference
 and, before session 12, the SIE's validation used) against each batch's own statistics (what
-training uses); docs/diagnostics.md section 12.
+training uses); docs/findings.md#the-day-prior-and-its-bounds.
 
     .venv/bin/python scripts/diagnose_sie.py artifacts/pretrain_sie/seed2 data/synthnight
     .venv/bin/python scripts/diagnose_sie.py artifacts/train_night/steps/seed2 data/synthnight --checkpoint best
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
               f"mean |difference| {(x_eval - x_batch).abs().mean():.3f}; enhanced mean eval "
               f"{enhance(gray, x_eval).mean():.3f}, batch {enhance(gray, x_batch).mean():.3f}")
         print(f"  night_test: Phi_E's first ReLU open on {float(sie.illumination_net.active_share(gray)):.1%} "
-              f"of the pixels (active_share; near 0 = dead, x = I + const: docs/diagnostics.md section 26)")
+              f"of the pixels (active_share; near 0 = dead, x = I + const: docs/findings.md#the-sie)")
     return 0
 
 

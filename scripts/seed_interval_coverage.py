@@ -22,7 +22,7 @@ is small beside the images' sampling error, and the bootstrap covers less where 
     .venv/bin/python scripts/seed_interval_coverage.py artifacts/metrics/synthnight steps rnw
     .venv/bin/python scripts/seed_interval_coverage.py artifacts/metrics/synthnight steps rnw --seeds 6
 
-(after ``make repro``; docs/diagnostics.md section 21 has the figures.)
+(after ``make repro``; docs/findings.md#seeds-and-intervals has the figures.)
 """
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
 """scripts/diagnose_sie.py: the SIE of a pretrain_sie run and the joint SIE inside a STEPS
-night run's checkpoint, including the open share of Phi_E's first ReLU (docs/diagnostics.md
-section 26)."""
+night run's checkpoint, including the open share of Phi_E's first ReLU (docs/findings.md#the-sie)."""
 import pytest
 import torch
 

@@ -111,7 +111,7 @@ def test_paper_nuscenes_is_the_release_nuscenes_config():
     assert steps.input_enhancement == "none"  # choice: no MCIE after the SIE (trained and tested on I')
     assert steps.sie.train_frames == "target"
     # the released grayscale Phi_E is one channel wide; the default profile's is 3 (SCI's width,
-    # docs/diagnostics.md section 26), which the paper profiles must not inherit
+    # docs/findings.md#the-sie), which the paper profiles must not inherit
     assert steps.sie.illumination_channels == 1 and _cfg("paper_robotcar", "steps").sie.illumination_channels == 1
     assert _cfg("default", "steps").sie.illumination_channels == 3
     for variant in ("md2", "rnw", "steps", "steps_separate"):

@@ -447,7 +447,7 @@ def test_init_offset_starts_the_illumination_at_input_plus_offset():
 
 def test_active_share_detects_a_dead_illumination_net():
     # a closed first ReLU everywhere leaves Phi_E(I) = I + const (the seed-1024 failure of
-    # docs/diagnostics.md section 26); one open channel among three is enough to count
+    # docs/findings.md#the-sie); one open channel among three is enough to count
     sie = SIE(SIEConfig(illumination_channels=3))
     net = sie.illumination_net
     gray = torch.rand(2, 1, 16, 24) * 0.3

@@ -70,7 +70,7 @@ day views too (kind "oracle"): the attainable ceiling of a night method of the s
 the same frames with the night taken away. The row ``day_night_bn`` (kind "prior") is the day
 prior on the night frames with its depth net's BatchNorm statistics re-estimated on the night
 training frames and no weight changed (AdaBN): the floor a night method starts from, the part of
-its gain over ``day`` that needs no training (docs/diagnostics.md section 24).
+its gain over ``day`` that needs no training (docs/findings.md#the-night-penalty).
 
 Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
 ``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see

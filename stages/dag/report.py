@@ -157,7 +157,7 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
            f"{100 * curves.FLAT_TOLERANCE:g}%. The day prior is selected on its validation split, every night "
            "run on night_val. With `engine.bn_recalibration_batches` above 0 (the default profile: 16) a "
            "depth run validates, and its best.pt is scored, with BatchNorm statistics averaged over that "
-           "many fixed training batches (precise BN, docs/diagnostics.md section 23) instead of training's "
+           "many fixed training batches (precise BN, docs/findings.md#the-night-penalty) instead of training's "
            "running averages. Each seed keeps one line style in every figure (the legend names it); a dotted "
            "line marks a learning-rate drop (its factor beside it).\n\n"]
     # (figure name, {run name: {seed: dvclive dir}}, title); a missing day prior / SIE draws nothing

@@ -1,7 +1,7 @@
 """The feature-metric loss of FeatDepth (Shu et al., ECCV 2020), for the day prior's objective.
 
 Why: the photometric loss is flat on textureless surfaces, so there the depth is decided by the
-smoothness term, not by the geometry (docs/diagnostics.md sections 17 and 22: trained with md2's
+smoothness term, not by the geometry (docs/findings.md#the-day-prior-and-its-bounds: trained with md2's
 objective from a GT-trained depth, the net drifts from 0.10 to 0.15 AbsRel on its own training
 frames while the loss falls). FeatDepth compares learned *features* instead of colours: a
 feature net is trained to reconstruct the image (so its features keep the image's content),

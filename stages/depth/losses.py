@@ -354,7 +354,7 @@ def edge_aware_second_order_smoothness(disp: torch.Tensor, image: torch.Tensor, 
     slanted ones included (the road, facades and car sides seen obliquely), while the
     first-order term (:func:`edge_aware_smoothness`) pulls them towards constant disparity,
     i.e. towards fronto-parallel planes; it decides where the photometric loss is flat
-    (textureless surfaces, docs/diagnostics.md section 17).
+    (textureless surfaces, docs/findings.md#the-day-prior-and-its-bounds).
 
     Args:
         disp: (B, 1, H, W) disparity (> 0), H, W >= 3.

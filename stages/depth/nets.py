@@ -110,7 +110,7 @@ def init_disparity_heads(decoder: "DepthDecoder", depth: float, min_depth: float
     ``pose_init_translation``, or a true pose), every pixel's gradient says "farther"; the
     disparities overshoot into the saturated end of the sigmoid (depth = max_depth, where the
     gradient vanishes) and stay there. Starting at a depth consistent with the initial motion
-    avoids that collapse (measured on SynthNight: docs/diagnostics.md).
+    avoids that collapse (measured on SynthNight: docs/findings.md#the-day-prior-and-its-bounds).
     """
     if not min_depth < depth < max_depth:  # the ends are sigmoid(+-inf)
         raise ValueError(f"need min_depth < depth < max_depth, got {min_depth!r}, {depth!r}, {max_depth!r}")

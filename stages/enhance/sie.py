@@ -232,8 +232,7 @@ class IlluminationEstimator(nn.Module):
         Every spatially varying path from the input to ``sigmoid(...)`` runs through that ReLU
         (the residual block after it adds BN(conv(0)) = a constant where it is closed), so where
         it is closed Phi_E(I) = I + const: the illumination copies the input, noise included,
-        and I / x is a flat gain. A share near 0 is a dead Phi_E (docs/diagnostics.md
-        section 26: one ReLU unit, as released, died in one of the DAG's three seeds and in
+        and I / x is a flat gain. A share near 0 is a dead Phi_E (docs/findings.md#the-sie: one ReLU unit, as released, died in one of the DAG's three seeds and in
         three of eight 250-step pretraining runs; three units in none of eight).
 
         Args:
@@ -320,7 +319,7 @@ class SIE(nn.Module):
         if cfg.init_offset != 0.5:
             # Why: with the released 0.5 every pixel brighter than 0.5 starts above the clamp at 1,
             # where no loss has a gradient, and the smoothness term spreads that flat x = 1 to the
-            # dark pixels: within a few hundred steps the SIE stops enhancing (docs/diagnostics.md).
+            # dark pixels: within a few hundred steps the SIE stops enhancing (docs/findings.md#the-sie).
             # A small offset starts x near the input, the fidelity optimum.
             with torch.no_grad():
                 self.illumination_net.out_conv.bias.fill_(math.log(cfg.init_offset / (1.0 - cfg.init_offset)))
@@ -386,7 +385,7 @@ def batch_statistics(module: nn.Module) -> Iterator[nn.Module]:
     (the raw frame, then the calibrated ones), so in training its BatchNorm running statistics
     average over the three distributions. In eval mode every stage is then normalised with that
     blend, which is no stage's own: the three-stage loss in eval mode rose while the training loss
-    fell (docs/diagnostics.md section 12), and selecting on it picked early checkpoints. Stage 1
+    fell (docs/findings.md#the-day-prior-and-its-bounds), and selecting on it picked early checkpoints. Stage 1
     alone (the inference path) moves much less.
     """
     modes = [(m, m.training) for m in module.modules()]

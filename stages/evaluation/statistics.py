@@ -26,7 +26,7 @@ methods trained with the same seeds, :func:`seed_t_interval` averages each seed'
 differences and gives the t interval of the mean of those S seed-level differences: the seed is
 the unit of replication and the test images are taken as given (their sampling error shared by
 all seeds is not in it, which is the bootstrap's image level). Neither interval holds its 95%
-on both counts; docs/diagnostics.md section 21 simulates their coverage on SynthNight's
+on both counts; docs/findings.md#seeds-and-intervals simulates their coverage on SynthNight's
 variances (scripts/seed_interval_coverage.py).
 
 Arrays are (S, N): S seeds (rows) by N images (columns, in the same image order for both

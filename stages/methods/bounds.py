@@ -1,5 +1,5 @@
 """Diagnostic bounds of the self-supervised depth objective: never methods, never in a table of
-methods (docs/diagnostics.md section 12).
+methods (docs/findings.md#the-day-prior-and-its-bounds).
 
 Both are Monodepth2 (:class:`~stages.methods.monodepth2.Monodepth2Task`) with one of its
 self-supervised parts replaced by the ground truth, so that a run says which part limits the
@@ -22,7 +22,7 @@ Both need a dataset with dense GT depth and poses (SynthNight has them). The che
 ordinary md2 checkpoints: ``scripts/diagnose_depth.py errors`` and :func:`load_predictor` read
 them, and ``train_day --set method=md2_gt_pose --set init=day --path day_checkpoint=...``
 continues one on the day frames with the photometric objective and the true poses (how
-docs/diagnostics.md section 12 tested whether that objective keeps a good depth).
+docs/findings.md#the-day-prior-and-its-bounds tested whether that objective keeps a good depth).
 """
 from __future__ import annotations
 

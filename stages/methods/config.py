@@ -75,7 +75,7 @@ class ModelConfig:
         default=None,
         metadata={"gt": 0, "help": "depth (depth-net units) the untrained depth net predicts everywhere, set by the "
                                    "disparity heads' bias; null = the release's sigmoid(0), about 0.2 m for 0.1-100 m. "
-                                   "Keep it consistent with pose_init_translation (see docs/diagnostics.md)"})
+                                   "Keep it consistent with pose_init_translation (see docs/findings.md#the-day-prior-and-its-bounds)"})
     disc_width: float = field(default=1.0, metadata={"gt": 0, "max": 4,
                                                      "help": "discriminator width on 64-128-256-512 (release: 1)"})
     pool_size: int = field(default=50, metadata={"min": 0, "help": "pool of past fakes for D (release: 50)"})

@@ -165,7 +165,7 @@ def multiscale_photometric_loss(
             point follows the stride grid while the frames do not (they disagree by
             (2^s - 1) / 2 full pixels). In the per-scale modes the pixel weight is
             downsampled like the frames and the static mask by picking pixels.
-            docs/diagnostics.md section 7 compares the four.
+            docs/findings.md#the-day-prior-and-its-bounds compares the four.
         smoothness_order: 1, Monodepth2's first-order edge-aware smoothness; 2, its second-order
             form (:func:`~stages.depth.losses.edge_aware_second_order_smoothness`, 0 on planes).
         mask_out_of_view: warped terms that sample outside their source lose the per-pixel

@@ -4,7 +4,7 @@ In eval mode a BatchNorm normalises with running averages that training updates 
 0.1 on every forward pass, whatever the learning rate: at batch 4 they follow the last ten or
 so batches, and they move between two validations even when the weights barely do. On the
 night runs of the default profile that movement alone shifted night_val AbsRel by 0.008-0.009
-between steps 140 and 160 of an annealed run (docs/diagnostics.md section 23), the size of the
+between steps 140 and 160 of an annealed run (docs/findings.md#the-night-penalty), the size of the
 differences between methods, so the best of a run's validations was partly the best draw of
 those averages.
 

@@ -207,7 +207,7 @@ class WeightAverage:
 
     After each optimiser step, ``shadow = d * shadow + (1 - d) * current`` with
     d = :func:`ema_decay_at`. Why: at the default budget the depth nets' validation AbsRel
-    jumps by up to 0.09 between validations 50 steps apart (docs/diagnostics.md section 19);
+    jumps by up to 0.09 between validations 50 steps apart (docs/findings.md#the-day-prior-and-its-bounds);
     the average of the iterates is a smoother, usually better, point than any one of them.
 
     Args:
