@@ -1,8 +1,8 @@
-"""Issue 9's before/after table in one sitting: the training step of an earlier commit against
+"""The before/after table in one sitting: the training step of an earlier commit against
 this checkout's, alternated round by round on the same host, beside the fp32 matmul baseline of
 the same run.
 
-The earlier commit (default ``8c0daf8``, the code issue 9 and issue 12 were filed against) is
+The earlier commit (default ``8c0daf8``, the code of the reference step figures in bench_train.py) is
 unpacked with ``git archive`` into a temporary folder and its own ``bench/bench_train.py`` runs
 there with this interpreter, so both sides use the same torch, the same threads and the same
 OpenMP wait policy (inherited from the environment), and each side its own default profile.
@@ -26,7 +26,7 @@ measured between the arms, and the speed-up over ``ref``.
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python bench/bench_before_after.py --threads 1
     .venv/bin/python bench/bench_before_after.py --ref 8f5cc10 --rounds 5 --variants md2
     .venv/bin/python bench/bench_before_after.py --profile profiles/paper_nuscenes.yaml --height 96 --width 320 \
-        --variants steps --set sie.train_frames=all --rounds 2 --steps 3 --warmup 1   # issue 9's paper-size step
+        --variants steps --set sie.train_frames=all --rounds 2 --steps 3 --warmup 1   # the paper-size step
 
 ``--set`` applies to the ``now`` arms only: at 8c0daf8 the paper profile ran the SIE on every frame
 (``sie.train_frames: all``, the release's own work), which today's profile leaves to that override.
@@ -50,7 +50,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from bench_train import ISSUE9_COMMIT, matmul_gflops  # noqa: E402
+from bench_train import REFERENCE_COMMIT, matmul_gflops  # noqa: E402
 
 MEASURED = re.compile(r"measured (\S+): (\d+) ms/step(?:, ([\d.]+) GFLOP)?")
 
@@ -86,8 +86,8 @@ def run_arm(tree: Path, args: argparse.Namespace, extra: list[str]) -> dict[str,
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ref", default=ISSUE9_COMMIT, help="the earlier commit (default: %(default)s)")
-    parser.add_argument("--threads", type=int, default=2, help="threads of every arm (issue 9 measured 2)")
+    parser.add_argument("--ref", default=REFERENCE_COMMIT, help="the earlier commit (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=2, help="threads of every arm (the reference figures used 2)")
     parser.add_argument("--rounds", type=int, default=3, help="alternations of the three arms")
     parser.add_argument("--variants", default="md2,steps")
     parser.add_argument("--steps", type=int, default=5, help="timed steps per arm and variant")

@@ -24,7 +24,7 @@ Beside the samples per second: the step's FLOP (``torch.utils.flop_counter``, as
 bench_train.py), each configuration's aggregate executed GFLOP/s and its share of the fp32
 matmul baseline of *all* the cores the configurations use (2048^2 on as many threads as the
 largest configuration's processes x threads, measured before and after the configurations,
-the mean used): issue 9's figure for the machine as a whole, so that ``2x1``, the way `make repro`
+the mean used): the figure for the machine as a whole, so that ``2x1``, the way `make repro`
 runs two stages at once, is judged against the same peak as ``1x2``.
 
 The figures are ratios within one run on one host; say which host (``lscpu``) when quoting them.

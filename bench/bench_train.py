@@ -20,13 +20,13 @@ stay comparable.
     .venv/bin/python bench/bench_train.py --height 64 --width 192 --batch 8
     .venv/bin/python bench/bench_train.py --variants md2,steps --before --set loss.photometric_resolution=full
     .venv/bin/python bench/bench_train.py --profile profiles/paper_nuscenes.yaml --height 96 --width 320 \
-        --batch 4 --variants steps --set sie.train_frames=all          # issue 9's paper-size step
+        --batch 4 --variants steps --set sie.train_frames=all          # the paper-size step
 
 Beside each figure: FLOP per step (``torch.utils.flop_counter`` over one whole step: forward
 and backward of every network, G and D), executed GFLOP/s (FLOP / step time) and its share of
 the fp32 matmul baseline (2048x2048, measured before and after the timed steps of this run;
-the mean is used), and the reference figures of issue 9 measured on another host, whose
-matmul baseline was 126 GFLOP/s (compare shares, not times).
+the mean is used), and the reference figures of the step at 8c0daf8 measured on another host,
+whose matmul baseline was 126 GFLOP/s (compare shares, not times).
 
 ``--before`` also times each variant with the photometric objective as it was before the
 batched implementation (``tests/test_depth_loss_reference.py``: the per-scale, per-source
@@ -40,15 +40,15 @@ of one step per variant; ``--profile`` is the params profile, as in every bench 
 the CPU, the same FLOP; skipped on CPUs without native bfloat16, where the engine refuses it),
 prints its step as a ratio to the fp32 step of the same run and its share of a bf16 matmul
 baseline measured beside the fp32 one; for the paper-size STEPS step it chains that ratio onto
-session 26's same-run fp32 ratio to the release. Whether autocast learns
-as fp32 does is a separate measurement (docs/performance.md, *Session 28*).
+the same-host fp32 ratio to the release measured on 2026-12-24. Whether autocast learns
+as fp32 does is a separate measurement (docs/performance.md#against-the-authors-release).
 
 ``--compile-pair`` times every variant a second time with each of its networks wrapped in
 ``torch.compile`` (inductor, CPU: it needs a C++ compiler at run time) and prints the compiled
 step as a ratio to the eager one and the first step's wall time, which holds the compilation
 (inductor's on-disk cache makes a second run's much shorter). Layout optimisation is off:
 with it, torch 2.13's inductor fails an internal stride check in the backward of the depth
-decoder's padding (docs/performance.md, *Session 30*).
+decoder's padding (docs/performance.md#what-did-not-pay).
 """
 from __future__ import annotations
 
@@ -83,23 +83,23 @@ from stages.training import Trainer  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
 
-# Issue 9's figures (2 threads, fp32, a host whose 2048^2 fp32 matmul ran 126 GFLOP/s):
-# (FLOP per step, seconds per step) of the step before this work, keyed by (variant, size).
-ISSUE9_HOST_MATMUL = 126.0
-#: the code those figures describe (issue 12 names it as the code of its dvc.lock); bench_before_after.py's default ref
-ISSUE9_COMMIT = "8c0daf8"
-ISSUE9_REFERENCE = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (36.3e9, 2.68),
+# Reference figures (2 threads, fp32, a host whose 2048^2 fp32 matmul ran 126 GFLOP/s):
+# (FLOP per step, seconds per step) of the step at REFERENCE_COMMIT, keyed by (variant, size).
+REFERENCE_HOST_MATMUL = 126.0
+#: the code those figures describe; bench_before_after.py's default ref
+REFERENCE_COMMIT = "8c0daf8"
+REFERENCE_STEPS = {("md2", "default"): (17.2e9, 1.48), ("steps", "default"): (36.3e9, 2.68),
                     ("steps", "paper"): (363e9, 12.8)}
 # The authors' release, its official training_step at the paper size (96x320, batch 4, ResNet-50,
-# every frame through the SIE), timed by issue 9 on the same host: FLOP per step and the range of
+# every frame through the SIE), timed on the same host: FLOP per step and the range of
 # seconds per step. The release is not on these machines, so a run here can only compare against
 # this figure scaled by the two hosts' matmul baselines (a rough transfer: a step's small ops do
-# not scale with matmul throughput; docs/performance.md, session 22, measured how rough).
-ISSUE9_RELEASE = {("steps", "paper"): (475e9, 13.4, 15.5)}
-RELEASE_TARGET = 0.5  # issue 9: at most half the release's step time
-# ours (fp32) / the release's paper-size STEPS step, the two alternated on one Zen 5 host in session 26
-# (docs/performance.md, *Session 26*): the only same-run ratio to the release; --amp-pair chains onto it
-SESSION26_OURS_OVER_RELEASE = (0.66, 0.87)
+# not scale with matmul throughput; bench_before_after.py measures the step in one run instead).
+RELEASE_REFERENCE = {("steps", "paper"): (475e9, 13.4, 15.5)}
+RELEASE_TARGET = 0.5  # the target: at most half the release's step time
+# ours (fp32) / the release's paper-size STEPS step, the two alternated on one Zen 5 host on 2026-12-24
+# (docs/performance.md#against-the-authors-release): the only same-run ratio to the release; --amp-pair chains onto it
+SAME_HOST_OURS_OVER_RELEASE = (0.66, 0.87)
 AMP_LABEL = " (amp)"  # the label of --amp-pair's bf16 autocast rows
 COMPILED_LABEL = " (compiled)"  # the label of --compile-pair's torch.compile rows
 
@@ -382,30 +382,30 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.warmup} warm-up; fp32 matmul baseline of this run {peak:.0f} GFLOP/s "
           f"({peak_before:.0f} before, {peak_after:.0f} after)")
     print(f"{'variant':<26}{'batch':>6}{'GFLOP/step':>12}{'ms/step':>10}{'samples/s':>11}{'GFLOP/s':>9}"
-          f"{'of matmul':>11}{'vs md2':>8}   issue 9 reference (host matmul {ISSUE9_HOST_MATMUL:.0f})")
+          f"{'of matmul':>11}{'vs md2':>8}   reference at 8c0daf8 (host matmul {REFERENCE_HOST_MATMUL:.0f})")
     for variant, cfg, t, flops in rows:
         rate = flops / t / 1e9
-        ref = ISSUE9_REFERENCE.get((variant.split(" ")[0], size)) if size else None
+        ref = REFERENCE_STEPS.get((variant.split(" ")[0], size)) if size else None
         ref_txt = (f"{ref[0] / 1e9:.1f} G, {ref[1] * 1e3:.0f} ms, {ref[0] / ref[1] / 1e9:.1f} GFLOP/s, "
-                   f"{ref[0] / ref[1] / 1e9 / ISSUE9_HOST_MATMUL:.2f} of matmul") if ref else ""
+                   f"{ref[0] / ref[1] / 1e9 / REFERENCE_HOST_MATMUL:.2f} of matmul") if ref else ""
         print(f"{variant:<26}{cfg.engine.batch_size:>6}{flops / 1e9:>12.2f}{t * 1e3:>10.0f}"
               f"{cfg.engine.batch_size / t:>11.2f}{rate:>9.1f}{rate / peak:>11.3f}{t / base:>8.2f}   {ref_txt}")
     for variant, cfg, t, flops in rows:
-        release = ISSUE9_RELEASE.get((variant, size)) if size else None
+        release = RELEASE_REFERENCE.get((variant, size)) if size else None
         if release:
             fl, lo, hi = release
-            scale = ISSUE9_HOST_MATMUL / peak  # the release's seconds moved to this run's matmul speed
-            ours_then = ISSUE9_REFERENCE[(variant, size)][1]  # our step at ISSUE9_COMMIT on the release's host, s
-            print(f"{variant} against the authors' release (issue 9: {fl / 1e9:.0f} G, {lo:.1f}-{hi:.1f} s per step "
-                  f"on a host with matmul {ISSUE9_HOST_MATMUL:.0f}; scaled to this run's {peak:.0f}: "
+            scale = REFERENCE_HOST_MATMUL / peak  # the release's seconds moved to this run's matmul speed
+            ours_then = REFERENCE_STEPS[(variant, size)][1]  # our step at REFERENCE_COMMIT on the release's host, s
+            print(f"{variant} against the authors' release (reference: {fl / 1e9:.0f} G, {lo:.1f}-{hi:.1f} s per step "
+                  f"on a host with matmul {REFERENCE_HOST_MATMUL:.0f}; scaled to this run's {peak:.0f}: "
                   f"{lo * scale:.1f}-{hi * scale:.1f} s): ours / release {t / (hi * scale):.2f}-{t / (lo * scale):.2f} "
                   f"(target <= {RELEASE_TARGET}; scaled reference, not a same-run measurement, and a poor one: "
-                  f"issue 9's host ran {ISSUE9_COMMIT}'s steps 1.6-2.2x slower than its matmul predicts. The better "
-                  f"transfer is issue 9's same-host ratio at {ISSUE9_COMMIT}, {ours_then / hi:.2f}-{ours_then / lo:.2f}, times "
-                  f"today's step over {ISSUE9_COMMIT}'s in one run: bench/bench_before_after.py; the release itself, "
-                  f"timed alternately with this script on one host in session 26: ours / release "
-                  f"{SESSION26_OURS_OVER_RELEASE[0]:.2f}-{SESSION26_OURS_OVER_RELEASE[1]:.2f}, "
-                  f"docs/performance.md, *Session 26*)")
+                  f"the reference host ran {REFERENCE_COMMIT}'s steps 1.6-2.2x slower than its matmul predicts. The better "
+                  f"transfer is the reference host's same-host ratio at {REFERENCE_COMMIT}, {ours_then / hi:.2f}-{ours_then / lo:.2f}, times "
+                  f"today's step over {REFERENCE_COMMIT}'s in one run: bench/bench_before_after.py; the release itself, "
+                  f"timed alternately with this script on one host on 2026-12-24: ours / release "
+                  f"{SAME_HOST_OURS_OVER_RELEASE[0]:.2f}-{SAME_HOST_OURS_OVER_RELEASE[1]:.2f}, "
+                  f"docs/performance.md#against-the-authors-release)")
     step_of = {variant: t for variant, _, t, _ in rows}
     for variant, cfg, t, flops in rows:
         if variant.endswith(COMPILED_LABEL):
@@ -419,8 +419,8 @@ def main(argv: list[str] | None = None) -> int:
                  if bf16_peak and flops else "")  # no share without a FLOP count (--no-flops)
         line = f"{variant}: {t / t32:.2f}x the fp32 step of this run{share}"
         if plain == "steps" and size == "paper":
-            lo, hi = SESSION26_OURS_OVER_RELEASE
-            line += (f"; times session 26's same-run fp32 ours / release ({lo:.2f}-{hi:.2f}): about "
+            lo, hi = SAME_HOST_OURS_OVER_RELEASE
+            line += (f"; times the same-host fp32 ours / release of 2026-12-24 ({lo:.2f}-{hi:.2f}): about "
                      f"{lo * t / t32:.2f}-{hi * t / t32:.2f} of the release's step (a chained estimate, not a "
                      f"same-run measurement)")
         print(line)

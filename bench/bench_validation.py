@@ -8,8 +8,8 @@ times, over ``--rounds`` rounds, median milliseconds per validation of:
 
 * ``read val set``: reading and resizing the validation frames (what the engine now does at the
   first validation only, when they fit in ``engine.VALIDATION_CACHE_BYTES``);
-* ``precise BN, whole net``: the calibration forward passes through the whole depth net (the
-  engine before session 25);
+* ``precise BN, whole net``: the calibration forward passes through the whole depth net (what
+  the engine did before 2026-12-24);
 * ``precise BN, encoder``: the same through the encoder alone (the engine now), and whether the
   two give bit-identical statistics;
 * ``predict + metrics``: ``task.validate`` on the batches in memory.

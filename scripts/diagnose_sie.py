@@ -1,6 +1,6 @@
 """How an SIE checkpoint behaves with BatchNorm's running statistics (eval mode, what inference
-and, before session 12, the SIE's validation used) against each batch's own statistics (what
-training uses); docs/findings.md#the-day-prior-and-its-bounds.
+and, before 2026-12-17, the SIE's validation used) against each batch's own statistics (what
+training uses).
 
     .venv/bin/python scripts/diagnose_sie.py artifacts/pretrain_sie/seed2 data/synthnight
     .venv/bin/python scripts/diagnose_sie.py artifacts/train_night/steps/seed2 data/synthnight --checkpoint best

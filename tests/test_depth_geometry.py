@@ -155,7 +155,7 @@ def test_warp_plane_scene_true_pose_beats_wrong_pose():
 
 def test_geometry_runs_in_float32_under_bf16_autocast():
     # autocast would run the matmuls of back-projection and projection in bfloat16: pixel
-    # coordinates near u = 300 on a 2-pixel grid (engine.amp trained nothing, session 28)
+    # coordinates near u = 300 on a 2-pixel grid (with them, engine.amp trained nothing)
     torch.manual_seed(0)
     b, h, w = 2, 96, 320
     K = _K(b, fx=200.0, fy=200.0, cx=159.5, cy=47.5)

@@ -16,8 +16,8 @@ Conventions (the project's, used by every caller):
 * Under autocast (``engine.amp``) every function here computes in float32 with autocast off
   (:func:`float32_geometry`): autocast would run their matmuls in bfloat16, whose 8-bit mantissa
   puts a projected pixel coordinate near u = 300 on a grid of 2 pixels (up to 2.6 px of error at
-  96x320, 0.17 px on average), and the photometric loss then trains nothing (docs/performance.md,
-  *Session 28*). Half-precision tensor arguments are cast to float32 first.
+  96x320, 0.17 px on average), and the photometric loss then trains nothing
+  (docs/performance.md#against-the-authors-release). Half-precision tensor arguments are cast to float32 first.
 
 Example (identity pose reproduces the source):
     >>> depth = torch.full((1, 1, 4, 6), 5.0)

@@ -325,8 +325,8 @@ class SIE(nn.Module):
                 self.illumination_net.out_conv.bias.fill_(math.log(cfg.init_offset / (1.0 - cfg.init_offset)))
         # Channels-last weights make every convolution run channels-last (the suggested layout
         # follows the weight), which oneDNN computes faster for these 16-channel full-resolution
-        # maps: the SIE's forward + backward took 0.84x the time on CPU (docs/performance.md,
-        # session 17). Inputs and outputs have one channel, for which both layouts are the same
+        # maps: the SIE's forward + backward took 0.84x the time on CPU (measured on
+        # 2026-12-18). Inputs and outputs have one channel, for which both layouts are the same
         # memory, so callers see no difference; load_state_dict copies into these tensors.
         self.to(memory_format=torch.channels_last)
 

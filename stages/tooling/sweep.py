@@ -2,9 +2,9 @@
 
 ``dvc exp run --queue -S 'key=a,b'`` followed by ``dvc queue start`` runs such a grid through a
 background celery worker. On the 2-core machines of this project that worker is not reliable:
-it failed a task without writing any log (the CI run of session 17's last commit), and it shut
-down for an "empty queue" while a task it had taken stayed "Running" for ever (one of nine
-tries in session 18). Both are known upstream (treeverse/dvc issues 9143, 10427 and 10562).
+it failed a task without writing any log, and it shut down for an "empty queue" while a task
+it had taken stayed "Running" for ever (one of nine tries). Both are known upstream
+(treeverse/dvc#9143, treeverse/dvc#10427, treeverse/dvc#10562).
 
 This driver expands the same ``-S`` grid with DVC's own parser (Hydra's sweep syntax, exactly
 what ``--queue`` accepts: ``key=a,b`` is two points, ``seeds=[1024,1]`` one list value, several
