@@ -105,7 +105,7 @@ class PredictConfig:
     batch_size: int = field(default=1, metadata={"min": 1, "help": "frames per forward pass (default: 1)"})
     precision: Literal["fp32", "bf16"] = field(default="fp32", metadata={
         "help": "depth net arithmetic: fp32, or bf16 (about 1.5x faster on a CPU with native bfloat16, "
-                "AVX512-BF16 or AMX, or on a GPU; depth within about 0.5%) (default: fp32)",
+                "AVX512-BF16 or AMX, or on a GPU; depth within about 0.5 percent) (default: fp32)",
         "cli": {"choices": ("fp32", "bf16")}})
     save: tuple[str, ...] = field(default=SAVE_KINDS, metadata={
         "help": "outputs to write (default: all)", "cli": {"nargs": "+", "choices": SAVE_KINDS}})
