@@ -110,7 +110,7 @@ def init_disparity_heads(decoder: "DepthDecoder", depth: float, min_depth: float
     ``pose_init_translation``, or a true pose), every pixel's gradient says "farther"; the
     disparities overshoot into the saturated end of the sigmoid (depth = max_depth, where the
     gradient vanishes) and stay there. Starting at a depth consistent with the initial motion
-    avoids that collapse (measured on SynthNight: docs/diagnostics.md).
+    avoids that collapse (measured on SynthNight: docs/findings.md#the-day-prior-and-its-bounds).
     """
     if not min_depth < depth < max_depth:  # the ends are sigmoid(+-inf)
         raise ValueError(f"need min_depth < depth < max_depth, got {min_depth!r}, {depth!r}, {max_depth!r}")
@@ -548,7 +548,7 @@ class InferenceDepthNet(nn.Module):
     With ``dtype=torch.bfloat16`` the weights and activations are bfloat16 (the one change that
     does alter the function, by rounding: disparities within about 0.5% of float32's); on a CPU
     with native bfloat16 (:func:`bf16_supported`) oneDNN then runs it about 1.5x faster
-    (docs/performance.md, *Session 26*). The input may be float32 and the outputs are float32.
+    (docs/performance.md#against-the-authors-release). The input may be float32 and the outputs are float32.
 
     Forward:
         x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32, at least 64.
