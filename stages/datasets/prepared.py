@@ -39,8 +39,9 @@ class SplitLists:
     (frames -1, 0, +1), so the first and last frame of a sequence cannot be a target.
     """
 
-    def __init__(self) -> None:
-        self.entries: dict[str, list[tuple[str, str]]] = {name: [] for name in schema.SPLITS}
+    def __init__(self, extra: Sequence[str] = ()) -> None:
+        """``extra``: split names beyond the schema's five (a second protocol's test lists)."""
+        self.entries: dict[str, list[tuple[str, str]]] = {name: [] for name in (*schema.SPLITS, *extra)}
 
     def add_train(self, condition: str, seq: str, frames: Sequence[str]) -> None:
         """``frames`` of sequence ``seq`` in time order; adds ``frames[1:-1]`` to ``<condition>_train``."""
