@@ -47,10 +47,22 @@ INS_HEADER = ("timestamp,ins_status,latitude,longitude,altitude,northing,easting
 VO_HEADER = "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw"
 
 
-def vehicle_pose(t: int) -> np.ndarray:
-    """(4, 4) vehicle -> world at ``t`` microseconds: translation and yaw linear in time."""
-    s = (t - T_START) / 1e6
-    return raw.se3_from_xyzrpy(SPEED_MPS * s, 0.5 * s, 0.0, 0.0, 0.0, YAW0 + YAW_RATE * s)
+@dataclass(frozen=True)
+class Trajectory:
+    """The vehicle's motion: from ``t_start`` (microseconds) at SPEED_MPS along heading YAW0
+    (and 0.1 m/s sideways), the yaw turning at ``yaw_rate`` rad/s. Translation and yaw are both
+    linear in time, so pose interpolation is exact; a yaw rate is only meaningful over a short
+    recording (the vehicle does not turn its path with it)."""
+
+    t_start: int = T_START
+    yaw_rate: float = YAW_RATE
+
+    def pose(self, t: int) -> np.ndarray:
+        """(4, 4) vehicle -> world at ``t`` microseconds."""
+        s = (t - self.t_start) / 1e6
+        return raw.se3_from_xyzrpy(SPEED_MPS * s * np.cos(YAW0) - 0.1 * s * np.sin(YAW0),
+                                   SPEED_MPS * s * np.sin(YAW0) + 0.1 * s * np.cos(YAW0), 0.0,
+                                   0.0, 0.0, YAW0 + self.yaw_rate * s)
 
 
 def extrinsic(name: str) -> np.ndarray:
@@ -110,10 +122,10 @@ def mosaic_gbrg(rgb: np.ndarray) -> np.ndarray:
     return bayer
 
 
-def scan_points(t: int, beams: int = 181, max_range: float = 60.0) -> np.ndarray:
+def scan_points(trajectory: Trajectory, t: int, beams: int = 181, max_range: float = 60.0) -> np.ndarray:
     """(N, 3) float64 (x, y, reflectance) of the scan at ``t``: each beam of the laser's x-y
     plane cut with the ground z = GROUND_Z (world), in the laser frame."""
-    T = vehicle_pose(t) @ extrinsic("lms_front")
+    T = trajectory.pose(t) @ extrinsic("lms_front")
     a = np.linspace(-np.pi / 2, np.pi / 2, beams)
     d = T[:3, :3] @ np.stack([np.cos(a), np.sin(a), np.zeros_like(a)])
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -130,15 +142,20 @@ class RawSession:
     images: tuple[int, ...]
     scans: np.ndarray
     poses: np.ndarray
+    trajectory: Trajectory
 
 
 def make_session(root: str | Path, session: str, images: Sequence[int | str], *, span_s: float = 3.0,
-                 scan_hz: float = 20.0, pose_hz: float = 50.0, beams: int = 181, image_index0: int = 0) -> RawSession:
+                 scan_hz: float = 20.0, pose_hz: float = 50.0, beams: int = 181, image_index0: int = 0,
+                 yaw_rate: float = YAW_RATE) -> RawSession:
     """One recording: Bayer frames at ``images``; scans and poses from span_s before to span_s
     after each frame (poses 0.5 s further, and offset by 7 ms from the scans, so every scan pose
-    is interpolated)."""
+    is interpolated). The trajectory starts at the first frame; give ``yaw_rate`` 0 for frames
+    minutes apart."""
     base = Path(root) / session
     images = tuple(int(t) for t in images)
+    trajectory = Trajectory(min(images), yaw_rate)
+    vehicle_pose = trajectory.pose
     scan_step, pose_step = int(1e6 / scan_hz), int(1e6 / pose_hz)
     span = int(span_s * 1e6)
     scans = np.unique(np.concatenate([np.arange(t - span, t + span + 1, scan_step) for t in images]))
@@ -152,7 +169,7 @@ def make_session(root: str | Path, session: str, images: Sequence[int | str], *,
         cv2.imwrite(str(base / "stereo" / "left" / f"{t}.png"), mosaic_gbrg(distort(scene_rgb(image_index0 + i))))
     (base / "stereo.timestamps").write_text("".join(f"{t} 1\n" for t in images))
     for t in scans:
-        scan_points(int(t), beams).astype(np.float64).tofile(base / "lms_front" / f"{t}.bin")
+        scan_points(trajectory, int(t), beams).astype(np.float64).tofile(base / "lms_front" / f"{t}.bin")
     (base / "lms_front.timestamps").write_text("".join(f"{t} 1\n" for t in scans))
     E_ins = extrinsic("ins")
     ins_rows = [INS_HEADER]
@@ -166,7 +183,7 @@ def make_session(root: str | Path, session: str, images: Sequence[int | str], *,
         vo_rows.append(f"{t},{before}," + ",".join(repr(float(v)) for v in raw.xyzrpy_from_se3(rel)))
     (base / "gps" / "ins.csv").write_text("\n".join(ins_rows) + "\n")
     (base / "vo" / "vo.csv").write_text("\n".join(vo_rows) + "\n")
-    return RawSession(base, images, scans, poses)
+    return RawSession(base, images, scans, poses, trajectory)
 
 
 def expected_gt(session: RawSession, t0: int, before_s: float, after_s: float, min_m: float = 0.1,
@@ -179,7 +196,8 @@ def expected_gt(session: RawSession, t0: int, before_s: float, after_s: float, m
     for t in scans:
         pts = np.fromfile(session.dir / "lms_front" / f"{t}.bin", dtype=np.float64).reshape(-1, 3)
         hom = np.vstack([pts[:, 0], pts[:, 1], np.zeros(len(pts)), np.ones(len(pts))])
-        clouds.append(np.linalg.solve(vehicle_pose(t0), vehicle_pose(int(t)) @ extrinsic("lms_front") @ hom))
+        pose = session.trajectory.pose
+        clouds.append(np.linalg.solve(pose(t0), pose(int(t)) @ extrinsic("lms_front") @ hom))
     X = np.hstack(clouds)
     # vehicle (x forward, y right, z down) -> image (x right, y down, z forward)
     x, y, z = X[1], X[2], X[0]

@@ -214,3 +214,119 @@ def test_splat_depth_pixel_centres_and_zbuffer():
     # pixel (0, 0): 4 m and 3 m land there, 3 m wins; u = -0.51 is outside; z = -1 is dropped
     np.testing.assert_array_equal(out, [[3.0, 2.0, 0.0], [0.0, 0.0, 5.0]])
     assert out.dtype == np.float32
+
+
+# ----------------------------------------------------------------------------- source: raw
+
+RAW = {"source": "raw", "sdk_models_dir": "sdk/models", "sdk_extrinsics_dir": "sdk/extrinsics",
+       "gt_window_before_s": 1.0, "gt_window_after_s": 1.0}
+
+
+def make_raw(root, frames=4, tests=3):
+    """Raw recordings (Bayer frames, scans, INS and VO poses) for the frames the limits select,
+    with the SDK's models and extrinsics under <root>/sdk."""
+    import fixtures_robotcar_raw as fxr
+
+    fxr.make_models(root / "sdk" / "models")
+    fxr.make_extrinsics(root / "sdk" / "extrinsics")
+    sessions = {}
+    for session in (DAY, NIGHT):
+        train, test = listed(session, frames, tests)
+        sessions[session] = fxr.make_session(root, session, train + test, span_s=1.2, beams=61, yaw_rate=0.0)
+    return root, sessions
+
+
+@pytest.fixture(scope="module")
+def raw_native(tmp_path_factory):
+    return make_raw(tmp_path_factory.mktemp("rc_raw"))
+
+
+@pytest.mark.parametrize("pose_source", ["ins", "vo"])
+def test_raw_source_gt_and_images(raw_native, tmp_path, pose_source):
+    """From the download: K from the model file, red and blue where they belong after
+    demosaicing, undistortion, crop and resize; the GT of every test and val frame equal to the
+    scene's (tests/fixtures_robotcar_raw.py expected_gt) cropped and resampled like the image."""
+    import fixtures_robotcar_raw as fxr
+    from stages.dag.prepare_robotcar import output_depth
+
+    src, sessions = raw_native
+    c = cfg(gt_pose_source=pose_source, **RAW)
+    summary = run(c, str(src), str(tmp_path / "out"))
+    ds = DatasetReader(tmp_path / "out")
+    assert summary["source"] == "raw" and summary["night_val_has_gt"] is True
+    np.testing.assert_allclose(np.array(summary["K"])[0], [983.044006 * 0.5, 0.0, (643.646973 - 64 + 0.5) * 0.5 - 0.5])
+    seq, frame = ds.split("night_test")[0]
+    rgb = ds.rgb(seq, frame)
+    assert tuple(rgb[160, 288]) == (255, 0, 0) and tuple(rgb[20, 68]) == (0, 0, 255)
+    checked = 0
+    for split in ("day_test", "night_test", "night_val"):
+        for seq, frame in ds.split(split):
+            session = ds.meta(seq).extra["session"]
+            expected = output_depth(c, fxr.expected_gt(sessions[session], int(frame), 1.0, 1.0))
+            lidar = ds.lidar(seq, frame)
+            assert np.count_nonzero(lidar) > 200
+            np.testing.assert_array_equal(lidar > 0, expected > 0)
+            np.testing.assert_allclose(lidar, expected, rtol=1e-6)
+            checked += 1
+    assert checked == 3 + 3 + 1
+    # the md4all protocol's splits hold the same test frames
+    assert ds.split("md4all_night_test") == ds.split("night_test")
+    assert ds.split("md4all_day_test") == ds.split("day_test")
+
+
+def test_raw_source_sdk_interpolation_changes_the_gt(raw_native, tmp_path):
+    src, _ = raw_native
+    run(cfg(gt_sdk_interpolation=True, **RAW, **SMALL), str(src), str(tmp_path / "sdk"))
+    run(cfg(**RAW, **SMALL), str(src), str(tmp_path / "ours"))
+    a, b = DatasetReader(tmp_path / "sdk"), DatasetReader(tmp_path / "ours")
+    seq, frame = a.split("night_test")[0]
+    assert not np.array_equal(a.lidar(seq, frame) > 0, b.lidar(seq, frame) > 0)
+    assert "SDK's interpolation" in a.info.notes
+
+
+def test_raw_source_errors(tmp_path):
+    import shutil
+
+    import fixtures_robotcar_raw as fxr
+
+    src, sessions = make_raw(tmp_path / "src", frames=3, tests=1)
+    night = sessions[NIGHT].dir
+    out = str(tmp_path / "out")
+    test_ts = listed(NIGHT, 3, 1)[1][0]
+    # a colour image where a Bayer frame is expected
+    image = night / "stereo" / "left" / f"{test_ts}.png"
+    bayer = image.read_bytes()
+    fxr.cv2.imwrite(str(image), fxr.scene_rgb())
+    with pytest.raises(rc.RobotCarError, match=rf"left/{test_ts}\.png: a 3-channel image where a raw single-channel Bayer"):
+        run(cfg(**RAW, **SMALL), str(src), out)
+    image.write_bytes(bayer)
+    # a truncated scan in a test frame's window
+    scan = night / "lms_front" / f"{sessions[NIGHT].scans[sessions[NIGHT].scans > int(test_ts)][0]}.bin"
+    data = scan.read_bytes()
+    scan.write_bytes(data[:-8])
+    with pytest.raises(rc.RobotCarError, match=rf"{scan.name}: \d+ bytes is not a multiple of 24"):
+        run(cfg(**RAW, **SMALL), str(src), out)
+    scan.write_bytes(data)
+    # a test frame outside the pose range
+    ins = night / "gps" / "ins.csv"
+    rows = ins.read_text().splitlines()
+    kept = [rows[0]] + [r for r in rows[1:] if abs(int(r.split(",")[0]) - int(test_ts)) > 2_000_000]
+    ins.write_text("\n".join(kept) + "\n")
+    with pytest.raises(rc.RobotCarError, match=rf"gps/ins\.csv: frame {test_ts} outside the pose range"):
+        run(cfg(**RAW, **SMALL), str(src), out)
+    # the scan folder missing
+    shutil.rmtree(night / "lms_front")
+    with pytest.raises(rc.RobotCarError, match=r"missing LiDAR scan folder: .*2014-12-16-18-44-24/lms_front"):
+        run(cfg(**RAW, **SMALL), str(src), out)
+    assert not (tmp_path / "out").exists()
+
+
+def test_raw_config_errors():
+    with pytest.raises(ConfigError, match=r"prepare_robotcar.sdk_models_dir: required with source: raw"):
+        cfg(source="raw", sdk_extrinsics_dir="x")
+    with pytest.raises(ConfigError, match=r"prepare_robotcar.gt_min_depth_m: 5.0 must be below gt_max_depth_m"):
+        cfg(**{**RAW, "gt_min_depth_m": 5.0, "gt_max_depth_m": 5.0})
+    with pytest.raises(ConfigError, match=r"prepare_robotcar.image_dir: 'mono_left' has no SDK camera model"):
+        cfg(**{**RAW, "image_dir": "mono_left"})
+    with pytest.raises(ConfigError, match=r"prepare_robotcar.gt_pose_source: 'rtk' is not one of"):
+        cfg(**{**RAW, "gt_pose_source": "rtk"})

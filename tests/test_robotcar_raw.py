@@ -124,7 +124,7 @@ def test_sdk_interpolation_reproduces_its_pairing(session, sdk, camera):
     times = raw.window_scans(lidar, track, T0, settings)
 
     def floor_pose(t):
-        return fx.vehicle_pose(int(session.poses[session.poses <= t].max()))
+        return session.trajectory.pose(int(session.poses[session.poses <= t].max()))
 
     clouds = []
     for t_scan, t_pose in zip(times[:-1], times[1:]):
@@ -186,3 +186,25 @@ def test_malformed_inputs_are_refused_naming_the_file(tmp_path, session, sdk, ca
     (tmp_path / "ins.csv").write_text("timestamp,northing\n1,2\n3,4\n")
     with pytest.raises(RobotCarError, match=r"ins\.csv: header lacks columns"):
         raw.read_ins_poses(tmp_path / "ins.csv")
+
+
+def test_bayer_header_check(tmp_path):
+    grey = tmp_path / "grey.png"
+    fx.cv2.imwrite(str(grey), fx.mosaic_gbrg(fx.scene_rgb()))
+    raw.check_bayer_header(grey)
+    small = tmp_path / "small.png"
+    fx.cv2.imwrite(str(small), np.zeros((480, 640), np.uint8))
+    with pytest.raises(RobotCarError, match="small.png: image is 640x480, expected 1280x960"):
+        raw.check_bayer_header(small)
+    colour = tmp_path / "colour.png"
+    fx.cv2.imwrite(str(colour), fx.scene_rgb())
+    with pytest.raises(RobotCarError, match="colour.png: a 3-channel image"):
+        raw.check_bayer_header(colour)
+    deep = tmp_path / "deep.png"
+    fx.cv2.imwrite(str(deep), np.zeros((960, 1280), np.uint16))
+    with pytest.raises(RobotCarError, match="deep.png: expected an 8-bit Bayer frame, got 16 bits"):
+        raw.check_bayer_header(deep)
+    text = tmp_path / "text.png"
+    text.write_text("not a png at all, long enough")
+    with pytest.raises(RobotCarError, match="text.png \\(not a PNG\\)"):
+        raw.check_bayer_header(text)

@@ -174,6 +174,9 @@ class _ExportedSource:
             return f"missing GT for test frame {ts}: none of {d}/{ts}.npy, {ts}_depth.npy, {ts}.png"
         return None
 
+    def check_image(self, session: str, ts: str) -> None:
+        """Nothing to check before writing (read_left_image checks each image)."""
+
     def image(self, session: str, ts: str) -> np.ndarray:
         return rc.read_left_image(self.src / session / self.cfg.image_dir / f"{ts}.png")
 
@@ -210,6 +213,9 @@ class _RawSource:
         for t in raw.window_scans(lidar, track, int(ts), self.settings):
             raw.check_scan_file(lidar.scan_dir / f"{t}.bin")
         return None
+
+    def check_image(self, session: str, ts: str) -> None:
+        raw.check_bayer_header(self.src / session / self.cfg.image_dir / f"{ts}.png")
 
     def image(self, session: str, ts: str) -> np.ndarray:
         return raw.load_left_image(self.src / session / self.cfg.image_dir / f"{ts}.png", self.camera)
@@ -279,6 +285,7 @@ def plan(cfg: PrepareRobotCarConfig, src: Path, skipped: list,
                     raise rc.RobotCarError(f"missing image: {image_dir / (ts + '.png')} (listed in the {seq.session} split)")
                 skipped.append(f"{seq.name} {ts}: image missing")
                 continue
+            source.check_image(seq.session, ts)
             why = source.gt_missing(seq.session, ts) if seq.role == "test" else None
             if why is not None:
                 if not cfg.allow_missing:

@@ -171,6 +171,27 @@ def read_bayer(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> 
     return raw
 
 
+def check_bayer_header(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> None:
+    """Refuse, from the PNG header alone (IHDR: width, height, bit depth, colour type), a frame
+    that is not an 8-bit single-channel image of ``size``: checked for every frame before
+    anything is written."""
+    path = Path(path)
+    with path.open("rb") as handle:
+        head = handle.read(26)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise RobotCarError(f"corrupt or unreadable image: {path} (not a PNG)")
+    w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    depth, colour = head[24], head[25]
+    if colour != 0:
+        channels = {2: 3, 3: 3, 4: 2, 6: 4}.get(colour, colour)
+        raise RobotCarError(f"{path}: a {channels}-channel image where a raw single-channel Bayer frame is "
+                            "expected (source: raw reads the download; an SDK export is source: exported)")
+    if depth != 8:
+        raise RobotCarError(f"{path}: expected an 8-bit Bayer frame, got {depth} bits")
+    if (w, h) != tuple(size):
+        raise RobotCarError(f"{path}: image is {w}x{h}, expected {size[0]}x{size[1]}")
+
+
 def demosaic(bayer: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 RGB of a gbrg Bayer frame (python/image.py demosaics before undistorting)."""
     return cv2.cvtColor(bayer, BAYER_GBRG_TO_RGB)
