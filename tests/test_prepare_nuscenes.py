@@ -74,12 +74,13 @@ def hand_K() -> np.ndarray:
 def test_sizes_cap_and_layers(prepared):
     ds, summary = prepared
     assert (ds.info.width, ds.info.height, ds.info.depth_cap_m) == (768, 384, 60.0)
-    assert summary["sequences"] == 7
+    # 3 training, 2 + 2 test images, and scene-1059 (official validation) for the md4all splits
+    assert summary["sequences"] == 8
     for seq in ds.sequences():
         meta = ds.meta(seq)
         for frame in meta.frames:
             assert ds.rgb(seq, frame).shape == (384, 768, 3)
-        is_eval = meta.extra["role"] in ("val", "test")
+        is_eval = meta.extra["role"] in ("val", "test", "md4all")
         assert ds.has(seq, "lidar") == is_eval
         if is_eval:
             assert ds.lidar(seq, meta.frames[0]).shape == (384, 768)
@@ -289,3 +290,44 @@ def test_limits_context_and_lidar_everywhere(native, tmp_path):
     assert all(ds.has(s, "lidar") for s in ds.sequences())
     # every frame's nearest sweep is 1 ms away, so every frame sees the same two points
     assert all(np.count_nonzero(ds.lidar(s, f)) == 2 for s in ds.sequences() for f in ds.meta(s).frames)
+
+
+# ----------------------------------------------------------------------------- md4all protocol
+
+def test_md4all_splits_and_overlap(prepared):
+    """The official validation scenes of the fixture: scene-0100 and scene-1071 (training scenes:
+    left out by default) and scene-1059 ("Night, test scene"): its key frames with LiDAR GT."""
+    ds, summary = prepared
+    assert summary["md4all_overlap"] == {"scenes": ["scene-0100", "scene-1071"], "resolved": "drop_from_md4all"}
+    assert summary["md4all_scenes"] == {"md4all_day_val": [], "md4all_rain_val": [], "md4all_night_val": ["scene-1059"]}
+    keys = ds.meta("scene-1059_md4all").extra["key_frames"]
+    assert ds.split("md4all_night_val") == [("scene-1059_md4all", f) for f in keys] and len(keys) == 2
+    assert ds.split("md4all_day_val") == [] and ds.split("md4all_rain_val") == []
+    assert ds.has("scene-1059_md4all", "lidar") and ds.meta("scene-1059_md4all").condition == "night"
+    # the same key frame as the STEPS test image, through the same chain
+    np.testing.assert_array_equal(ds.lidar("scene-1059_md4all", "1542194195912460"),
+                                  ds.lidar("scene-1059_1542194195912460", "1542194195912460"))
+    assert {"scene-0100", "scene-1071"} <= set(ds.sequences())
+
+
+def test_md4all_overlap_drop_from_train_or_error(native, tmp_path):
+    with pytest.raises(nk.NuScenesError, match=r"training scenes \['scene-0100', 'scene-1071'\] are official nuScenes "
+                                               r"validation scenes .*prepare_nuscenes.md4all_overlap"):
+        run(cfg(md4all_overlap="error"), str(native), str(tmp_path / "e"))
+    # dropping scene-0100 leaves no day training scene in this fixture
+    with pytest.raises(nk.NuScenesError, match="no day training scene"):
+        run(cfg(md4all_overlap="drop_from_train"), str(native), str(tmp_path / "t"))
+    summary = run(cfg(md4all_splits=False), str(native), str(tmp_path / "off"))
+    assert summary["md4all_scenes"] == {} and summary["splits"]["md4all_night_val"] == 0
+
+
+def test_md4all_conditions_and_the_devkit_list():
+    assert nk.md4all_condition("Night, rain, parked cars") == "night"
+    assert nk.md4all_condition("Rain, ped crossing") == "rain"
+    assert nk.md4all_condition("Day, nature") == "day"
+    val = nk.official_val_scenes()
+    assert len(val) == 150 and val[0] == "scene-0003"
+    # the release's night training list holds four official validation scenes
+    from stages.datasets import splits
+    night = set(splits.read_list(splits.split_file("nuscenes", "night_train_split.txt")))
+    assert sorted(night & set(val)) == ["scene-1060", "scene-1069", "scene-1071", "scene-1072"]

@@ -19,7 +19,14 @@ What it writes (``out_dir`` = ``data/nuscenes`` by default in dvc.yaml):
 * splits: ``day_train`` / ``night_train``: the interior frames (both neighbours exist) of the
   training scenes; ``night_val``: the key frames of ``night_val_count`` night training scenes
   held out (spread evenly over the sorted names, never a scene holding a test image; or the
-  names in ``night_val_scenes``); ``day_test`` / ``night_test``: the release's 500 + 500 images.
+  names in ``night_val_scenes``); ``day_test`` / ``night_test``: the release's 500 + 500 images;
+* the md4all protocol's splits (``md4all_splits``): one sequence per official validation scene
+  of nuScenes (the devkit's ``create_splits_scenes()["val"]``) present in the version
+  (``scene-0003_md4all``), its CAM_FRONT key frames with the ``lidar`` layer, listed in
+  ``md4all_day_val``, ``md4all_rain_val`` or ``md4all_night_val`` by the scene description
+  (``nuscenes.md4all_condition``). A training scene (day_train, night_train or night_val) that is
+  an official validation scene would contaminate those numbers: ``md4all_overlap`` says whether
+  such scenes leave the md4all splits (default), leave training, or stop the stage.
 
 ``selection: release`` takes the scenes and test images from the STEPS release lists
 (stages/datasets/splits/nuscenes/); ``selection: description`` is for versions those lists do
@@ -77,6 +84,10 @@ class PrepareNuScenesConfig:
     max_lidar_dt_s: float = field(default=0.05, metadata={"gt": 0, "help": "largest camera-LiDAR time offset accepted, seconds"})
     depth_cap_m: float = field(default=60.0, metadata={"gt": 0, "help": "evaluation cap written to dataset.json, metres"})
     allow_missing: bool = field(default=False, metadata={"help": "skip listed scenes/images missing from the version or the disk (counted in the summary)"})
+    md4all_splits: bool = field(default=True, metadata={"help": "also write md4all_{day,rain,night}_val: key frames of the official validation scenes"})
+    md4all_overlap: Literal["drop_from_md4all", "drop_from_train", "error"] = field(
+        default="drop_from_md4all", metadata={"help": "a training scene that is an official validation scene: left out of the md4all splits, of training, or an error"})
+    md4all_max_scenes: int = field(default=0, metadata={"min": 0, "help": "at most this many validation scenes per md4all split (0 = all)"})
 
     def validate(self, section: str) -> None:
         if not self.version.strip():
@@ -197,8 +208,11 @@ def plan(cfg: PrepareNuScenesConfig, nusc, skipped: list) -> tuple[list[_Sequenc
     for cond, tl in tests.items():
         if cfg.max_test_images:
             tests[cond] = tl[:cfg.max_test_images]
+    day, night, md4all, overlap = _md4all_scenes(cfg, nusc, day, night)
     if not day or not night:
-        raise nk.NuScenesError(f"no {'day' if not day else 'night'} training scene found in nuScenes {cfg.version}")
+        raise nk.NuScenesError(f"no {'day' if not day else 'night'} training scene found in nuScenes {cfg.version}"
+                               + (" (md4all_overlap: drop_from_train removed the official validation scenes)"
+                                  if overlap and cfg.md4all_overlap == "drop_from_train" else ""))
 
     test_scenes = {nk.scene_of(nusc, sd)["token"] for tl in tests.values() for sd in tl}
     if cfg.night_val_scenes:
@@ -239,6 +253,12 @@ def plan(cfg: PrepareNuScenesConfig, nusc, skipped: list) -> tuple[list[_Sequenc
         if not tests[cond]:
             raise nk.NuScenesError(f"no {cond} test image found in nuScenes {cfg.version}")
 
+    for scene in md4all:
+        records = nk.scene_frames(nusc, scene, cfg.camera, keyframes_only=True)
+        condition = "night" if nk.md4all_condition(scene["description"]) == "night" else "day"
+        seqs.append(_Sequence(f"{scene['name']}_md4all", condition, "md4all", records, list(range(len(records))),
+                              True, scene))
+
     train_tokens = {s["token"] for s in day + night_train}
     notes = {
         "night_val_scenes": [s["name"] for s in val],
@@ -247,8 +267,38 @@ def plan(cfg: PrepareNuScenesConfig, nusc, skipped: list) -> tuple[list[_Sequenc
         ),
         "protocol": "STEPS release split lists" if cfg.selection == "release"
         else "scene descriptions (not the paper's protocol)",
+        "md4all_scenes": {split: [s["name"] for s in md4all if nk.MD4ALL_SPLITS[nk.md4all_condition(s["description"])] == split]
+                          for split in nk.MD4ALL_SPLITS.values()} if cfg.md4all_splits else {},
+        "md4all_overlap": {"scenes": overlap, "resolved": cfg.md4all_overlap if overlap else None},
     }
     return seqs, notes
+
+
+def _md4all_scenes(cfg: PrepareNuScenesConfig, nusc, day: list, night: list) -> tuple[list, list, list, list[str]]:
+    """(day, night training scenes, md4all validation scenes, the overlap's names): the official
+    validation scenes present in the version, sorted by name, each split's first
+    ``md4all_max_scenes``; a training scene among them is resolved by ``md4all_overlap``."""
+    if not cfg.md4all_splits:
+        return day, night, [], []
+    official = set(nk.official_val_scenes())
+    overlap = sorted(s["name"] for s in day + night if s["name"] in official)
+    if overlap and cfg.md4all_overlap == "error":
+        raise nk.NuScenesError(
+            f"training scenes {overlap} are official nuScenes validation scenes (the md4all protocol's test "
+            f"set); set {SECTION}.md4all_overlap to drop_from_md4all or drop_from_train")
+    if cfg.md4all_overlap == "drop_from_train":
+        day = [s for s in day if s["name"] not in official]
+        night = [s for s in night if s["name"] not in official]
+    dropped = set(overlap) if cfg.md4all_overlap == "drop_from_md4all" else set()
+    scenes = sorted((s for s in nusc.scene if s["name"] in official and s["name"] not in dropped),
+                    key=lambda s: s["name"])
+    if cfg.md4all_max_scenes:
+        by_split: dict[str, list] = {}
+        for s in scenes:
+            by_split.setdefault(nk.md4all_condition(s["description"]), []).append(s)
+        scenes = sorted((s for group in by_split.values() for s in group[:cfg.md4all_max_scenes]),
+                        key=lambda s: s["name"])
+    return day, night, scenes, overlap
 
 
 # ----------------------------------------------------------------------------- writing
@@ -333,12 +383,14 @@ def run(cfg: PrepareNuScenesConfig, src_dir: str, out_dir: str) -> dict:
             raise nk.NuScenesError(f"nothing left for {need[0]}_{need[1]} after skipping missing files: {skipped[:3]}")
 
     out = schema.reset_dataset_dir(out_dir)
-    split_lists = prepared.SplitLists()
+    split_lists = prepared.SplitLists(extra=tuple(nk.MD4ALL_SPLITS.values()))
     n_frames = 0
     for seq in tqdm(kept, desc="prepare_nuscenes", unit="seq"):
         n_frames += _write_sequence(cfg, nusc, out, seq)
         frames = [str(sd["timestamp"]) for sd in seq.records]
-        if seq.role == "train":
+        if seq.role == "md4all":
+            split_lists.add(nk.MD4ALL_SPLITS[nk.md4all_condition(seq.scene["description"])], seq.name, frames)
+        elif seq.role == "train":
             split_lists.add_train(seq.condition, seq.name, frames)
         else:
             split = "night_val" if seq.role == "val" else f"{seq.condition}_test"

@@ -283,3 +283,26 @@ def read_camera_image(nusc: "NuScenes", sd: dict) -> np.ndarray:
 def missing_files(nusc: "NuScenes", records: Iterable[dict]) -> list[str]:
     """Paths among ``records`` that are missing on disk."""
     return [p for p in (nusc.get_sample_data_path(r["token"]) for r in records) if not os.path.isfile(p)]
+
+
+#: the md4all protocol's conditions of a validation scene, and the split each goes to
+MD4ALL_SPLITS = {"day": "md4all_day_val", "rain": "md4all_rain_val", "night": "md4all_night_val"}
+
+
+def official_val_scenes() -> list[str]:
+    """The 150 scene names of nuScenes' official validation split, as the devkit ships them
+    (``nuscenes.utils.splits.create_splits_scenes()["val"]``)."""
+    try:
+        from nuscenes.utils.splits import create_splits_scenes
+    except ImportError as exc:
+        raise ImportError(f"{INSTALL_HINT} (import failed: {exc})") from exc
+    return list(create_splits_scenes()["val"])
+
+
+def md4all_condition(description: str) -> str:
+    """"night" when a scene's description mentions night (whatever the weather), "rain" when it
+    mentions rain, "day" otherwise: the day / day-rain / night split of the md4all protocol."""
+    text = description.lower()
+    if "night" in text:
+        return "night"
+    return "rain" if "rain" in text else "day"
