@@ -92,7 +92,7 @@ import torch
 from stages import io
 from stages.config import ConfigError, read_params
 from stages.datasets.schema import DatasetReader
-from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
+from stages.evaluation.metrics import MD4ALL_CAP_M, MD4ALL_MIN_DEPTH_M, METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
@@ -176,6 +176,16 @@ class EvaluateConfig:
     gt_kinds: tuple[str, ...] = field(default=("dense", "sparse"), metadata={"help": "GT kinds to score where present"})
     max_images: int = field(default=0, metadata={"min": 0, "help": "first N frames of each split (0 = all)"})
     save_predictions: int = field(default=4, metadata={"min": 0, "help": "frames of the first split saved for the report"})
+    protocols: Literal["steps", "md4all", "both"] = field(default="steps", metadata={
+        "help": "steps: score `splits` with the protocol above; md4all: score `md4all_splits` with md4all's; both"})
+    md4all_splits: tuple[str, ...] = field(
+        default=("md4all_night_val", "md4all_day_val", "md4all_rain_val", "md4all_night_test", "md4all_day_test"),
+        metadata={"help": "splits of the md4all protocol (those the dataset lacks, or lists empty, are skipped)"})
+    md4all_cap_m: float | None = field(default=None, metadata={
+        "gt": 0, "help": "md4all GT cap, metres; null = by dataset: 80 nuScenes, 50 RobotCar"})
+    md4all_min_depth_m: float = field(default=MD4ALL_MIN_DEPTH_M, metadata={"min": 0, "help": "md4all: valid GT is min < gt < cap"})
+    md4all_crop: tuple[float, float, float, float] | None = field(default=None, metadata={
+        "min": 0.0, "max": 1.0, "help": "md4all: (top, bottom, left, right) fractions of the stored frame, or null"})
 
     def validate(self, section: str) -> None:
         bad = [k for k in self.gt_kinds if k not in GT_LAYERS]
@@ -185,6 +195,38 @@ class EvaluateConfig:
             raise ConfigError(f"{section}.splits: give at least one split")
         self.thresholds().validate(section)
         self.protocol(self.cap_m or 40.0).validate(section)
+        both = sorted(set(self.splits) & set(self.md4all_splits)) if self.protocols == "both" else []
+        if both:
+            raise ConfigError(f"{section}.md4all_splits: {both} are in splits too (one split, one protocol)")
+        if self.protocols != "steps":
+            if not self.md4all_splits:
+                raise ConfigError(f"{section}.md4all_splits: give at least one split for protocols {self.protocols}")
+            self.md4all_protocol(self.md4all_cap_m or 80.0).validate(f"{section}.md4all_*")
+
+    def scored_splits(self) -> tuple[str, ...]:
+        """The splits ``protocols`` scores, STEPS's first."""
+        return {"steps": self.splits, "md4all": self.md4all_splits,
+                "both": self.splits + self.md4all_splits}[self.protocols]
+
+    def md4all_protocol(self, cap_m: float) -> DepthProtocol:
+        """md4all's protocol: min_depth < gt < cap, median scaling and the unscaled figures."""
+        return DepthProtocol(cap_m=float(cap_m), min_depth_m=self.md4all_min_depth_m, median_scaling=True,
+                             resize=self.resize, crop=self.md4all_crop, clip=self.clip,
+                             region_min_pixels=self.region_min_pixels, name="md4all", unscaled=True)
+
+    def protocol_for(self, split: str, reader: DatasetReader) -> DepthProtocol:
+        """The protocol of ``split``: md4all's for a split of ``md4all_splits`` (its cap from
+        ``md4all_cap_m`` or the dataset's source), the STEPS protocol otherwise."""
+        if split not in self.md4all_splits or self.protocols == "steps":
+            return self.protocol(reader.info.depth_cap_m)
+        if self.md4all_cap_m is not None:
+            return self.md4all_protocol(self.md4all_cap_m)
+        entries = reader.split(split)
+        source = reader.meta(entries[0][0]).extra.get("source") if entries else None
+        if source not in MD4ALL_CAP_M:
+            raise ConfigError(f"evaluate.md4all_cap_m: null, and {reader.root} (sequence source {source!r}) is not "
+                              f"one of {sorted(MD4ALL_CAP_M)}: give the cap")
+        return self.md4all_protocol(MD4ALL_CAP_M[source])
 
     def protocol(self, dataset_cap_m: float) -> DepthProtocol:
         """The protocol, with the dataset's cap unless ``cap_m`` is set."""
@@ -251,12 +293,16 @@ def _jobs(cfg: EvaluateConfig, reader: DatasetReader) -> tuple[list[tuple[str, l
     scoring nothing would let the report go out without its main table."""
     jobs: list[tuple[str, list[str]]] = []
     skipped: dict[str, str] = {}
-    for split in cfg.splits:
+    for split in cfg.scored_splits():
         split_file = reader.root / "splits" / f"{split}.txt"
         if not split_file.is_file():
             skipped[split] = f"no split file {split_file}"
             continue
         entries = split_entries(reader, split, cfg.max_images)
+        if not entries and split in cfg.md4all_splits and cfg.protocols != "steps":
+            # a version without scenes of one condition (v1.0-mini has no rain) lists none
+            skipped[split] = f"{split_file} lists no frames"
+            continue
         if not entries:
             raise ValueError(f"evaluate: {split_file} lists no frames (evaluate.splits names {split!r}); "
                              "re-run the dataset's generate/prepare stage or drop the split")
@@ -290,7 +336,6 @@ def _score_methods(cfg: EvaluateConfig, reader: DatasetReader, methods: Mapping[
         skipped, scored ["name split kind", ...]). Predictions of the first split's first
         ``save_predictions`` frames go to ``pred_root/<name>/`` when ``pred_root`` is given.
     """
-    protocol = cfg.protocol(reader.info.depth_cap_m)
     thresholds = cfg.thresholds()
     jobs, skipped = _jobs(cfg, reader)
     save_split = jobs[0][0]
@@ -301,6 +346,7 @@ def _score_methods(cfg: EvaluateConfig, reader: DatasetReader, methods: Mapping[
     per_image: dict[str, dict] = {}
     scored = []
     for split, kinds in jobs:
+        protocol = cfg.protocol_for(split, reader)
         # The noisy-GT reference perturbs the GT it is scored against, so it runs once per
         # GT kind; every other predictor runs once per frame and is scored against all kinds.
         runs = []

@@ -267,6 +267,22 @@ def run(
         parts.append(f"\n## Depth on {split}, {cfg.gt_kind} GT\n")
         parts.append(rep.protocol_summary(metrics, split, cfg.gt_kind))
         parts.append(rep.metrics_table(metrics, split, cfg.gt_kind, order))
+    md4all_splits = rep.protocol_splits(metrics, "md4all")
+    if md4all_splits:
+        parts.append("\n## Depth under the md4all protocol\n")
+        parts.append("md4all's protocol (evaluate.protocols: md4all or both): nuScenes' official validation scenes "
+                     "split into day, day-rain and night by their description, RobotCar's test frames, valid GT "
+                     "0.1-80 m (nuScenes) or 0.1-50 m (RobotCar), reported with and without median scaling. These "
+                     "numbers are not comparable with the STEPS-protocol tables above.\n")
+        for split in md4all_splits:
+            for kind in GT_LAYERS:
+                if not any(rep.result_of(d, split, kind) for d in metrics.values()):
+                    continue
+                parts.append(f"\n### {split}, {kind} GT, median scaling\n")
+                parts.append(rep.protocol_summary(metrics, split, kind))
+                parts.append(rep.metrics_table(metrics, split, kind, order))
+                parts.append(f"\n### {split}, {kind} GT, no median scaling\n")
+                parts.append(rep.unscaled_table(metrics, split, kind, order))
 
     parts.append("\n## Enhancement: classical baselines and the pretrained SIE (stage baselines)\n")
     enh_path = Path(baselines_dir) / "enhancement.json" if baselines_dir is not None else None

@@ -16,11 +16,16 @@ image) use the same valid mask, the same median scale and the same clipping as t
 image; a region with fewer than ``region_min_pixels`` valid pixels in an image is skipped for
 that image, and the dataset figure of a region is the mean over the images that have it.
 
+Two named protocols (``name``): "steps" (the default above, as released by RNW / STEPS) and
+"md4all" (md4all's: valid 0.1 < gt < 80 m on nuScenes, 50 m on RobotCar, the metrics reported
+both with and without median scaling: ``unscaled``). Numbers of one cannot be set beside the
+other's.
+
 All arithmetic is float64 numpy. Depths are metres.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Mapping, Sequence
 
 import cv2
@@ -33,6 +38,10 @@ METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 # Garg / Eigen crop of KITTI, in the (top, bottom, left, right) fractions used by Monodepth2;
 # listed for users of KITTI-shaped data, not used by default.
 GARG_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+PROTOCOL_NAMES = ("steps", "md4all")
+#: md4all's depth caps, metres, by dataset source (the ``source`` of its sequences' meta.json)
+MD4ALL_CAP_M = {"nuscenes": 80.0, "robotcar": 50.0}
+MD4ALL_MIN_DEPTH_M = 0.1
 
 
 class EvaluationError(ValueError):
@@ -61,6 +70,10 @@ class DepthProtocol:
     region_min_pixels: int = field(
         default=1, metadata={"min": 1, "help": "fewest valid pixels for a region to be scored in an image"}
     )
+    name: Literal["steps", "md4all"] = field(default="steps", metadata={"help": "which family's protocol this is"})
+    unscaled: bool = field(
+        default=False, metadata={"help": "also score without median scaling (result key 'unscaled'; md4all reports both)"}
+    )
 
     def validate(self, section: str) -> None:
         if not self.min_depth_m < self.cap_m:
@@ -83,6 +96,9 @@ class DepthProtocol:
             "crop": None if self.crop is None else list(self.crop),
             "clip": self.clip,
             "region_min_pixels": self.region_min_pixels,
+            # the default protocol's record is left as it always was
+            **({"name": self.name} if self.name != "steps" else {}),
+            **({"unscaled": True} if self.unscaled else {}),
         }
 
 
@@ -214,12 +230,16 @@ def evaluate_image(
 
     Returns:
         {"name", the 7 metrics, "ratio": median scale, "n_pixels": valid pixel count,
+        "unscaled": the 7 metrics without median scaling (only with ``protocol.unscaled``),
         "regions": {"normal"|"under"|"over": {"rmse", "abs_rel", "n_pixels"}} with only the
         regions that have at least ``region_min_pixels`` valid pixels}.
     """
     aligned, mask, ratio = align_prediction(pred, gt, protocol, name)
     gt = np.asarray(gt, dtype=np.float64)
     out = {"name": name, **depth_metrics(gt[mask], aligned[mask]), "ratio": ratio, "n_pixels": int(mask.sum())}
+    if protocol.unscaled:
+        raw_pred, _, _ = align_prediction(pred, gt, replace(protocol, median_scaling=False, unscaled=False), name)
+        out["unscaled"] = depth_metrics(gt[mask], raw_pred[mask])
     region_out = {}
     if regions is not None:
         regions = np.asarray(regions)
@@ -247,12 +267,15 @@ def aggregate(per_image: Sequence[Mapping]) -> dict:
 
     Returns:
         {the 7 metrics, "n_images", "median_ratio_mean", "median_ratio_std",
+        "unscaled": the mean of each unscaled metric (when every image has them),
         "regions": {region: {"rmse", "abs_rel", "n_images", "n_pixels"}}}.
     """
     if not per_image:
         raise EvaluationError("aggregate: no images were scored")
     out: dict = {k: float(np.mean([r[k] for r in per_image])) for k in METRIC_NAMES}
     out["n_images"] = len(per_image)
+    if all("unscaled" in r for r in per_image):
+        out["unscaled"] = {k: float(np.mean([r["unscaled"][k] for r in per_image])) for k in METRIC_NAMES}
     ratios = np.asarray([r["ratio"] for r in per_image], dtype=np.float64)
     out["median_ratio_mean"] = float(ratios.mean())
     out["median_ratio_std"] = float(ratios.std())

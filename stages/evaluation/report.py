@@ -32,6 +32,8 @@ from stages import io
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, align_prediction
 from stages.evaluation.statistics import compare_methods, gap_closed, per_image_values
 
+#: how a protocol record's ``name`` is written beside a table (a record without one is STEPS's)
+PROTOCOL_LABELS = {"steps": "STEPS (the RNW / STEPS release's)", "md4all": "md4all"}
 METRIC_HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
                   "a1": "a1", "a2": "a2", "a3": "a3"}
 SANITY_ORDER = ("sanity_noisy_gt", "sanity_ground_plane", "sanity_constant")
@@ -283,12 +285,41 @@ def protocol_summary(metrics: Mapping[str, dict], split: str, gt_kind: str) -> s
         return f"**Warning: the methods were scored under different protocols** ({groups}).\n"
     p, _ = next(iter(records.values()))
     crop = "none" if p["crop"] is None else str(p["crop"])
+    family = PROTOCOL_LABELS[p.get("name", "steps")]
+    unscaled = "; also without median scaling (second table)" if p.get("unscaled") else ""
     return (
-        f"Protocol: dataset {p['dataset']}, split {p['split']}, {p['gt_kind']} GT, valid "
+        f"Protocol: {family}; dataset {p['dataset']}, split {p['split']}, {p['gt_kind']} GT, valid "
         f"{p['min_depth_m']:g} < gt < {p['cap_m']:g} m, median scaling {'on' if p['median_scaling'] else 'off'}, "
         f"prediction resized ({p['resize']}) to GT size, crop {crop}, clip {'on' if p['clip'] else 'off'}, "
-        f"mean of per-image metrics; regions from {p['region_source']}.\n"
+        f"mean of per-image metrics; regions from {p['region_source']}{unscaled}.\n"
     )
+
+
+def protocol_splits(metrics: Mapping[str, dict], name: str) -> list[str]:
+    """The splits some method was scored on under protocol ``name`` ("steps" or "md4all"),
+    in the order the metrics files list them."""
+    found: list[str] = []
+    for data in metrics.values():
+        for split, by_kind in data.items():
+            if split in found or not isinstance(by_kind, Mapping):
+                continue
+            records = [r["protocol"] for r in by_kind.values() if isinstance(r, Mapping) and "protocol" in r]
+            if records and records[0].get("name", "steps") == name:
+                found.append(split)
+    return found
+
+
+def unscaled_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: Sequence[str] = ()) -> str:
+    """Table I shape without median scaling: the ``unscaled`` figures of a protocol that keeps
+    them (md4all's), one row per method that has them."""
+    rows = []
+    for m in order_methods(list(metrics), order):
+        r = result_of(metrics[m], split, gt_kind)
+        if r is not None and "unscaled" in r:
+            rows.append([m] + [r["unscaled"][k] for k in METRIC_NAMES] + [r["protocol"]["n_images"]])
+    if not rows:
+        return f"_No unscaled results for {split} / {gt_kind} GT._\n"
+    return markdown_table(["Method"] + [METRIC_HEADERS[k] for k in METRIC_NAMES] + ["images"], rows)
 
 
 # ----------------------------------------------------------------------------- figures
