@@ -47,6 +47,7 @@ stages:
       - stages/config.py
       - stages/datasets/prepared.py
       - stages/datasets/robotcar.py
+      - stages/datasets/robotcar_raw.py
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py

@@ -56,8 +56,21 @@ prepare_nuscenes:
   max_lidar_dt_s: 0.05
   depth_cap_m: 60.0
   allow_missing: false
+  md4all_splits: true
+  md4all_overlap: drop_from_md4all
+  md4all_max_scenes: 0
 prepare_robotcar:
   name: robotcar
+  source: exported
+  sdk_models_dir: ''
+  sdk_extrinsics_dir: ''
+  lidar_dir: lms_front
+  gt_pose_source: ins
+  gt_window_before_s: 4.0
+  gt_window_after_s: 4.0
+  gt_min_depth_m: 0.1
+  gt_max_depth_m: 100.0
+  gt_sdk_interpolation: false
   day_session: 2014-12-09-13-21-02
   night_session: 2014-12-16-18-44-24
   image_dir: stereo/left
@@ -300,6 +313,11 @@ evaluate:
   gt_kinds: [dense, sparse]
   max_images: 0
   save_predictions: 4
+  protocols: steps
+  md4all_splits: [md4all_night_val, md4all_day_val, md4all_rain_val, md4all_night_test, md4all_day_test]
+  md4all_cap_m: null
+  md4all_min_depth_m: 0.1
+  md4all_crop: null
 report:
   title: nightsteps results
   split: night_test

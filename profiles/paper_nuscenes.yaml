@@ -109,6 +109,10 @@ train_night:
 evaluate:
   cap_m: 60.0
   splits: [night_test, day_test]
+  # md4all's protocol beside the paper's: its splits at 0.1-80 m, with and without median
+  # scaling (docs/datasets.md)
+  protocols: both
+  md4all_cap_m: 80.0
 # real footage has no matched day renderings of its night frames: no oracle_md2 row (it trains on
 # them), and the headroom table names the day prior on the day views, which it lacks as well
 night_methods: [md2, he, rnw, steps]

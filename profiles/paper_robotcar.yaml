@@ -111,7 +111,17 @@ train_night:
 evaluate:
   cap_m: 60.0
   splits: [night_test, day_test]
+  # md4all's protocol beside the paper's: its splits at 0.1-50 m, with and without median
+  # scaling (docs/datasets.md)
+  protocols: both
+  md4all_cap_m: 50.0
 # real footage has no matched day renderings of its night frames: no oracle_md2 row (it trains on
 # them), and the headroom table names the day prior on the day views, which it lacks as well
 night_methods: [md2, he, rnw, steps]
 report: {night_ceiling: oracle_day_views}
+# from the download itself: the raw Bayer frames, the front LiDAR and the INS poses, with the
+# SDK's models/ and extrinsics/ folders cloned into the download folder (docs/datasets.md)
+prepare_robotcar:
+  source: raw
+  sdk_models_dir: robotcar-dataset-sdk/models
+  sdk_extrinsics_dir: robotcar-dataset-sdk/extrinsics
