@@ -208,3 +208,13 @@ def test_bayer_header_check(tmp_path):
     text.write_text("not a png at all, long enough")
     with pytest.raises(RobotCarError, match="text.png \\(not a PNG\\)"):
         raw.check_bayer_header(text)
+
+
+def test_scan_cache_gives_the_same_gt_and_forgets_old_scans(session, sdk, camera):
+    rig = raw.build_rig(sdk[1], camera, "vo")
+    lidar, track = raw.open_lidar(session.dir), raw.read_pose_track(session.dir, "vo")
+    cache = raw.ScanCache(lidar)
+    for t in (T0, T0 + 62_500, T0 + 300_000):
+        np.testing.assert_array_equal(raw.gt_depth(lidar, track, rig, t, SETTINGS, cache),
+                                      raw.gt_depth(lidar, track, rig, t, SETTINGS))
+        assert sorted(cache.scans) == [int(s) for s in raw.window_scans(lidar, track, t, SETTINGS)]

@@ -194,19 +194,19 @@ class _RawSource:
         self.camera = raw.read_camera_model(src / cfg.sdk_models_dir, raw.model_name(cfg.image_dir))
         self.K_native = self.camera.K
         self.rig = raw.build_rig(src / cfg.sdk_extrinsics_dir, self.camera, cfg.gt_pose_source, cfg.lidar_dir)
-        self._sessions: dict[str, tuple[raw.LidarRecording, raw.PoseTrack]] = {}
+        self._sessions: dict[str, tuple[raw.LidarRecording, raw.PoseTrack, raw.ScanCache]] = {}
 
-    def _session(self, session: str) -> tuple[raw.LidarRecording, raw.PoseTrack]:
+    def _session(self, session: str) -> tuple[raw.LidarRecording, raw.PoseTrack, raw.ScanCache]:
         if session not in self._sessions:
             base = self.src / session
-            self._sessions[session] = (raw.open_lidar(base, self.cfg.lidar_dir),
-                                       raw.read_pose_track(base, self.cfg.gt_pose_source))
+            lidar = raw.open_lidar(base, self.cfg.lidar_dir)
+            self._sessions[session] = (lidar, raw.read_pose_track(base, self.cfg.gt_pose_source), raw.ScanCache(lidar))
         return self._sessions[session]
 
     def gt_missing(self, session: str, ts: str) -> str | None:
         """Why frame ``ts`` can have no GT (outside the pose range), or None; refuses a missing
         or truncated scan of its window (a malformed download is not skipped)."""
-        lidar, track = self._session(session)
+        lidar, track, _ = self._session(session)
         if not track.covers(int(ts)):
             return (f"{track.path}: frame {ts} outside the pose range [{track.times[0]}, {track.times[-1]}] "
                     f"(no GT can be built for it)")
@@ -221,8 +221,8 @@ class _RawSource:
         return raw.load_left_image(self.src / session / self.cfg.image_dir / f"{ts}.png", self.camera)
 
     def gt(self, session: str, ts: str) -> np.ndarray:
-        lidar, track = self._session(session)
-        return raw.gt_depth(lidar, track, self.rig, int(ts), self.settings)
+        lidar, track, cache = self._session(session)
+        return raw.gt_depth(lidar, track, self.rig, int(ts), self.settings, cache)
 
 
 def open_source(cfg: PrepareRobotCarConfig, src: Path) -> _ExportedSource | _RawSource:

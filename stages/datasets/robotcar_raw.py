@@ -441,6 +441,24 @@ def open_lidar(session_dir: str | os.PathLike, lidar: str = "lms_front") -> Lida
     return LidarRecording(times, scan_dir)
 
 
+class ScanCache:
+    """The scans of the last window, kept for the next frame: consecutive frames (62.5 ms apart)
+    share all but a few of the 400 scans of a -4/+4 s window."""
+
+    def __init__(self, lidar: LidarRecording):
+        self.lidar = lidar
+        self.scans: dict[int, np.ndarray] = {}
+
+    def window(self, times: np.ndarray) -> list[np.ndarray]:
+        """(4, N) points of each scan at ``times`` (read once); every other scan is forgotten."""
+        wanted = {int(t) for t in times}
+        self.scans = {t: v for t, v in self.scans.items() if t in wanted}
+        for t in times:
+            if int(t) not in self.scans:
+                self.scans[int(t)] = read_scan(self.lidar.scan_dir / f"{int(t)}.bin")
+        return [self.scans[int(t)] for t in times]
+
+
 def window_scans(lidar: LidarRecording, track: PoseTrack, t0: int, settings: GtSettings) -> np.ndarray:
     """Timestamps of the scans within [t0 - before, t0 + after] that the pose track covers."""
     lo = t0 - int(round(settings.window_before_s * 1e6))
@@ -449,7 +467,8 @@ def window_scans(lidar: LidarRecording, track: PoseTrack, t0: int, settings: GtS
     return times[(times >= track.times[0]) & (times <= track.times[-1])]
 
 
-def accumulate(lidar: LidarRecording, track: PoseTrack, rig: Rig, t0: int, settings: GtSettings) -> np.ndarray:
+def accumulate(lidar: LidarRecording, track: PoseTrack, rig: Rig, t0: int, settings: GtSettings,
+               cache: ScanCache | None = None) -> np.ndarray:
     """(4, N) homogeneous points in the camera frame (vehicle axes) of the image at ``t0``: every
     scan of the window mapped by inv(P(t0)) P(t_i) ``laser_to_posesource`` then
     ``posesource_to_camera`` (python/build_pointcloud.py).
@@ -466,8 +485,8 @@ def accumulate(lidar: LidarRecording, track: PoseTrack, rig: Rig, t0: int, setti
     scan_times = times[:-1] if settings.sdk_interpolation else times
     inv_origin = np.linalg.inv(pose_at(track, t0, settings.sdk_interpolation))
     clouds = [np.zeros((4, 0))]
-    for t_scan, t_pose in zip(scan_times, pose_times):
-        scan = read_scan(lidar.scan_dir / f"{t_scan}.bin")
+    scans = (cache or ScanCache(lidar)).window(scan_times)
+    for scan, t_pose in zip(scans, pose_times):
         T = rig.posesource_to_camera @ inv_origin @ pose_at(track, int(t_pose), settings.sdk_interpolation) \
             @ rig.laser_to_posesource
         clouds.append(T @ scan)
@@ -489,9 +508,10 @@ def project(points: np.ndarray, camera: CameraModel, settings: GtSettings,
     return schema.splat_depth(u, v, z, size[1], size[0])
 
 
-def gt_depth(lidar: LidarRecording, track: PoseTrack, rig: Rig, t0: int, settings: GtSettings) -> np.ndarray:
+def gt_depth(lidar: LidarRecording, track: PoseTrack, rig: Rig, t0: int, settings: GtSettings,
+             cache: ScanCache | None = None) -> np.ndarray:
     """(960, 1280) float32 sparse GT depth, metres, of the image at ``t0``."""
-    return project(accumulate(lidar, track, rig, t0, settings), rig.camera, settings)
+    return project(accumulate(lidar, track, rig, t0, settings, cache), rig.camera, settings)
 
 
 def read_pose_track(session_dir: str | os.PathLike, pose_source: PoseSource) -> PoseTrack:
