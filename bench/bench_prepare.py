@@ -1,4 +1,6 @@
-"""Time and disk space of ``prepare_robotcar`` with ``source: raw`` on full-size raw fixtures.
+"""Time and disk space of the prepare stages on full-size fixtures in each dataset's own format.
+
+``--dataset robotcar`` (default): ``prepare_robotcar`` with ``source: raw``.
 
 Builds two recordings in the download's formats (tests/fixtures_robotcar_raw.py): 1280x960 gbrg
 Bayer PNGs at 16 Hz, the SDK's LUT of the real shape (float64 [2, 1280*960]), front-LiDAR scans
@@ -16,7 +18,15 @@ default window, -4 / +4 s: 400 scans a frame), runs the stage, and prints:
 The PNG sizes are those of the synthetic scene (smooth gradients compress far better than real
 footage): the LiDAR, pose and output-depth sizes carry over, the image sizes do not.
 
+``--dataset nuscenes``: ``prepare_nuscenes`` on a release-shaped fixture (tests/fixtures_native.py:
+the five scenes of the release lists, 8 key frames and 5 sweeps between each, 1600x900 JPEGs,
+LIDAR_TOP sweeps of 34,720 points); ``--dataset carla_epe``: ``prepare_carla_epe`` on sequences
+of 1920x1080 PNGs with float metres depth (a size of ours: the download's is not known here).
+Both print CPU and wall seconds and output bytes per 1,000 frames.
+
     .venv/bin/python bench/bench_prepare.py --frames 40
+    .venv/bin/python bench/bench_prepare.py --dataset nuscenes
+    .venv/bin/python bench/bench_prepare.py --dataset carla_epe --frames 40
 """
 from __future__ import annotations
 
@@ -69,15 +79,94 @@ def folder_bytes(path: Path, pattern: str = "**/*") -> int:
     return sum(p.stat().st_size for p in path.glob(pattern) if p.is_file())
 
 
+def host_lines() -> None:
+    print(f"host: {cpu_model()}, {os.cpu_count()} logical cores, numpy {np.__version__}, "
+          f"float32 1024^3 matmul {matmul_gflops():.1f} GFLOP/s")
+    print(f"date: {time.strftime('%Y-%m-%d', time.gmtime())}")
+
+
+def timed(fn, *args):
+    """(result, wall seconds, CPU seconds of this process) of ``fn(*args)``."""
+    t, cpu = time.perf_counter(), time.process_time()
+    result = fn(*args)
+    return result, time.perf_counter() - t, time.process_time() - cpu
+
+
+def output_lines(name: str, out: Path, summary: dict, wall: float, cpu: float) -> None:
+    frames = summary["frames"]
+    print(f"{name}: {frames} frames, splits {summary['splits']}")
+    print(f"stage: {wall:.1f} s wall, {cpu:.1f} s CPU = {cpu / frames * 1e3:.0f} CPU s per 1,000 frames "
+          f"(wall {wall / frames * 1e3:.0f} s on this host's load)")
+    layers = {layer: folder_bytes(out, f"sequences/*/{layer}/*") for layer in ("rgb", "lidar", "depth")}
+    print("prepared output per 1,000 frames: " + ", ".join(
+        f"{layer} {b / frames * 1e3 / 1e6:.0f} MB" for layer, b in layers.items() if b))
+
+
+def bench_nuscenes(work: Path) -> None:
+    from dataclasses import replace as dc_replace
+
+    from fixtures_native import make_nuscenes, release_scenes
+    from stages.dag import prepare_nuscenes as pn
+
+    src, out = work / "src", work / "out"
+    scenes = [dc_replace(spec, n_samples=8, sweeps=5) for spec in release_scenes()]
+    points = np.random.default_rng(0).uniform([-40, -40, -2], [40, 40, 4], (34_720, 3))
+    _, build_s, _ = timed(make_nuscenes, src, scenes, "v1.0-mini", points)
+    day_test = f"{scenes[3].log}__CAM_FRONT__{scenes[3].t0}"
+    night_test = f"{scenes[4].log}__CAM_FRONT__{scenes[4].t0}"
+    lists = src / "lists" / "nuscenes"
+    lists.mkdir(parents=True)
+    for name, items in (("day_train_split", [scenes[0].token]), ("night_train_split", [scenes[1].name, scenes[2].name]),
+                        ("night_train_split_token", [scenes[1].token, scenes[2].token]),
+                        ("day_test_split", [day_test]), ("night_test_split", [night_test])):
+        (lists / f"{name}.txt").write_text("\n".join(items) + "\n")
+    cfg = build(pn.PrepareNuScenesConfig, {"version": "v1.0-mini", "splits_dir": str(src / "lists"),
+                                           "night_val_count": 1}, "prepare_nuscenes")
+    summary, wall, cpu = timed(pn.run, cfg, str(src), str(out))
+    host_lines()
+    print(f"fixtures: 5 scenes x (8 key frames + 5 sweeps between each), 1600x900 JPEGs, 34,720-point sweeps; "
+          f"built in {build_s:.1f} s")
+    jpg = folder_bytes(src, "s*/CAM_FRONT/*.jpg") / len(list(src.glob("s*/CAM_FRONT/*.jpg")))
+    pcd = folder_bytes(src, "s*/LIDAR_TOP/*.pcd.bin") / len(list(src.glob("s*/LIDAR_TOP/*.pcd.bin")))
+    print(f"raw input per 1,000 frames: CAM_FRONT JPEGs {jpg * 1e3 / 1e6:.0f} MB (synthetic scene), "
+          f"LIDAR_TOP {pcd * 1e3 / 1e6:.0f} MB at one sweep per frame")
+    output_lines("prepare_nuscenes", out, summary, wall, cpu)
+
+
+def bench_carla_epe(work: Path, frames: int) -> None:
+    from fixtures_native import make_carla_epe
+    from stages.dag import prepare_carla_epe as pc
+
+    src, out = work / "src", work / "out"
+    per = max(frames // 4, 2)
+    _, build_s, _ = timed(make_carla_epe, src, {f"seq_{k}": per for k in range(4)}, (1920, 1080))
+    cfg = build(pc.PrepareCarlaEpeConfig, {"test_sequences": ["seq_0"], "val_sequences": ["seq_1"]},
+                "prepare_carla_epe")
+    summary, wall, cpu = timed(pc.run, cfg, str(src), str(out))
+    host_lines()
+    print(f"fixtures: 4 sequences x {per} frames, 1920x1080 PNGs, float32 metres depth; built in {build_s:.1f} s")
+    n = len(list(src.glob("*/rgb/*.png")))
+    print(f"raw input per 1,000 frames: PNGs {folder_bytes(src, '*/rgb/*.png') / n * 1e3 / 1e6:.0f} MB "
+          f"(synthetic scene), depth {folder_bytes(src, '*/depth/*') / n * 1e3 / 1e6:.0f} MB")
+    output_lines("prepare_carla_epe", out, summary, wall, cpu)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=40, help="frames in all (half per recording, half of those test)")
+    parser.add_argument("--dataset", choices=("robotcar", "nuscenes", "carla_epe"), default="robotcar")
+    parser.add_argument("--frames", type=int, default=40, help="frames in all (robotcar: half per recording, half of "
+                                                               "those test; carla_epe: over 4 sequences)")
     parser.add_argument("--keep", default="", help="keep the fixtures and output in this folder")
     args = parser.parse_args(argv)
     if args.frames < 8:
         parser.error("--frames: at least 8 (each recording needs 2 training and 2 test frames)")
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_prepare_"))
     work.mkdir(parents=True, exist_ok=True)
+    if args.dataset != "robotcar":
+        (bench_nuscenes(work) if args.dataset == "nuscenes" else bench_carla_epe(work, args.frames))
+        if not args.keep:
+            shutil.rmtree(work)
+        return 0
     src, out = work / "src", work / "out"
     per_session = args.frames // 2
     t_build = time.perf_counter()
@@ -95,9 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         "splits_dir": str(src / "lists"), "night_val_count": 0}, "prepare_robotcar")
     if out.exists():
         shutil.rmtree(out)
-    t, cpu = time.perf_counter(), time.process_time()
-    summary = run(cfg, str(src), str(out))
-    stage_s, stage_cpu = time.perf_counter() - t, time.process_time() - cpu
+    summary, stage_s, stage_cpu = timed(run, cfg, str(src), str(out))
     frames = summary["frames"]
     n_test = summary["splits"]["day_test"] + summary["splits"]["night_test"]
 
@@ -127,9 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     raw_images = folder_bytes(src, "*/stereo/left/*.png") / frames
     out_rgb = folder_bytes(out, "sequences/*/rgb/*") / frames
     out_lidar = folder_bytes(out, "sequences/*/lidar/*") / max(n_test, 1)
-    print(f"host: {cpu_model()}, {os.cpu_count()} logical cores, numpy {np.__version__}, "
-          f"float32 1024^3 matmul {matmul_gflops():.1f} GFLOP/s")
-    print(f"date: {time.strftime('%Y-%m-%d', time.gmtime())}")
+    host_lines()
     print(f"fixtures: {frames} frames ({n_test} with GT), 1280x960 Bayer, 541-return scans at 50 Hz, "
           f"GT window -{cfg.gt_window_before_s:g}/+{cfg.gt_window_after_s:g} s; built in {build_s:.1f} s")
     print(f"stage: {stage_s:.1f} s wall, {stage_cpu:.1f} s CPU = {stage_cpu / frames * kilo:.0f} CPU s per 1,000 "
