@@ -168,10 +168,6 @@ def test_malformed_inputs_are_refused_naming_the_file(tmp_path, session, sdk, ca
     np.array([[1.0, np.nan, 0.0]]).tofile(nan)
     with pytest.raises(RobotCarError, match="nan.bin: non-finite"):
         raw.read_scan(nan)
-    colour = tmp_path / "colour.png"
-    fx.cv2.imwrite(str(colour), fx.scene_rgb())
-    with pytest.raises(RobotCarError, match="colour.png: a 3-channel image where a raw single-channel Bayer"):
-        raw.read_bayer(colour)
     rig = raw.build_rig(sdk[1], camera, "ins")
     with pytest.raises(RobotCarError, match=r"ins\.csv: image timestamp 1 outside the pose range"):
         raw.accumulate(raw.open_lidar(session.dir), raw.read_pose_track(session.dir, "ins"), rig, 1, SETTINGS)
@@ -198,8 +194,9 @@ def test_bayer_header_check(tmp_path):
         raw.check_bayer_header(small)
     colour = tmp_path / "colour.png"
     fx.cv2.imwrite(str(colour), fx.scene_rgb())
-    with pytest.raises(RobotCarError, match="colour.png: a 3-channel image"):
-        raw.check_bayer_header(colour)
+    for check in (raw.check_bayer_header, raw.read_bayer):  # from the header, and from the pixels
+        with pytest.raises(RobotCarError, match="colour.png: a 3-channel image where a raw single-channel Bayer"):
+            check(colour)
     deep = tmp_path / "deep.png"
     fx.cv2.imwrite(str(deep), np.zeros((960, 1280), np.uint16))
     with pytest.raises(RobotCarError, match="deep.png: expected an 8-bit Bayer frame, got 16 bits"):

@@ -61,14 +61,21 @@ def read_intrinsics_file(path: str | os.PathLike) -> np.ndarray:
     return intrinsics_matrix(*values)
 
 
-def read_left_image(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of one exported left-camera image, checked against ``size`` (W, H)."""
+def read_image_file(path: str | os.PathLike) -> np.ndarray:
+    """The image at ``path`` as OpenCV reads it (unchanged depth and channels); refuses a
+    missing or unreadable file, naming it."""
     path = Path(path)
     if not path.is_file():
         raise RobotCarError(f"missing image: {path}")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise RobotCarError(f"corrupt or unreadable image: {path}")
+    return image
+
+
+def read_left_image(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of one exported left-camera image, checked against ``size`` (W, H)."""
+    image = read_image_file(path)
     if image.ndim == 2:
         raise RobotCarError(
             f"{path}: single-channel image: this looks like a raw Bayer frame; demosaic and undistort "

@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 
 from stages.datasets import schema
-from stages.datasets.robotcar import NATIVE_SIZE, RobotCarError
+from stages.datasets.robotcar import NATIVE_SIZE, RobotCarError, read_image_file
 
 #: the SDK's image-folder -> camera-model rule (python/camera_model.py)
 MODEL_OF_FOLDER = {"stereo/left": "stereo_wide_left", "stereo/centre": "stereo_narrow_left",
@@ -155,12 +155,7 @@ def read_camera_model(models_dir: str | os.PathLike, name: str, size: tuple[int,
 
 def read_bayer(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> np.ndarray:
     """(H, W) uint8 raw Bayer frame; refuses a colour image or another size, naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise RobotCarError(f"missing image: {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise RobotCarError(f"corrupt or unreadable image: {path}")
+    raw = read_image_file(path)
     if raw.ndim != 2:
         raise RobotCarError(f"{path}: a {raw.shape[2]}-channel image where a raw single-channel Bayer frame is "
                             "expected (source: raw reads the download; an SDK export is source: exported)")
