@@ -102,14 +102,14 @@ def output_lines(name: str, out: Path, summary: dict, wall: float, cpu: float) -
         f"{layer} {b / frames * 1e3 / 1e6:.0f} MB" for layer, b in layers.items() if b))
 
 
-def bench_nuscenes(work: Path) -> None:
+def bench_nuscenes(work: Path, samples: int = 8) -> None:
     from dataclasses import replace as dc_replace
 
     from fixtures_native import make_nuscenes, release_scenes
     from stages.dag import prepare_nuscenes as pn
 
     src, out = work / "src", work / "out"
-    scenes = [dc_replace(spec, n_samples=8, sweeps=5) for spec in release_scenes()]
+    scenes = [dc_replace(spec, n_samples=samples, sweeps=5) for spec in release_scenes()]
     points = np.random.default_rng(0).uniform([-40, -40, -2], [40, 40, 4], (34_720, 3))
     _, build_s, _ = timed(make_nuscenes, src, scenes, "v1.0-mini", points)
     day_test = f"{scenes[3].log}__CAM_FRONT__{scenes[3].t0}"
@@ -124,7 +124,7 @@ def bench_nuscenes(work: Path) -> None:
                                            "night_val_count": 1}, "prepare_nuscenes")
     summary, wall, cpu = timed(pn.run, cfg, str(src), str(out))
     host_lines()
-    print(f"fixtures: 5 scenes x (8 key frames + 5 sweeps between each), 1600x900 JPEGs, 34,720-point sweeps; "
+    print(f"fixtures: 5 scenes x ({samples} key frames + 5 sweeps between each), 1600x900 JPEGs, 34,720-point sweeps; "
           f"built in {build_s:.1f} s")
     jpg = folder_bytes(src, "s*/CAM_FRONT/*.jpg") / len(list(src.glob("s*/CAM_FRONT/*.jpg")))
     pcd = folder_bytes(src, "s*/LIDAR_TOP/*.pcd.bin") / len(list(src.glob("s*/LIDAR_TOP/*.pcd.bin")))
@@ -156,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", choices=("robotcar", "nuscenes", "carla_epe"), default="robotcar")
     parser.add_argument("--frames", type=int, default=40, help="frames in all (robotcar: half per recording, half of "
                                                                "those test; carla_epe: over 4 sequences)")
+    parser.add_argument("--samples", type=int, default=8, help="nuscenes: key frames per scene (at least 2)")
     parser.add_argument("--keep", default="", help="keep the fixtures and output in this folder")
     args = parser.parse_args(argv)
     if args.frames < 8:
@@ -163,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_prepare_"))
     work.mkdir(parents=True, exist_ok=True)
     if args.dataset != "robotcar":
-        (bench_nuscenes(work) if args.dataset == "nuscenes" else bench_carla_epe(work, args.frames))
+        if args.samples < 2:
+            parser.error("--samples: at least 2 (a test image and a frame after it)")
+        (bench_nuscenes(work, args.samples) if args.dataset == "nuscenes" else bench_carla_epe(work, args.frames))
         if not args.keep:
             shutil.rmtree(work)
         return 0

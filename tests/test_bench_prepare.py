@@ -1,5 +1,6 @@
 """bench/bench_prepare.py (the figures of docs/datasets.md's size and time table) runs for each
-dataset and prints the lines the page quotes; the figures themselves are never asserted."""
+dataset and prints the lines the page quotes (nuScenes with 2 key frames a scene instead of 8);
+the figures themselves are never asserted."""
 import sys
 from pathlib import Path
 
@@ -17,10 +18,13 @@ def test_carla_epe(capsys):
 
 
 @pytest.mark.slow
-def test_robotcar_and_nuscenes(capsys):
+def test_robotcar(capsys):
     assert bench_prepare.main(["--frames", "8"]) == 0
     out = capsys.readouterr().out
     assert "a frame's image" in out and "a frame's GT" in out and "LiDAR 40 MB" in out
+
+
+def test_nuscenes_with_fewer_key_frames(capsys):
     pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit not installed: run `make nuscenes`")
-    assert bench_prepare.main(["--dataset", "nuscenes"]) == 0
-    assert "prepare_nuscenes: 139 frames" in capsys.readouterr().out
+    assert bench_prepare.main(["--dataset", "nuscenes", "--samples", "2"]) == 0
+    assert "prepare_nuscenes: 25 frames" in capsys.readouterr().out

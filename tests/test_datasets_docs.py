@@ -2,7 +2,7 @@
 dataset's own format. The overrides: the dataset paths point at the fixtures, params.yaml and the
 notebook output at temporary files, and the rendered profile is limited to the fixture's frames
 (the `max_*` / `splits_dir` quick-look parameters the page names). `make nuscenes` is run by
-`make test`, `make repro` by tests/test_repro_driver.py; every other command runs here."""
+`make test`, `make repro`'s driver by tests/test_dvc_pipeline.py; every other command runs here."""
 from __future__ import annotations
 
 import re
