@@ -72,6 +72,13 @@ prior on the night frames with its depth net's BatchNorm statistics re-estimated
 training frames and no weight changed (AdaBN): the floor a night method starts from, the part of
 its gain over ``day`` that needs no training (docs/diagnostics.md section 24).
 
+Two protocols (``protocols``): ``steps`` (default) scores ``splits`` with the protocol of the
+section's first keys (:class:`stages.evaluation.metrics.DepthProtocol`, the RNW / STEPS
+release's); ``md4all`` scores ``md4all_splits`` with md4all's (valid ``md4all_min_depth_m`` < gt <
+``md4all_cap_m``: 80 m for nuScenes and 50 m for RobotCar by default, with and without median
+scaling: the result's ``unscaled`` figures); ``both`` scores both sets. Each split has one
+protocol, recorded in its results (``protocol.name``), so the two are never averaged together.
+
 Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
 ``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
 :mod:`stages.evaluation.protocol`). The sanity rows (``sanity_noisy_gt``,
