@@ -331,3 +331,25 @@ def test_md4all_conditions_and_the_devkit_list():
     from stages.datasets import splits
     night = set(splits.read_list(splits.split_file("nuscenes", "night_train_split.txt")))
     assert sorted(night & set(val)) == ["scene-1060", "scene-1069", "scene-1071", "scene-1072"]
+
+
+def test_md4all_scene_choice_drop_from_train_and_limit():
+    """On a stand-in scene table: official validation scenes sorted by name, the first
+    md4all_max_scenes of each condition, training scenes among them removed from training."""
+    from types import SimpleNamespace
+
+    from stages.dag.prepare_nuscenes import _md4all_scenes
+
+    def scene(name, description):
+        return {"name": name, "token": f"t-{name}", "description": description}
+
+    val = [scene("scene-0014", "Day, rain"), scene("scene-0003", "Day, cars"), scene("scene-1059", "Night"),
+           scene("scene-0012", "Day, trucks"), scene("scene-1060", "Night, rain")]
+    train = [scene("scene-0001", "Day"), scene("scene-1060", "Night, rain")]
+    nusc = SimpleNamespace(scene=val + [train[0]])
+    day, night, chosen, overlap = _md4all_scenes(
+        cfg(md4all_overlap="drop_from_train", md4all_max_scenes=1), nusc, [train[0]], [train[1]])
+    assert overlap == ["scene-1060"] and day == [train[0]] and night == []
+    assert [s["name"] for s in chosen] == ["scene-0003", "scene-0014", "scene-1059"]
+    _, night, chosen, _ = _md4all_scenes(cfg(), nusc, [train[0]], [train[1]])
+    assert night == [train[1]] and "scene-1060" not in [s["name"] for s in chosen] and len(chosen) == 4

@@ -1,5 +1,6 @@
-"""Reading Oxford RobotCar as the dataset SDK exports it: demosaiced, undistorted left-camera
-PNGs, sparse GT depth maps, and the SDK's pinhole model of that camera.
+"""Reading Oxford RobotCar as the dataset SDK exports it (``prepare_robotcar``'s ``source:
+exported``; the raw download is read by stages/datasets/robotcar_raw.py): demosaiced, undistorted
+left-camera PNGs, sparse GT depth maps, and the SDK's pinhole model of that camera.
 
 Layout accepted under ``<src>/<session>/`` (folder names are parameters of prepare_robotcar)::
 
@@ -23,7 +24,8 @@ import numpy as np
 from stages.datasets import schema
 
 NATIVE_SIZE = (1280, 960)  # (W, H) of the Bumblebee XB3 images
-# fx, fy, cx, cy of the SDK's stereo_narrow_left model (models/stereo_narrow_left.txt), the
+# fx, fy, cx, cy of the SDK's stereo_wide_left model (models/stereo_wide_left.txt: the model the
+# SDK's camera_model.py picks for stereo/left), the
 # left camera of the Bumblebee XB3 at 1280x960, valid for images undistorted by the SDK
 SDK_LEFT_INTRINSICS = (983.044006, 983.044006, 643.646973, 493.378998)
 DEPTH_PNG_SCALE = 256.0
