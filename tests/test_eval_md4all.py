@@ -97,6 +97,8 @@ def test_report_gives_both_tables_with_their_protocols(both):
     text = (tmp / "out" / "results.md").read_text()
     assert "Protocol: STEPS (the RNW / STEPS release's); dataset tiny, split night_test" in text
     assert "## Depth under the md4all protocol" in text
+    assert "## Depth on night_test, dense GT (Table I); STEPS protocol" in text
+    assert "(Table II); STEPS protocol" in text and "(Fig. 6); STEPS protocol" in text
     assert "Protocol: md4all; dataset tiny, split md4all_night_val, dense GT, valid 0.1 < gt < 25 m" in text
     assert "### md4all_night_val, dense GT, no median scaling" in text
     data = io.read_json(tmp / "metrics" / "good.json")["md4all_night_val"]["dense"]

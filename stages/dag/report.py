@@ -216,12 +216,14 @@ def run(
              "Sanity rows: `sanity_noisy_gt` (GT with log-normal noise: the floor), "
              "`sanity_ground_plane` (flat road from the camera height and K), `sanity_constant` "
              "(one depth everywhere: the ceiling). A method worth reporting sits between them.\n"]
-    parts.append(f"## Depth on {cfg.split}, {cfg.gt_kind} GT (Table I)\n")
+    # the protocol of the main split, named beside every table drawn from it
+    tag = f"; {rep.protocol_label(metrics, cfg.split, cfg.gt_kind)}"
+    parts.append(f"## Depth on {cfg.split}, {cfg.gt_kind} GT (Table I){tag}\n")
     parts.append(rep.protocol_summary(metrics, cfg.split, cfg.gt_kind))
     parts.append("Rows trained with several seeds show mean ± sample standard deviation (ddof 1) over "
                  "their seeds.\n\n")
     parts.append(rep.metrics_table(metrics, cfg.split, cfg.gt_kind, order))
-    parts.append(f"\n## Headroom on {cfg.split}: the night penalty and the share of it each method recovers\n")
+    parts.append(f"\n## Headroom on {cfg.split}: the night penalty and the share of it each method recovers{tag}\n")
     parts.append("Oracle rows see the matched day rendering of every night frame (same camera, geometry and GT, "
                  "in daylight): `oracle_day_views` is the day prior scored on them; `oracle_md2` is the night "
                  "recipe of `md2` (the same start, steps, schedule and seed) trained on the day renderings of the "
@@ -232,7 +234,7 @@ def run(
                  "on the night training frames (the batches md2's night run of the same seed calibrates on) and "
                  "no weight changed, what a night method gets without a training step.\n\n")
     parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, cfg.night_ceiling, order))
-    parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
+    parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT){tag}\n")
     parts.append("Paired bootstrap over the test images (the same images for both methods) and over the "
                  "seeds. A seed names a whole chain (the night run of seed s starts from the day prior of seed s), "
                  "so two methods with the same seeds are resampled seed by seed, the same draw for both; "
@@ -250,13 +252,13 @@ def run(
                  "zero difference on null benchmarks shaped like this run).\n\n")
     per_image = rep.load_per_image(metrics_dir)
     parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons))
-    parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")
+    parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II){tag}\n")
     parts.append("Each step against the one above it, paired over images and seeds, and per sequence "
                  "(`make ablations` trains every variant of this table).\n\n")
     parts.append(rep.ablation_table(metrics, per_image, cfg.split, cfg.gt_kind, cfg.ablation))
-    parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III)\n")
+    parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III){tag}\n")
     parts.append(rep.dense_sparse_table(metrics, cfg.split, order))
-    parts.append(f"\n## Per exposure region on {cfg.split}, {cfg.gt_kind} GT (Fig. 6)\n")
+    parts.append(f"\n## Per exposure region on {cfg.split}, {cfg.gt_kind} GT (Fig. 6){tag}\n")
     parts.append("RMSE (m) and AbsRel within the normal, under- and over-exposed pixels; n = images "
                  "in which the region has valid GT. Same median scale as the whole image.\n\n")
     parts.append(rep.region_table(metrics, cfg.split, cfg.gt_kind, order))
@@ -264,7 +266,7 @@ def run(
                  "over seeds, and per sequence (negative = A better there).\n\n")
     parts.append(rep.region_significance_table(per_image, cfg.split, cfg.gt_kind, cfg.region_comparisons))
     for split in cfg.extra_splits:
-        parts.append(f"\n## Depth on {split}, {cfg.gt_kind} GT\n")
+        parts.append(f"\n## Depth on {split}, {cfg.gt_kind} GT; {rep.protocol_label(metrics, split, cfg.gt_kind)}\n")
         parts.append(rep.protocol_summary(metrics, split, cfg.gt_kind))
         parts.append(rep.metrics_table(metrics, split, cfg.gt_kind, order))
     md4all_splits = rep.protocol_splits(metrics, "md4all")

@@ -295,6 +295,16 @@ def protocol_summary(metrics: Mapping[str, dict], split: str, gt_kind: str) -> s
     )
 
 
+def protocol_label(metrics: Mapping[str, dict], split: str, gt_kind: str) -> str:
+    """"STEPS protocol" / "md4all protocol" for (split, gt_kind), from the first method scored
+    on it (:func:`protocol_summary` warns when methods differ); "no results" when none was."""
+    for data in metrics.values():
+        r = result_of(data, split, gt_kind)
+        if r is not None:
+            return f"{PROTOCOL_LABELS[r['protocol'].get('name', 'steps')].split(' (')[0]} protocol"
+    return "no results"
+
+
 def protocol_splits(metrics: Mapping[str, dict], name: str) -> list[str]:
     """The splits some method was scored on under protocol ``name`` ("steps" or "md4all"),
     in the order the metrics files list them."""
