@@ -1,5 +1,6 @@
-"""Reading Oxford RobotCar as the dataset SDK exports it: demosaiced, undistorted left-camera
-PNGs, sparse GT depth maps, and the SDK's pinhole model of that camera.
+"""Reading Oxford RobotCar as the dataset SDK exports it (``prepare_robotcar``'s ``source:
+exported``; the raw download is read by stages/datasets/robotcar_raw.py): demosaiced, undistorted
+left-camera PNGs, sparse GT depth maps, and the SDK's pinhole model of that camera.
 
 Layout accepted under ``<src>/<session>/`` (folder names are parameters of prepare_robotcar)::
 
@@ -23,7 +24,8 @@ import numpy as np
 from stages.datasets import schema
 
 NATIVE_SIZE = (1280, 960)  # (W, H) of the Bumblebee XB3 images
-# fx, fy, cx, cy of the SDK's stereo_narrow_left model (models/stereo_narrow_left.txt), the
+# fx, fy, cx, cy of the SDK's stereo_wide_left model (models/stereo_wide_left.txt: the model the
+# SDK's camera_model.py picks for stereo/left), the
 # left camera of the Bumblebee XB3 at 1280x960, valid for images undistorted by the SDK
 SDK_LEFT_INTRINSICS = (983.044006, 983.044006, 643.646973, 493.378998)
 DEPTH_PNG_SCALE = 256.0
@@ -61,14 +63,21 @@ def read_intrinsics_file(path: str | os.PathLike) -> np.ndarray:
     return intrinsics_matrix(*values)
 
 
-def read_left_image(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of one exported left-camera image, checked against ``size`` (W, H)."""
+def read_image_file(path: str | os.PathLike) -> np.ndarray:
+    """The image at ``path`` as OpenCV reads it (unchanged depth and channels); refuses a
+    missing or unreadable file, naming it."""
     path = Path(path)
     if not path.is_file():
         raise RobotCarError(f"missing image: {path}")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise RobotCarError(f"corrupt or unreadable image: {path}")
+    return image
+
+
+def read_left_image(path: str | os.PathLike, size: tuple[int, int] = NATIVE_SIZE) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of one exported left-camera image, checked against ``size`` (W, H)."""
+    image = read_image_file(path)
     if image.ndim == 2:
         raise RobotCarError(
             f"{path}: single-channel image: this looks like a raw Bayer frame; demosaic and undistort "
