@@ -184,6 +184,7 @@ train_common:
     max_bad_steps: 5
     ema_decay: 0.0
     bn_recalibration_batches: 16
+    redraw_stream: ''
 train_day:
   method: md2
   init: scratch
@@ -222,6 +223,9 @@ train_night:
     method: md2
     data: {train_views: day_matched, val_views: day_matched}
   he: {method: md2, input_enhancement: he}
+  md2_aa:
+    method: md2
+    engine: {redraw_stream: order}
   rnw:
     method: rnw
     input_enhancement: mcie
@@ -277,6 +281,15 @@ evaluate:
   gt_kinds: [dense, sparse]
   max_images: 0
   save_predictions: 4
+  differences:
+  - [steps, rnw]
+  - [rnw, md2]
+  - [steps, md2]
+  - [he, md2]
+  - [md2, oracle_md2]
+  - [day_night_bn, day]
+  - [md2, day_night_bn]
+  ablation_steps: [rnw, steps_separate, steps_nomask, steps_mh, steps, steps_denoise]
 report:
   title: nightsteps results
   split: night_test

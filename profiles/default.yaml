@@ -207,7 +207,7 @@ train_common:
   engine: {seed: 1024, batch_size: 4, num_workers: 0, lr: 0.0002, schedule: step, max_steps: 160, device: auto,
     deterministic: true, ckpt_every: 40, val_every: 20, log_every: 10, optimizer: adam, weight_decay: 0.0,
     betas: [0.9, 0.999], step_at: [120], gamma: 0.1, warmup_steps: 0, min_lr_ratio: 0.0, grad_clip: 0.0, val_batch_size: 0,
-    amp: false, max_bad_steps: 5, ema_decay: 0.0, bn_recalibration_batches: 16}
+    amp: false, max_bad_steps: 5, ema_decay: 0.0, bn_recalibration_batches: 16, redraw_stream: ''}
 train_day:
   method: md2
   init: scratch
@@ -243,6 +243,11 @@ train_night:
     method: md2
     data: {train_views: day_matched, val_views: day_matched}
   he: {method: md2, input_enhancement: he}
+  # the A/A row (docs/benchmark_design.md): md2 a second time per seed chain, its batch order
+  # drawn from another seed, every other stream shared; md2 - md2_aa is the noise floor
+  md2_aa:
+    method: md2
+    engine: {redraw_stream: order}
   rnw:
     method: rnw
     input_enhancement: mcie
@@ -300,6 +305,11 @@ evaluate:
   gt_kinds: [dense, sparse]
   max_images: 0
   save_predictions: 4
+  # the chain statistic of these pairs (and of Table II's steps and every A/A row) goes to
+  # metrics/<dataset>.json as "differences" (docs/benchmark_design.md)
+  differences: [[steps, rnw], [rnw, md2], [steps, md2], [he, md2], [md2, oracle_md2], [day_night_bn, day],
+    [md2, day_night_bn]]
+  ablation_steps: [rnw, steps_separate, steps_nomask, steps_mh, steps, steps_denoise]
 report:
   title: nightsteps results
   split: night_test

@@ -60,7 +60,17 @@ experiments with it)::
                                           "<variant>": {"abs_rel", "abs_rel_std", "a1"}}}}
 
 ``abs_rel_std`` is the sample standard deviation over seeds (ddof 1; present with two seeds or
-more).
+more). Every scored split also carries ``"differences"``: on its first GT kind, the chain
+statistic of each pair of ``evaluate.differences``, of Table II's steps
+(``evaluate.ablation_steps``) and of every A/A row ``<v>-<v>_aa``, keyed ``"<a>-<b>"``::
+
+    "differences": {"steps-rnw": {"mean", "lo", "hi", "mde", "nu", "sigma", "sigma_pooled", "tau",
+                                  "n", "n_seq", "images", "shows_target"}, ...}
+
+(AbsRel, A - B; :meth:`stages.evaluation.statistics.ChainDifference.record`: lo/hi/mde from the
+sigma pooled over all these pairs with its nu, ``sigma`` the pair's own; docs/benchmark_design.md).
+``artifacts/metrics/<ds>/differences.json`` holds the same for every split and GT kind, with the
+pooled sigma: ``{split: {kind: {"pooled": {"sigma", "nu"}, "pairs": {...}}}}``.
 
 The day prior is also scored on the matched day renderings of the night frames, as the row
 ``oracle_day_views`` (kind "oracle"). A night variant named ``oracle_*`` (``oracle_md2`` in the
@@ -96,7 +106,7 @@ from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
-from stages.evaluation.statistics import seed_summary
+from stages.evaluation.statistics import chain_comparisons, pooled_sigma, seed_summary, seeded_values
 from stages.tooling.pipeline import (DAY_NIGHT_BN, DAY_PRIOR, ORACLE_DAY_VIEWS, ORACLE_PREFIX, seeds_of,
                                      trained_checkpoints)
 
@@ -176,6 +186,14 @@ class EvaluateConfig:
     gt_kinds: tuple[str, ...] = field(default=("dense", "sparse"), metadata={"help": "GT kinds to score where present"})
     max_images: int = field(default=0, metadata={"min": 0, "help": "first N frames of each split (0 = all)"})
     save_predictions: int = field(default=4, metadata={"min": 0, "help": "frames of the first split saved for the report"})
+    differences: tuple[tuple[str, str], ...] = field(
+        default=(("steps", "rnw"), ("rnw", "md2"), ("steps", "md2"), ("he", "md2"), ("md2", "oracle_md2")),
+        metadata={"help": "variant pairs (A, B) whose chain statistic of A - B goes to metrics/<ds>.json "
+                          "(differences); absent variants are skipped, every A/A row <v>-<v>_aa is added"})
+    ablation_steps: tuple[str, ...] = field(
+        default=("rnw", "steps_separate", "steps_nomask", "steps_mh", "steps", "steps_denoise"),
+        metadata={"help": "Table II's variants in order: each present one against the previous present one "
+                          "goes to differences too"})
 
     def validate(self, section: str) -> None:
         bad = [k for k in self.gt_kinds if k not in GT_LAYERS]
@@ -225,6 +243,8 @@ class _Saver:
 
 
 HEADLINE_METRICS = ("abs_rel", "a1")
+#: artifacts/metrics/<ds>/differences.json: :func:`differences` on every split and GT kind
+DIFFERENCES_FILE = "differences.json"
 
 
 def _kind(name: str) -> str:
@@ -439,6 +459,42 @@ def mean_over_seeds(runs: Sequence[Mapping[str, Any]]) -> dict:
     return out
 
 
+def difference_pairs(cfg: EvaluateConfig, variants: Sequence[str]) -> list[tuple[str, str]]:
+    """``cfg.differences`` and Table II's steps (each present ``cfg.ablation_steps`` variant
+    against the previous present one), in that order, once each; the A/A rows are added by
+    :func:`~stages.evaluation.statistics.chain_comparisons`."""
+    pairs = [tuple(p) for p in cfg.differences]
+    present = [v for v in cfg.ablation_steps if v in variants]
+    for b, a in zip(present, present[1:]):
+        if (a, b) not in pairs:
+            pairs.append((a, b))
+    return pairs
+
+
+def differences(cfg: EvaluateConfig, seeded_rows: Mapping[str, Mapping[str, Any]],
+                jobs: Sequence[tuple[str, Sequence[str]]]) -> dict:
+    """The chain statistic of every difference pair on every (split, GT kind):
+    ``{split: {kind: {"pooled": {"sigma", "nu"}, "pairs": {"<a>-<b>": record}}}}`` with the
+    records of :meth:`~stages.evaluation.statistics.ChainDifference.record`, sigma pooled over
+    all pairs of that split and kind and the A/A rows (docs/benchmark_design.md).
+
+    Args:
+        seeded_rows: variant -> seed name -> that run's per_image.json.
+        jobs: the (split, GT kinds) scored.
+    """
+    per_image = {v: {"seeds": by_seed} for v, by_seed in seeded_rows.items()}
+    out: dict[str, dict] = {}
+    for split, kinds in jobs:
+        for kind in kinds:
+            runs = seeded_values(per_image, split, kind)
+            found = chain_comparisons(runs, difference_pairs(cfg, list(runs)))
+            sigma, nu = pooled_sigma([(d.sigma, d.n) for d in found.values() if d.sigma is not None])
+            out.setdefault(split, {})[kind] = {
+                "pooled": {"sigma": None if sigma is None else round(sigma, 5), "nu": nu},
+                "pairs": {k: d.record() for k, d in found.items()}}
+    return out
+
+
 def headline(files: Mapping[str, Mapping[str, Any]], split: str, kind: str) -> dict:
     """The small git-tracked metrics file: ``{split: {kind: {method: {abs_rel[, abs_rel_std], a1}}}}``
     for every non-sanity row (``abs_rel_std`` for variants with two seeds or more)."""
@@ -582,8 +638,14 @@ def run(
         io.write_json(pred_root / "index.json", {"split": save_split, "frames": ordered,
                                                   "methods": sorted(set(drawn) & set(names))})
     first_split, first_kinds = jobs[0]
+    found = differences(cfg, seeded_rows, jobs)
+    io.write_json(metrics_dir / DIFFERENCES_FILE, found)
     if headline_path is not None:
-        io.write_json(headline_path, headline(files, first_split, first_kinds[0]))
+        small = headline(files, first_split, first_kinds[0])
+        for split, kinds in jobs:
+            # each split's differences on its first GT kind (the headline's for the first split)
+            small.setdefault(split, {})["differences"] = found[split][kinds[0]]["pairs"]
+        io.write_json(headline_path, small)
     return {
         "dataset": reader.info.name,
         "protocol": cfg.protocol(reader.info.depth_cap_m).record(),

@@ -30,7 +30,7 @@ from matplotlib.figure import Figure
 
 from stages import io
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, align_prediction
-from stages.evaluation.statistics import compare_methods, gap_closed, per_image_values
+from stages.evaluation.statistics import compare_methods, gap_closed, seeded_values
 
 METRIC_HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
                   "a1": "a1", "a2": "a2", "a3": "a3"}
@@ -174,21 +174,8 @@ def ablation_table(metrics: Mapping[str, dict], per_image: Mapping[str, Mapping]
 
 def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key: str = "abs_rel"
                 ) -> dict[str, dict[str, dict[str, float]]]:
-    """variant -> seed -> {image -> ``key``} from the evaluate stage's ``per_image/<variant>.json``
-    files ({"seeds": {seed: per-image file}}); rows without seeds (day, sanity) are left out."""
-    runs = {}
-    for name, data in per_image.items():
-        seeds = data.get("seeds")
-        if not isinstance(seeds, Mapping):
-            continue
-        vals = {}
-        for seed, run in seeds.items():
-            values = per_image_values((run.get(split) or {}).get(gt_kind) or [], key)
-            if values:  # empty: no image of the split (or, for a region's key, none with that region)
-                vals[seed] = values
-        if vals:
-            runs[name] = vals
-    return runs
+    """variant -> seed -> {image -> ``key``} (:func:`stages.evaluation.statistics.seeded_values`)."""
+    return seeded_values(per_image, split, gt_kind, key)
 
 
 def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,

@@ -350,3 +350,272 @@ def sequence_differences(a: np.ndarray, b: np.ndarray, keys: Sequence[str]) -> t
         cols = [i for i, q in enumerate(seqs) if q == seq]
         out.append((seq, float(a[:, cols].mean() - b[:, cols].mean())))
     return tuple(out)
+
+
+# ----------------------------------------------------------------------------- the chain statistic
+#
+# The fixed statistic of a paired difference (docs/benchmark_design.md): the unit is the seed
+# chain. For a pair (A, B) and chain s, d_s = mean over the test images of A - B; the estimate is
+# the mean of d_s over the n chains, with
+#
+#     SE^2 = sigma^2 / n + tau^2 / n_seq,
+#
+# sigma the sample SD of d_s over chains (pooled over every pair of the run and the A/A rows for
+# the interval and the MDE, with nu = sum of (n_k - 1) degrees of freedom), tau the spread of the
+# difference from sequence to sequence (a bootstrap over the test sequences, whose frames are not
+# independent), n_seq the number of test sequences. The 95% interval is mean +- t_{0.975,nu} SE
+# and the minimum detectable effect at 80% power MDE = (t_{0.975,nu} + t_{0.80,nu}) SE.
+
+#: fewest degrees of freedom of the pooled sigma for an MDE to show that a target is met
+TARGET_MIN_NU = 10
+#: power of the minimum detectable effect
+MDE_POWER = 0.80
+#: the A/A arm of variant ``v`` is the variant ``v + AA_SUFFIX`` (the same recipe, one random
+#: stream drawn anew: stages/training/streams.py)
+AA_SUFFIX = "_aa"
+
+
+def t_quantile(p: float, nu: int) -> float:
+    """Student's t quantile ``t_{p,nu}`` (p in (0, 1), nu >= 1 degrees of freedom)."""
+    if not 0.0 < p < 1.0 or nu < 1:
+        raise ValueError(f"t_quantile: needs 0 < p < 1 and nu >= 1, got p={p}, nu={nu}")
+    from scipy import stats  # 0.8 s to import: only where a quantile is needed
+
+    return float(stats.t.ppf(p, nu))
+
+
+def chain_differences(a, b) -> np.ndarray:
+    """d_s = mean over images of ``a[s] - b[s]``: (S,) from two (S, N) arrays of the same chains
+    (rows) and images (columns)."""
+    a = _as_seed_image_matrix(a, "a", "chain_differences")
+    b = _as_seed_image_matrix(b, "b", "chain_differences")
+    if a.shape != b.shape:
+        raise ValueError(f"chain_differences: a {a.shape} and b {b.shape} must be the same chains and images")
+    return (a - b).mean(axis=1)
+
+
+def sequence_tau(a, b, keys: Sequence[str], *, n_boot: int = N_BOOTSTRAP, seed: int = BOOTSTRAP_SEED
+                 ) -> tuple[float, int]:
+    """The sequence part of the standard error, as ``(tau, n_seq)`` with tau^2 / n_seq the
+    variance of the mean difference when the test sequences are drawn anew.
+
+    The per-image differences are averaged over the chains; each bootstrap replicate draws
+    ``n_seq`` sequences with replacement (a sequence keeps all its frames) and takes the mean
+    difference over the frames drawn. tau = sqrt(n_seq * variance of the replicates, ddof 1).
+    With sequences of equal length tau tends to the SD (ddof 0) of the per-sequence mean
+    differences. One sequence gives tau = 0 (no spread can be seen).
+
+    Args:
+        a, b: (S, N) per-image values, the same chains and images; keys: the N image keys
+            ``"<seq>/<frame>"``.
+        n_boot, seed: replicates (>= 100) and the seed of their generator (fixed: the metrics
+            are deterministic).
+    """
+    a = _as_seed_image_matrix(a, "a", "sequence_tau")
+    b = _as_seed_image_matrix(b, "b", "sequence_tau")
+    if a.shape[1] != b.shape[1] or len(keys) != a.shape[1]:
+        raise ValueError(f"sequence_tau: a has {a.shape[1]} images, b {b.shape[1]}, keys {len(keys)}")
+    if n_boot < 100:
+        raise ValueError(f"sequence_tau: n_boot must be >= 100, got {n_boot}")
+    per_image = a.mean(axis=0) - b.mean(axis=0)
+    seqs = [k.split("/", 1)[0] for k in keys]
+    names = list(dict.fromkeys(seqs))
+    index = {s: i for i, s in enumerate(names)}
+    codes = np.array([index[s] for s in seqs])
+    sums = np.bincount(codes, weights=per_image, minlength=len(names))
+    counts = np.bincount(codes, minlength=len(names)).astype(np.float64)
+    n_seq = len(names)
+    if n_seq < 2:
+        return 0.0, n_seq
+    draws = np.random.default_rng(seed).integers(0, n_seq, (n_boot, n_seq))
+    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+    return float(np.sqrt(n_seq * means.var(ddof=1))), n_seq
+
+
+def pooled_sigma(spreads: Sequence[tuple[float, int]]) -> tuple[float | None, int]:
+    """The pooled SD of d_s and its degrees of freedom from ``(sigma_k, n_k)`` of several pairs:
+    nu = sum(n_k - 1), sigma^2 = sum((n_k - 1) sigma_k^2) / nu. Pairs with one chain add
+    nothing; (None, 0) when no pair has two chains."""
+    nu = sum(n - 1 for _, n in spreads if n >= 2)
+    if nu == 0:
+        return None, 0
+    return float(np.sqrt(sum((n - 1) * s * s for s, n in spreads if n >= 2) / nu)), int(nu)
+
+
+def shows_target(nu: int) -> bool:
+    """Whether an MDE from a sigma with ``nu`` degrees of freedom can show that a target is met
+    (nu >= :data:`TARGET_MIN_NU`: one pair's sigma from three chains, nu = 2, cannot)."""
+    return nu >= TARGET_MIN_NU
+
+
+def minimum_detectable_effect(se: float, nu: int, level: float = 0.95, power: float = MDE_POWER) -> float:
+    """``(t_{(1+level)/2,nu} + t_{power,nu}) * se``: the smallest true difference the two-sided
+    test at ``level`` detects with probability ``power`` (metric units, like ``se``)."""
+    return (t_quantile((1.0 + level) / 2.0, nu) + t_quantile(power, nu)) * se
+
+
+def chain_se(sigma: float, n: int, tau: float, n_seq: int) -> float:
+    """sqrt(sigma^2 / n + tau^2 / n_seq): the standard error of a mean over ``n`` chains on
+    ``n_seq`` test sequences."""
+    return float(np.sqrt(sigma * sigma / n + tau * tau / max(n_seq, 1)))
+
+
+@dataclass(frozen=True)
+class ChainDifference:
+    """One pair's chain statistic: ``mean`` of d_s over ``n`` chains, the pair's own ``sigma``
+    (SD of d_s, ddof 1; None with one chain), ``tau`` and ``n_seq`` (:func:`sequence_tau`),
+    ``images``; with the pooled sigma and its ``nu`` (:meth:`with_pooled`) the interval
+    ``lo``/``hi`` and the ``mde``, all in the metric's units. Negative = A lower."""
+
+    a: str
+    b: str
+    mean: float
+    sigma: float | None
+    n: int
+    tau: float
+    n_seq: int
+    images: int
+    sigma_pooled: float | None = None
+    nu: int = 0
+    level: float = 0.95
+
+    @property
+    def name(self) -> str:
+        return f"{self.a}-{self.b}"
+
+    @property
+    def is_aa(self) -> bool:
+        """The A/A row of a variant (its mean enters no decision, its spread is pooled)."""
+        return self.b == self.a + AA_SUFFIX
+
+    def with_pooled(self, sigma: float | None, nu: int) -> "ChainDifference":
+        return replace(self, sigma_pooled=sigma, nu=int(nu))
+
+    @property
+    def se(self) -> float | None:
+        if self.sigma_pooled is None or self.nu < 1:
+            return None
+        return chain_se(self.sigma_pooled, self.n, self.tau, self.n_seq)
+
+    @property
+    def interval(self) -> tuple[float, float] | None:
+        se = self.se
+        if se is None:
+            return None
+        half = t_quantile((1.0 + self.level) / 2.0, self.nu) * se
+        return self.mean - half, self.mean + half
+
+    @property
+    def mde(self) -> float | None:
+        se = self.se
+        return None if se is None else minimum_detectable_effect(se, self.nu, self.level)
+
+    @property
+    def detected(self) -> bool:
+        """The interval excludes 0."""
+        found = self.interval
+        return found is not None and _excludes_zero(*found)
+
+    def record(self, decimals: int = 5) -> dict:
+        """The ``differences`` entry of the metrics files: mean, lo, hi, mde, nu (of the pooled
+        sigma), sigma (the pair's own), sigma_pooled, tau, n (chains), n_seq, images and
+        shows_target (nu >= :data:`TARGET_MIN_NU`)."""
+        def r(x):
+            return None if x is None else round(float(x), decimals)
+
+        lo, hi = self.interval or (None, None)
+        return {"mean": r(self.mean), "lo": r(lo), "hi": r(hi), "mde": r(self.mde), "nu": self.nu,
+                "sigma": r(self.sigma), "sigma_pooled": r(self.sigma_pooled), "tau": r(self.tau), "n": self.n,
+                "n_seq": self.n_seq, "images": self.images, "shows_target": shows_target(self.nu)}
+
+    def format(self, decimals: int = 3) -> str:
+        """``"+0.060 [+0.046, +0.075]"`` when the interval excludes 0, else ``"+0.004, no effect
+        larger than 0.026"``: a null result is worded by its MDE, never as "no effect"."""
+        found = self.interval
+        if found is None:
+            return f"{self.mean:+.{decimals}f} (one chain: no interval)"
+        if self.detected:
+            return f"{self.mean:+.{decimals}f} [{found[0]:+.{decimals}f}, {found[1]:+.{decimals}f}]"
+        return (f"{self.mean:+.{decimals}f} [{found[0]:+.{decimals}f}, {found[1]:+.{decimals}f}], "
+                f"no effect larger than {self.mde:.{decimals}f}")
+
+    def format_mde(self, decimals: int = 3) -> str:
+        """``"0.026 (nu 22)"``, marked ``" cannot show a target"`` when nu < :data:`TARGET_MIN_NU`."""
+        if self.mde is None:
+            return "-"
+        text = f"{self.mde:.{decimals}f} (nu {self.nu})"
+        return text if shows_target(self.nu) else text + ", cannot show a target"
+
+
+def chain_difference(a: Mapping[str, Mapping[str, float]], b: Mapping[str, Mapping[str, float]],
+                     names: tuple[str, str] = ("a", "b"), **tau) -> ChainDifference | None:
+    """The chain statistic of A - B (without the pooled sigma) on the chains (seed names) both
+    ran and the images every one of those chains scored; None when they share no chain.
+
+    Args:
+        a, b: seed name -> {image key ``"<seq>/<frame>"`` -> value} (:func:`per_image_values`).
+        names: (A, B) method names, kept in the result.
+        tau: passed to :func:`sequence_tau`.
+    """
+    chains = [s for s in a if s in b]
+    if not chains:
+        return None
+    keys, _ = align_images({**{f"a{s}": a[s] for s in chains}, **{f"b{s}": b[s] for s in chains}})
+    _, ma = align_images({s: a[s] for s in chains}, keys)
+    _, mb = align_images({s: b[s] for s in chains}, keys)
+    d = chain_differences(ma, mb)
+    spread, n_seq = sequence_tau(ma, mb, keys, **tau)
+    return ChainDifference(names[0], names[1], float(d.mean()), float(d.std(ddof=1)) if d.size > 1 else None,
+                           int(d.size), spread, n_seq, len(keys))
+
+
+def with_aa_pairs(pairs: Sequence[tuple[str, str]], variants: Sequence[str]) -> list[tuple[str, str]]:
+    """``pairs`` followed by the A/A row ``(v, v_aa)`` of every ``v_aa`` among ``variants``
+    whose ``v`` is there too (once each)."""
+    out = [tuple(p) for p in pairs]
+    for name in variants:
+        base = name[: -len(AA_SUFFIX)] if name.endswith(AA_SUFFIX) else None
+        if base and base in variants and (base, name) not in out:
+            out.append((base, name))
+    return out
+
+
+def chain_comparisons(runs: Mapping[str, Mapping[str, Mapping[str, float]]], pairs: Sequence[tuple[str, str]],
+                      pooled: tuple[float | None, int] | None = None, **tau) -> dict[str, ChainDifference]:
+    """The chain statistic of every pair of ``pairs`` (and the A/A rows of ``runs``,
+    :func:`with_aa_pairs`) whose two methods are in ``runs``, keyed ``"<a>-<b>"``, each with the
+    sigma pooled over all of them (:func:`pooled_sigma`), or with ``pooled`` = (sigma, nu) when
+    given (the run's pooled sigma, computed over its full set of pairs by the evaluate stage).
+
+    Args:
+        runs: method -> seed name -> {image key -> value} (:func:`seeded_values`).
+        pairs: (A, B) method pairs, the difference being A - B.
+    """
+    found = {}
+    for a, b in with_aa_pairs(pairs, list(runs)):
+        if a in runs and b in runs and f"{a}-{b}" not in found:
+            d = chain_difference(runs[a], runs[b], (a, b), **tau)
+            if d is not None:
+                found[d.name] = d
+    if pooled is None:
+        pooled = pooled_sigma([(d.sigma, d.n) for d in found.values() if d.sigma is not None])
+    return {k: d.with_pooled(*pooled) for k, d in found.items()}
+
+
+def seeded_values(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key: str = "abs_rel"
+                  ) -> dict[str, dict[str, dict[str, float]]]:
+    """variant -> seed -> {image -> ``key``} from the evaluate stage's ``per_image/<variant>.json``
+    files ({"seeds": {seed: per-image file}}); rows without seeds (day, sanity) are left out."""
+    runs = {}
+    for name, data in per_image.items():
+        seeds = data.get("seeds")
+        if not isinstance(seeds, Mapping):
+            continue
+        vals = {}
+        for seed, run in seeds.items():
+            values = per_image_values((run.get(split) or {}).get(gt_kind) or [], key)
+            if values:  # empty: no image of the split (or, for a region's key, none with that region)
+                vals[seed] = values
+        if vals:
+            runs[name] = vals
+    return runs

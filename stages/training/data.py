@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, Subset, get_worker_info
 
+from stages.training.streams import stream_seed
+
 _ORDER_TAG = 0x0DA7A  # separates the permutation stream from the per-sample seed stream
 _SAMPLE_TAG = 0x5EED
 _CALIBRATION_TAG = 0xCA1B
@@ -141,12 +143,14 @@ def build_loader(dataset: Dataset, cfg: Any, rank: int = 0, world_size: int = 1,
         start_step, stop_step: step range (``stop_step`` defaults to ``cfg.max_steps``).
     """
     stop = cfg.max_steps if stop_step is None else stop_step
-    sampler = StepSampler(len(dataset), cfg.batch_size, cfg.seed, start_step, stop,  # type: ignore[arg-type]
+    # the order and the per-sample draws are separate named streams (stages/training/streams.py):
+    # an A/A arm may draw one of them from another seed
+    sampler = StepSampler(len(dataset), cfg.batch_size, stream_seed(cfg, "order"), start_step, stop,  # type: ignore[arg-type]
                           rank, world_size)
     # a private generator: creating the iterator must not draw from the global torch RNG,
     # or a resumed job (which creates it at another point of the stream) would diverge
     gen = torch.Generator().manual_seed(cfg.seed)
-    return DataLoader(SeededSamples(dataset, cfg.seed), batch_size=cfg.batch_size, sampler=sampler,
+    return DataLoader(SeededSamples(dataset, stream_seed(cfg, "sample")), batch_size=cfg.batch_size, sampler=sampler,
                       num_workers=cfg.num_workers, collate_fn=collate_fn, generator=gen,
                       pin_memory=pin_memory, drop_last=False)
 

@@ -82,6 +82,7 @@ from stages.training.checkpoint import (FORMAT, CheckpointError, capture_rng, ch
 from stages.training.batchnorm import recalibrated_batchnorm
 from stages.training.data import (build_calibration_loader, build_eval_loader, build_loader, clone_tensors,
                                   describe_dataset, tensor_bytes, to_device)
+from stages.training.streams import stream_seed
 from stages.training.task import Task
 from stages.training.tracking import DvcLiveLogger, MetricLogger, NullLogger
 
@@ -149,6 +150,9 @@ class TrainConfig:
                                                     "before failing"})
     ema_decay: float = field(default=0.0, metadata={"min": 0, "max": 0.9999, "help": "exponential moving "
                              "average of the trained weights, validated and saved as best.pt; 0 = off"})
+    redraw_stream: str = field(default="", metadata={"choices": ("", "order", "sample", "step"), "help":
+                               "the A/A arm's one random stream drawn from another seed (stages/training/streams.py); "
+                               "'' = every stream from seed"})
     bn_recalibration_batches: int = field(default=0, metadata={"min": 0, "help": "before each validation, "
                                           "BatchNorm statistics re-estimated on this many fixed training batches "
                                           "(precise BN, saved with best.pt; tasks with a batchnorm_inputs hook); "
@@ -169,7 +173,9 @@ class TrainConfig:
                               f"max_steps ({self.max_steps})")
 
     def resume_keys(self) -> tuple[str, ...]:
-        return self.RESUME_KEYS + (("max_steps",) if self.schedule == "cosine" else ())
+        # redraw_stream only when set: checkpoints written before the key existed hold none
+        return (self.RESUME_KEYS + (("max_steps",) if self.schedule == "cosine" else ())
+                + (("redraw_stream",) if self.redraw_stream else ()))
 
 
 class NonFiniteLossError(RuntimeError):
@@ -769,7 +775,7 @@ class Trainer:
             start = self._restore(ckpt)
         else:
             start = 0
-            seed_everything(_rank_seed(cfg.seed, info.rank))
+            seed_everything(_rank_seed(stream_seed(cfg, "step"), info.rank))
             if info.is_main:
                 # a fresh run owns out_dir: stale checkpoints of an earlier run must not be
                 # mistaken for this run's (resume=True after a crash before the first save)
