@@ -54,7 +54,7 @@ repro: $(STAMP)
 # experiment in the workspace (run as `make repro` runs, then recorded by `dvc exp save`); artifacts/report/results.md then holds the ablation table with
 # paired intervals (`dvc exp show --md` compares it with other experiments).
 # ABLATION_SEEDS (e.g. '[1024,1]') replaces `seeds` for this experiment; empty keeps params.yaml's.
-ABLATION_METHODS ?= [md2,he,rnw,oracle_md2,steps_separate,steps_nomask,steps_mh,steps]
+ABLATION_METHODS ?= [md2,md2_aa,he,rnw,oracle_md2,steps_separate,steps_nomask,steps_mh,steps]
 ABLATION_DENOISED ?= [steps_denoise]
 ABLATION_SEEDS ?=
 ablations: $(STAMP)

@@ -26,7 +26,8 @@ def evaluated(tmp_path_factory):
 
 def test_layout_one_file_per_method(evaluated):
     tmp, summary = evaluated
-    assert sorted(p.name for p in (tmp / "metrics").glob("*.json")) == sorted(f"{m}.json" for m in SANITY + ("good",))
+    assert sorted(p.name for p in (tmp / "metrics").glob("*.json")) == sorted(
+        [f"{m}.json" for m in SANITY + ("good",)] + ["differences.json"])
     data = io.read_json(tmp / "metrics" / "good.json")
     assert data["method"] == "good" and data["dataset"] == "tiny" and data["kind"] == "method"
     assert io.read_json(tmp / "metrics" / "sanity_constant.json")["kind"] == "sanity"

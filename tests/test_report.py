@@ -100,14 +100,23 @@ def test_seed_spread_headroom_and_significance_tables():
 
     per_image = {"md2": runs(0.05, [1, 2]), "steps": runs(0.0, [1, 2]), "day": {"method": "day", "night_test": {}}}
     sig = rep.significance_table(per_image, "night_test", "dense", [("steps", "md2"), ("rnw", "md2")])
-    assert "| steps - md2 | -0.050 [-0.050, -0.050] | [-0.050, -0.050] | 2 | 2 | 40 | A lower in 1 of 1: -0.050 |" in sig
+    # no spread over the two chains and one sequence: the chain statistic's SE is 0; its nu of 1
+    # cannot show a target
+    assert ("| steps - md2 | -0.050 [-0.050, -0.050] | 0.000 (nu 1), cannot show a target | -0.050 [-0.050, -0.050] | "
+            "[-0.050, -0.050] | 2 | 2 | 40 | A lower in 1 of 1: -0.050 |") in sig
     assert "rnw" not in sig
     assert "No per-image" in rep.significance_table(per_image, "day_test", "dense", [("steps", "md2")])
     abl = rep.ablation_table(metrics, per_image, "night_test", "dense",
                              [("MD2", "md2"), ("missing", "steps_mh"), ("STEPS", "steps")]).splitlines()
-    assert abl[2] == "| MD2 | md2 | 0.300 | - | - | - |"
-    assert abl[3] == ("| STEPS | steps | 0.200 ± 0.010 | -0.050 [-0.050, -0.050] | [-0.050, -0.050] | "
-                      "A lower in 1 of 1: -0.050 |")
+    assert abl[2] == "| MD2 | md2 | 0.300 | - | - | - | - | - |"
+    assert abl[3] == ("| STEPS | steps | 0.200 ± 0.010 | -0.050 [-0.050, -0.050] | 0.000 (nu 1), cannot show a target | "
+                      "-0.050 [-0.050, -0.050] | [-0.050, -0.050] | A lower in 1 of 1: -0.050 |")
+    head = rep.headroom_table(metrics, "night_test", "dense", "md2", "oracle_day_views", ["md2", "steps"],
+                              per_image=per_image, pooled=(0.02, 12))
+    # the pooled sigma of the run: 0.02 over two chains, nu 12 -> SE 0.02 / sqrt(2)
+    se = 0.02 / np.sqrt(2)
+    mde = (2.178813 + 0.872609) * se
+    assert f"| steps | 0.200 ± 0.010 | 50% | -0.050 [{-0.05 - 2.178813 * se:+.3f}, {-0.05 + 2.178813 * se:+.3f}] | {mde:.3f} (nu 12) |" in head
 
 
 def test_region_significance_table_pairs_each_region_on_its_images():

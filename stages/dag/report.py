@@ -173,6 +173,25 @@ def learning_curves(metrics: Mapping[str, dict], runs_dir: Path, fig_dir: Path) 
     return "".join(out)
 
 
+CHAIN_STATISTIC_TEXT = (
+    "The column `over chains` is the benchmark's statistic (docs/benchmark_design.md): the unit is the seed "
+    "chain; d_s is the mean over the test images of A - B in chain s, the estimate the mean of d_s over the "
+    "chains, its standard error sqrt(sigma^2 / n + tau^2 / n_seq) with sigma the SD of d_s pooled over every "
+    "pair of the run and its A/A rows ({pooled}), tau the spread of a bootstrap over the test sequences and "
+    "n_seq their number; the interval is mean +- t_0.975,nu SE and the MDE (t_0.975,nu + t_0.80,nu) SE, the "
+    "smallest true difference found with 80% power. An interval that contains 0 reads \"no effect larger than "
+    "<MDE>\": a difference smaller than that may be there. An MDE from fewer than 10 degrees of freedom "
+    "cannot show that a target is met. A/A rows (`<v> - <v>_aa`: one method trained twice per chain, one "
+    "random stream drawn anew) measure the noise floor; their means enter no decision.\n\n")
+
+
+def _pooled_text(pooled: tuple[float | None, int] | None) -> str:
+    if pooled is None:
+        return "here pooled over the pairs of each table: the evaluate stage's differences.json is absent"
+    sigma, nu = pooled
+    return "no pair has two chains" if sigma is None else f"sigma {sigma:.4f}, nu {nu}"
+
+
 def run(
     cfg: ReportConfig,
     metrics_dir: str | os.PathLike,
@@ -231,7 +250,10 @@ def run(
                  "`day_night_bn`: the day prior on the night frames with its BatchNorm statistics re-estimated "
                  "on the night training frames (the batches md2's night run of the same seed calibrates on) and "
                  "no weight changed, what a night method gets without a training step.\n\n")
-    parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, cfg.night_ceiling, order))
+    per_image = rep.load_per_image(metrics_dir)
+    pooled = rep.load_pooled(metrics_dir, cfg.split, cfg.gt_kind)
+    parts.append(rep.headroom_table(metrics, cfg.split, cfg.gt_kind, cfg.night_floor, cfg.night_ceiling, order,
+                                    per_image=per_image, pooled=pooled))
     parts.append(f"\n## Are the differences real? ({cfg.split}, {cfg.gt_kind} GT)\n")
     parts.append("Paired bootstrap over the test images (the same images for both methods) and over the "
                  "seeds. A seed names a whole chain (the night run of seed s starts from the day prior of seed s), "
@@ -248,12 +270,12 @@ def run(
                  "the sample and these test images as given. A difference that both intervals exclude from 0 "
                  "holds on both counts (scripts/seed_interval_coverage.py measures how often each covers a "
                  "zero difference on null benchmarks shaped like this run).\n\n")
-    per_image = rep.load_per_image(metrics_dir)
-    parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons))
+    parts.append(CHAIN_STATISTIC_TEXT.format(pooled=_pooled_text(pooled)))
+    parts.append(rep.significance_table(per_image, cfg.split, cfg.gt_kind, cfg.comparisons, pooled=pooled))
     parts.append(f"\n## Ablation on {cfg.split}, {cfg.gt_kind} GT (Table II)\n")
     parts.append("Each step against the one above it, paired over images and seeds, and per sequence "
                  "(`make ablations` trains every variant of this table).\n\n")
-    parts.append(rep.ablation_table(metrics, per_image, cfg.split, cfg.gt_kind, cfg.ablation))
+    parts.append(rep.ablation_table(metrics, per_image, cfg.split, cfg.gt_kind, cfg.ablation, pooled=pooled))
     parts.append(f"\n## Dense vs sparse GT on {cfg.split} (Table III)\n")
     parts.append(rep.dense_sparse_table(metrics, cfg.split, order))
     parts.append(f"\n## Per exposure region on {cfg.split}, {cfg.gt_kind} GT (Fig. 6)\n")

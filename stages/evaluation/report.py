@@ -30,7 +30,7 @@ from matplotlib.figure import Figure
 
 from stages import io
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, align_prediction
-from stages.evaluation.statistics import compare_methods, gap_closed, seeded_values
+from stages.evaluation.statistics import ChainDifference, chain_comparisons, compare_methods, gap_closed, seeded_values
 
 METRIC_HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
                   "a1": "a1", "a2": "a2", "a3": "a3"}
@@ -130,7 +130,8 @@ def metrics_table(metrics: Mapping[str, dict], split: str, gt_kind: str, order: 
 
 
 def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor: str, ceiling: str,
-                   order: Sequence[str] = (), key: str = "abs_rel") -> str:
+                   order: Sequence[str] = (), key: str = "abs_rel", per_image: Mapping[str, Mapping] | None = None,
+                   pooled: tuple[float | None, int] | None = None) -> str:
     """The night penalty and how much of it each method recovers: ``floor`` (Monodepth2 on raw
     night frames) against ``ceiling`` (an oracle row: the matched day views), and per
     method the share of the floor-to-ceiling gap it closes (:func:`gap_closed`)."""
@@ -138,38 +139,49 @@ def headroom_table(metrics: Mapping[str, dict], split: str, gt_kind: str, floor:
     if lo is None or hi is None:
         return f"_Needs both {floor} and {ceiling} on {split} / {gt_kind} GT._\n"
     penalty = lo[key] / hi[key] - 1.0 if hi[key] > 0 else float("nan")
+    night = [m for m in order_methods(list(metrics), order)
+             if result_of(metrics[m], split, gt_kind) is not None and metrics[m].get("kind") == "method"
+             and _seeds(metrics[m])]  # night runs only (the day prior and the references have no seeds)
+    runs = seeded_runs(per_image or {}, split, gt_kind, key)
+    chains = chain_statistic(runs, [(floor, ceiling)] + [(m, floor) for m in night if m != floor], pooled)
+    penalty_chains = chains.get(f"{floor}-{ceiling}")
+    over_chains = (f"; over chains {penalty_chains.format()}, MDE {penalty_chains.format_mde()}"
+                   if penalty_chains is not None else "")
     lines = [f"Night penalty: {floor} {fmt(lo[key])} against {ceiling} {fmt(hi[key])} "
-             f"({METRIC_HEADERS[key]}), {penalty * 100:+.0f}%.\n\n"]
+             f"({METRIC_HEADERS[key]}), {penalty * 100:+.0f}%{over_chains}.\n\n"]
     rows = []
-    for m in order_methods(list(metrics), order):
+    for m in night:
         r = result_of(metrics[m], split, gt_kind)
-        if r is None or metrics[m].get("kind") != "method" or not _seeds(metrics[m]):
-            continue  # night runs only (the day prior and the references have no seeds)
         share = gap_closed(r[key], lo[key], hi[key])
-        rows.append([m, metric_cell(r, key, _seeds(metrics[m])), "-" if share is None else f"{share * 100:.0f}%"])
-    return lines[0] + markdown_table(["Method", METRIC_HEADERS[key], f"share of the {floor} to {ceiling} gap closed"], rows)
+        rows.append([m, metric_cell(r, key, _seeds(metrics[m])), "-" if share is None else f"{share * 100:.0f}%",
+                     *chain_cells(chains, m, floor)])
+    return lines[0] + markdown_table(["Method", METRIC_HEADERS[key], f"share of the {floor} to {ceiling} gap closed",
+                                      f"change to {floor} over chains [95%]", "MDE (80% power)"], rows)
 
 
 def ablation_table(metrics: Mapping[str, dict], per_image: Mapping[str, Mapping], split: str, gt_kind: str,
-                   steps: Sequence[tuple[str, str]], key: str = "abs_rel") -> str:
+                   steps: Sequence[tuple[str, str]], key: str = "abs_rel",
+                   pooled: tuple[float | None, int] | None = None) -> str:
     """Table II shape: each ablation step (label, variant) with its mean ± std over seeds, the
     paired bootstrap interval of its difference to the previous present step, the t interval
     over the paired seeds, and that difference per sequence (:meth:`PairedDifference.format_sequences`)."""
     runs = seeded_runs(per_image, split, gt_kind, key)
+    present = [(label, v) for label, v in steps if result_of(metrics.get(v, {}), split, gt_kind) is not None]
+    chains = chain_statistic(runs, [(a, b) for (_, b), (_, a) in zip(present, present[1:])], pooled)
     rows, previous = [], None
-    for label, variant in steps:
-        r = result_of(metrics.get(variant, {}), split, gt_kind)
-        if r is None:
-            continue
+    for label, variant in present:
+        r = result_of(metrics[variant], split, gt_kind)
         found = compare_methods(runs, [(variant, previous)]) if previous is not None else []
         d = found[0][2] if found else None
         change, seed_t, per_sequence = (d.format(), d.format_seed_t(), d.format_sequences()) if d else ("-", "-", "-")
-        rows.append([label, variant, metric_cell(r, key, _seeds(metrics[variant])), change, seed_t, per_sequence])
+        rows.append([label, variant, metric_cell(r, key, _seeds(metrics[variant])),
+                     *chain_cells(chains, variant, previous or ""), change, seed_t, per_sequence])
         previous = variant
     if not rows:
         return f"_None of the ablation variants was scored on {split} / {gt_kind} GT._\n"
-    return markdown_table(["Step", "Variant", METRIC_HEADERS[key], "change to the row above [95% interval]",
-                           "t over the seeds [95%]", "change per sequence"], rows)
+    return markdown_table(["Step", "Variant", METRIC_HEADERS[key], *CHAIN_HEADERS,
+                           "change to the row above, bootstrap [95%]", "t over the seeds [95%]",
+                           "change per sequence"], rows)
 
 
 def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key: str = "abs_rel"
@@ -178,17 +190,50 @@ def seeded_runs(per_image: Mapping[str, Mapping], split: str, gt_kind: str, key:
     return seeded_values(per_image, split, gt_kind, key)
 
 
+def load_pooled(metrics_dir: str | os.PathLike, split: str, gt_kind: str) -> tuple[float | None, int] | None:
+    """(sigma, nu) pooled over every pair of the run and its A/A rows, from the evaluate stage's
+    ``differences.json`` (:func:`stages.dag.evaluate.differences`); None when it is absent
+    (each table then pools over its own pairs)."""
+    path = Path(metrics_dir) / "differences.json"
+    if not path.is_file():
+        return None
+    node = (io.read_json(path).get(split) or {}).get(gt_kind)
+    return None if node is None else (node["pooled"]["sigma"], int(node["pooled"]["nu"]))
+
+
+def chain_statistic(runs: Mapping[str, Mapping], pairs: Sequence[tuple[str, str]],
+                    pooled: tuple[float | None, int] | None) -> dict[str, ChainDifference]:
+    """:func:`stages.evaluation.statistics.chain_comparisons` of ``pairs`` with the run's
+    pooled sigma (or, without it, pooled over these pairs)."""
+    return chain_comparisons(runs, pairs, pooled)
+
+
+def chain_cells(found: Mapping[str, ChainDifference], a: str, b: str) -> list[str]:
+    """The two cells beside a paired difference: the chain statistic (mean [95% interval], or
+    "no effect larger than <MDE>") and its MDE with nu; "-" when the pair was not compared."""
+    d = found.get(f"{a}-{b}")
+    return [d.format(), d.format_mde()] if d is not None else ["-", "-"]
+
+
+CHAIN_HEADERS = ["over chains: mean [95%, pooled sigma]", "MDE (80% power)"]
+
+
 def significance_table(per_image: Mapping[str, Mapping], split: str, gt_kind: str,
-                       pairs: Sequence[Sequence[str]], key: str = "abs_rel") -> str:
+                       pairs: Sequence[Sequence[str]], key: str = "abs_rel",
+                       pooled: tuple[float | None, int] | None = None) -> str:
     """Paired bootstrap 95% intervals of ``key`` differences A - B over images and seeds
     (:func:`stages.evaluation.statistics.compare_methods`) for the ``pairs`` present, beside
-    the Student-t interval over the paired seeds' differences (``seed_t``; "-" without it)."""
-    found = compare_methods(seeded_runs(per_image, split, gt_kind, key), [tuple(p) for p in pairs])
+    the Student-t interval over the paired seeds' differences (``seed_t``; "-" without it), after
+    the chain statistic and its MDE (:func:`chain_cells`; ``pooled``: :func:`load_pooled`)."""
+    runs = seeded_runs(per_image, split, gt_kind, key)
+    found = compare_methods(runs, [tuple(p) for p in pairs])
     if not found:
         return f"_No per-image results of the compared variants on {split} / {gt_kind} GT._\n"
-    rows = [[f"{a} - {b}", d.format(), d.format_seed_t(), str(d.seeds_a), str(d.seeds_b), str(d.images),
-             d.format_sequences()] for a, b, d in found]
-    return markdown_table([f"{METRIC_HEADERS[key]} difference", "mean [95% interval]", "t over the seeds [95%]",
+    chains = chain_statistic(runs, [tuple(p) for p in pairs], pooled)
+    rows = [[f"{a} - {b}", *chain_cells(chains, a, b), d.format(), d.format_seed_t(), str(d.seeds_a),
+             str(d.seeds_b), str(d.images), d.format_sequences()] for a, b, d in found]
+    return markdown_table([f"{METRIC_HEADERS[key]} difference", *CHAIN_HEADERS,
+                           "bootstrap over images and seeds [95%]", "t over the seeds [95%]",
                            "seeds A", "seeds B", "images", "per sequence"], rows)
 
 
