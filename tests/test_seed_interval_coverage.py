@@ -51,3 +51,16 @@ def test_unpaired_seeds_and_missing_methods_are_refused(tmp_path, script):
         script.paired_differences(tmp_path, "a", "zz")
     with pytest.raises(ValueError, match="two or more seeds"):
         script.coverage(values[:1], 3, 10, 100, np.random.default_rng(0))
+
+
+def test_chain_statistic_covers_zero_and_flags_aa_rows_at_about_five_percent(script, capsys):
+    rng = np.random.default_rng(3)
+    d, keys = script.synthetic_differences(0.016, 0.012, rng)
+    assert d.shape == (3, 200) and keys[50] == "s1/000"
+    found = script.chain_coverage(d, keys, seeds=3, pairs=6, trials=60, n_boot=100, rng=np.random.default_rng(4))
+    assert found["nu"] == 12 and found["n_seq"] == 4
+    # 60 trials: a binomial SE of about 0.03 around 0.95 / 0.05 / 0.80
+    assert found["coverage"] >= 0.85 and found["aa_false_positive"] <= 0.12
+    assert 0.5 <= found["power_at_mde"] <= 0.97 and found["mde"] > 0
+    assert script.main(["--synthetic", "0.016", "0.012", "--chain", "--trials", "5", "--n-boot", "100"]) == 0
+    assert "A/A false-positive rate" in capsys.readouterr().out
