@@ -29,7 +29,6 @@ two minutes on 2 cores). The smoke setting the tests use is :data:`SMOKE`
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import shutil
@@ -45,6 +44,8 @@ from tqdm import tqdm
 from stages import io
 from stages.config import ConfigError, build
 from stages.datasets import realism, schema
+from stages.datasets.synthnight.determinism import (baseline_spawn_environment, check_manifest,
+                                                    pin_render_process)
 from stages.datasets.synthnight.sequence import DONE_MARKER, SequenceJob, render_sequence
 from stages.imaging import luminance
 
@@ -77,7 +78,7 @@ class GenerateConfig:
     depth_cap_m: float = field(default=40.0, metadata={"gt": 0, "help": "evaluation cap written to dataset.json, metres"})
     lidar_beams: int = field(default=32, metadata={"min": 2, "max": 256, "help": "LiDAR beams over -30.67..+10.67 deg"})
     lidar_azimuth_step_deg: float = field(default=0.3, metadata={"min": 0.05, "max": 5.0, "help": "LiDAR azimuth resolution, degrees"})
-    workers: int = field(default=2, metadata={"min": 1, "max": 64, "help": "parallel processes (1: render in this process)"})
+    workers: int = field(default=2, metadata={"min": 1, "max": 64, "help": "parallel render processes"})
     contact_rows: int = field(default=4, metadata={"min": 1, "max": 16, "help": "example rows in the contact sheet"})
     realism_stride: int = field(default=5, metadata={"min": 1, "help": "every n-th night frame enters the realism statistics"})
 
@@ -150,44 +151,23 @@ def _prepare_out_dir(root: Path, keep: set[str]) -> None:
                 shutil.rmtree(child) if child.is_dir() else child.unlink()
 
 
-def _worker_init() -> None:
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
-@contextlib.contextmanager
-def _single_threaded_cv2():
-    """OpenCV's own threads only contend with the renderer's numpy work on small images."""
-    import cv2
-
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
-
-
 def _render_all(jobs: list[SequenceJob], root: Path, workers: int) -> list[dict]:
+    """Render ``jobs`` in ``workers`` spawned processes (one for ``workers`` 1) whose numpy, libm,
+    OpenBLAS, torch and OpenCV run their x86-64 baseline code (no SIMD dispatch), so that every
+    CPU type renders the same bytes (:mod:`stages.datasets.synthnight.determinism`)."""
     total = sum(j.frames for j in jobs)
     results = []
     with tqdm(total=total, desc="generate", unit="frame") as bar:
-        if workers <= 1:
-            with _single_threaded_cv2():
-                for job in jobs:
-                    results.append(render_sequence(job, root, bar.update))
-        else:
-            # longest first, for a balanced finish
-            order = sorted(jobs, key=lambda j: -j.frames * (2 if j.with_day else 1))
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                     initializer=_worker_init) as pool:
-                futures = [pool.submit(render_sequence, job, root) for job in order]
-                for fut in as_completed(futures):
-                    res = fut.result()
-                    bar.update(res["frames"])
-                    results.append(res)
-            results.sort(key=lambda r: r["name"])
+        # longest first, for a balanced finish
+        order = sorted(jobs, key=lambda j: -j.frames * (2 if j.with_day else 1))
+        with baseline_spawn_environment(), ProcessPoolExecutor(
+                max_workers=max(1, workers), mp_context=get_context("spawn"), initializer=pin_render_process) as pool:
+            futures = [pool.submit(render_sequence, job, root) for job in order]
+            for fut in as_completed(futures):
+                res = fut.result()
+                bar.update(res["frames"])
+                results.append(res)
+        results.sort(key=lambda r: r["name"])
     return results
 
 
@@ -326,6 +306,9 @@ def run(cfg: GenerateConfig, out_dir: str | os.PathLike, figures_dir: str | os.P
                "moving cars; poses: camera-to-world"),
     ))
     schema.finish_dataset_dir(root)
+    # the default profile's test set is the committed one on every CPU type (a mismatch raises)
+    manifest_note = check_manifest(root, dataclasses.asdict(cfg))
+    print(manifest_note)
     figures.mkdir(parents=True, exist_ok=True)
     report = realism_report(root, jobs, cfg.realism_stride)
     io.write_json(figures / "realism.json", report)
@@ -339,6 +322,7 @@ def run(cfg: GenerateConfig, out_dir: str | os.PathLike, figures_dir: str | os.P
         "seconds": round(time.perf_counter() - t0, 2),
         "realism_within": {look: r["all_within"] for look, r in report["looks"].items()},
         "config": dataclasses.asdict(cfg),
+        "manifest": manifest_note,
     }
 
 
