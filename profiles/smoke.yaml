@@ -18,6 +18,8 @@ train_denoiser:
 train_night:
   md2:
     engine: {max_steps: 2}
+  md2_aa:
+    engine: {max_steps: 2}
   oracle_md2:
     engine: {max_steps: 2}
   he:

@@ -100,6 +100,11 @@ def test_smoke_dag_end_to_end(smoke_repo):
     headline = json.loads((repo / "metrics/synthnight.json").read_text())
     assert set(headline["night_test"]["dense"]) == {"day", "day_night_bn", "oracle_day_views", "oracle_md2", "md2",
                                                     "rnw", "steps", "steps_denoise"}
+    # every split carries the chain statistic of the pairs; one seed chain has no sigma, so no MDE
+    differences = headline["night_test"]["differences"]
+    assert {"steps-rnw", "rnw-md2", "steps-md2", "md2-oracle_md2", "steps_denoise-steps"} <= set(differences)
+    assert differences["steps-md2"]["n"] == 1 and differences["steps-md2"]["mde"] is None
+    assert "differences" in headline["day_test"] and "one chain: no interval" in results
     # the no-training floor: the day prior with the night frames' BatchNorm statistics
     night_bn = json.loads((repo / "artifacts/metrics/synthnight/day_night_bn.json").read_text())
     assert night_bn["kind"] == "prior" and night_bn["seeds"] == [1024]

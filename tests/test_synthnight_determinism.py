@@ -70,7 +70,7 @@ def test_generate_checks_the_manifest_of_its_params(tmp_path, capsys):
     assert "['seed']" in note and "not checked" in note
     frame = next(data.glob("sequences/night_test_000/rgb/*.png"))
     frame.write_bytes(frame.read_bytes() + b"\0")
-    with pytest.raises(det.RenderMismatch, match=rf"{frame.name} has sha256 .* 1 of \d+ files differ"):
+    with pytest.raises(det.RenderMismatch, match=rf"{frame.name} has sha256 .*\(1 of \d+ files differ"):
         det.check_manifest(data, dataclasses.asdict(cfg), manifest)
     assert "no manifest" in det.check_manifest(data, dataclasses.asdict(cfg), tmp_path / "none.json")
 
