@@ -23,7 +23,7 @@ from .lidar import LidarSpec
 from .render import Renderer
 from .world import generate_world, replace_layout
 
-GENERATOR_VERSION = 2  # 2: night motion blur (looks.NightLook.shutter_s)
+GENERATOR_VERSION = 3  # 2: night motion blur (looks.NightLook.shutter_s); 3: SIMD dispatch pinned (determinism.py)
 DONE_MARKER = ".done"
 LAYERS = ("depth", "lidar", "regions", "moving")
 
