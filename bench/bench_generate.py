@@ -8,6 +8,11 @@ shared machines can be compared as ratios.
 
     .venv/bin/python bench/bench_generate.py --profile default
     .venv/bin/python bench/bench_generate.py --profile smoke --frames 10 --skip-run
+    .venv/bin/python bench/bench_generate.py --profile default --frames 10 --skip-run --dispatch host
+
+Render rates are measured in this process, by default pinned to the x86-64 baseline as
+generate's render processes are (stages/datasets/synthnight/determinism.py); ``--dispatch host``
+measures them with the host's SIMD dispatch, for the cost of the pinning.
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ import numpy as np  # noqa: E402
 
 from stages.config import build  # noqa: E402
 from stages.datasets.synthnight import looks  # noqa: E402
+from stages.datasets.synthnight.determinism import baseline_environment, pin_render_process  # noqa: E402
 from stages.datasets.synthnight.sequence import build_renderer  # noqa: E402
 from stages.dag.generate import SMOKE, GenerateConfig, plan, run  # noqa: E402
 
@@ -64,14 +70,23 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30, help="frames per rate measurement")
     parser.add_argument("--skip-run", action="store_true", help="only measure render rates")
     parser.add_argument("--workers", type=int, default=None, help="override generate.workers for the run")
+    parser.add_argument("--dispatch", choices=("pinned", "host"), default="pinned",
+                        help="render rates with the render processes' baseline code (pinned, what generate runs) "
+                             "or with this host's SIMD dispatch (host)")
     args = parser.parse_args()
+    if args.dispatch == "pinned" and os.environ.get("NPY_DISABLE_CPU_FEATURES") != \
+            baseline_environment()["NPY_DISABLE_CPU_FEATURES"]:
+        # numpy and libm read their dispatch settings at start: run again in the pinned environment
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **baseline_environment()})
+    if args.dispatch == "pinned":
+        pin_render_process()
     cv2.setNumThreads(1)
     overrides = dict(SMOKE) if args.profile == "smoke" else {}
     if args.workers is not None:
         overrides["workers"] = args.workers
     cfg = build(GenerateConfig, overrides, "generate")
     base = baseline_seconds(cfg.height, cfg.width)
-    print(f"profile {args.profile}: {cfg.height}x{cfg.width}, cpu count {os.cpu_count()}")
+    print(f"profile {args.profile}: {cfg.height}x{cfg.width}, cpu count {os.cpu_count()}, dispatch {args.dispatch}")
     print(f"baseline: one frame of Gaussian noise {base * 1e3:.2f} ms")
     for label, condition, look, with_day in (("day", "day", "", False), ("night nuscenes", "night", "nuscenes", False),
                                              ("night robotcar", "night", "robotcar", False),

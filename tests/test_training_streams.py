@@ -21,18 +21,16 @@ BASE = {
 }
 
 
-def cfg(*overrides: dict) -> TrainStageConfig:
-    merged = BASE
-    for o in overrides:
-        merged = deep_merge(merged, o)
-    return build(TrainStageConfig, merged, "test")
+def cfg(override: dict) -> TrainStageConfig:
+    """The tiny night config with ``override`` merged in."""
+    return build(TrainStageConfig, deep_merge(BASE, override), "test")
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("streams")
-    generate(smoke_config(), root / "data", root / "fig")
-    return root / "data"
+    out = tmp_path_factory.mktemp("streams")
+    generate(smoke_config(), out / "data", out / "fig")
+    return out / "data"
 
 
 def batches(c: TrainStageConfig, data) -> list[dict]:
