@@ -29,6 +29,13 @@ all seeds is not in it, which is the bootstrap's image level). Neither interval 
 on both counts; docs/diagnostics.md section 21 simulates their coverage on SynthNight's
 variances (scripts/seed_interval_coverage.py).
 
+The benchmark's own statistic of a paired difference, the one its targets and null results are
+stated in, is the chain statistic at the end of this module (:class:`ChainDifference`,
+:func:`chain_comparisons`; docs/benchmark_design.md): the mean over seed chains of each chain's
+mean difference, with a standard error from the chains' pooled spread and a bootstrap over the
+test sequences, a t interval and the minimum detectable effect. The intervals above stay beside
+it in the report for comparison.
+
 Arrays are (S, N): S seeds (rows) by N images (columns, in the same image order for both
 methods); values are per-image metrics such as AbsRel (dimensionless, lower is better).
 """
