@@ -128,3 +128,9 @@ def test_bench_validation_times_each_part_and_checks_the_encoder_only_statistics
     with pytest.raises(SystemExit):  # an SIE method needs a pretrained SIE: refused, named
         bench_validation.main(["--variant", "steps", "--data", str(data), "--params", str(params)])
     assert "--variant steps" in capsys.readouterr().err
+
+
+def test_generate_bench_measures_render_rates_in_the_pinned_processes_code():
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_generate.py"), "--profile", "smoke",
+                           "--frames", "1", "--skip-run"], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert "dispatch pinned" in done.stdout and "night + matched day" in done.stdout
