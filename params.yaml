@@ -197,6 +197,7 @@ train_common:
     max_bad_steps: 5
     ema_decay: 0.0
     bn_recalibration_batches: 16
+    redraw_stream: ''
 train_day:
   method: md2
   init: scratch
@@ -235,6 +236,9 @@ train_night:
     method: md2
     data: {train_views: day_matched, val_views: day_matched}
   he: {method: md2, input_enhancement: he}
+  md2_aa:
+    method: md2
+    engine: {redraw_stream: order}
   rnw:
     method: rnw
     input_enhancement: mcie
@@ -295,6 +299,15 @@ evaluate:
   md4all_cap_m: null
   md4all_min_depth_m: 0.1
   md4all_crop: null
+  differences:
+  - [steps, rnw]
+  - [rnw, md2]
+  - [steps, md2]
+  - [he, md2]
+  - [md2, oracle_md2]
+  - [day_night_bn, day]
+  - [md2, day_night_bn]
+  ablation_steps: [rnw, steps_separate, steps_nomask, steps_mh, steps, steps_denoise]
 report:
   title: nightsteps results
   split: night_test
