@@ -146,21 +146,23 @@ COMMANDS: dict[str, Verbatim | StageCli | Experiment | Covered] = {
         "tests/test_predict.py::test_scale_multiplies_depth_and_median_sets_it", "a fixture checkpoint"),
     ".venv/bin/python -m stages.apps.predict artifacts/train_night/md2/seed1024 my_frames/ --out predictions/md2": Covered(
         "tests/test_predict.py::test_md2_writes_no_enhanced_or_mask_and_says_so", "an md2 fixture run folder"),
-    # docs/datasets.md
-    ".venv/bin/dvc repro prepare/dvc.yaml:prepare_robotcar": Covered(
-        "tests/test_prepare_robotcar.py::test_sizes_cap_and_intrinsics", "the stage's run() on a native-format fixture"),
-    ".venv/bin/dvc repro prepare/dvc.yaml:prepare_carla_epe": Covered(
-        "tests/test_prepare_carla_epe.py::test_sizes_cap_layers_and_colour", "the stage's run() on a fixture folder"),
-    ".venv/bin/python -c \"\nfrom stages.config import build\nfrom stages.dag.prepare_nuscenes import "
-    "PrepareNuScenesConfig, run\ncfg = build(PrepareNuScenesConfig, {'version': 'v1.0-trainval'}, "
-    "'prepare_nuscenes')\nprint(run(cfg, '/data/sets/nuscenes', 'data/nuscenes'))\"": Covered(
-        "tests/test_prepare_nuscenes.py::test_sizes_cap_and_layers", "the same run() on a native-format fixture"),
-    ".venv/bin/pip install pyquaternion==0.9.9 cachetools==6.2.1 scikit-learn==1.7.2": Covered(
+    # docs/datasets.md: tests/test_datasets_docs.py reads these blocks from the page and runs them
+    "make nuscenes": Covered(
         "tests/test_prepare_nuscenes.py::test_matches_devkit_map_pointcloud_to_image",
-        "imports the devkit these packages serve, as `make nuscenes` installs it"),
-    ".venv/bin/pip install --no-deps nuscenes-devkit==1.2.0": Covered(
-        "tests/test_prepare_nuscenes.py::test_matches_devkit_map_pointcloud_to_image",
-        "imports the devkit, as `make nuscenes` installs it"),
+        "imports the devkit that `make nuscenes` installs (the same recipe as `make venv`)"),
+    "bin/run-notebook notebooks/prepare_nuscenes.ipynb artifacts/notebooks/prepare_nuscenes.ipynb -p params_path params.yaml "
+    "-p src_dir /datasets/nuscenes -p out_dir data/nuscenes": Covered(
+        "tests/test_datasets_docs.py::test_block_runs_on_fixtures", "verbatim, the paths swapped for a native-format fixture"),
+    ".venv/bin/python -m stages.tooling.profiles paper_robotcar": Covered(
+        "tests/test_datasets_docs.py::test_block_runs_on_fixtures", "the page's block, written to a temporary params file"),
+    "bin/run-notebook notebooks/prepare_robotcar.ipynb artifacts/notebooks/prepare_robotcar.ipynb -p params_path params.yaml "
+    "-p src_dir /datasets/robotcar -p out_dir data/robotcar": Covered(
+        "tests/test_datasets_docs.py::test_block_runs_on_fixtures", "verbatim, the paths swapped for a native-format fixture"),
+    ".venv/bin/python -m stages.tooling.profiles paper_carla_epe": Covered(
+        "tests/test_datasets_docs.py::test_block_runs_on_fixtures", "the page's block, written to a temporary params file"),
+    "bin/run-notebook notebooks/prepare_carla_epe.ipynb artifacts/notebooks/prepare_carla_epe.ipynb -p params_path params.yaml "
+    "-p src_dir /datasets/carla_epe -p out_dir data/carla_epe": Covered(
+        "tests/test_datasets_docs.py::test_block_runs_on_fixtures", "verbatim, the paths swapped for a native-format fixture"),
 }
 
 
