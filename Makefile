@@ -14,7 +14,7 @@ PYTEST_ARGS ?=
 # `make test PYTEST_WORKERS=0` runs in this process.
 PYTEST_WORKERS ?= 2
 
-.PHONY: repro ablations test bench venv nuscenes notebooks profile sweep clean-venv
+.PHONY: repro ablations test bench venv nuscenes notebooks profile sweep clean-venv dvc-yaml check
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 is required, found {sys.version}"'
@@ -89,3 +89,14 @@ sweep: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+# Rewrite dvc.yaml and prepare/dvc.yaml from the stage table (stages/tooling/stage_table.py).
+dvc-yaml: $(STAMP)
+	$(PY) -m stages.tooling.dvc_yaml
+
+# The generated files are what their sources write: the pipeline files (the stage table), the
+# stage notebooks (stages/tooling/notebooks.py), and no import goes up a layer.
+check: $(STAMP)
+	$(PY) -m stages.tooling.dvc_yaml --check
+	$(PY) -m stages.tooling.notebooks --check
+	$(PY) -m stages.tooling.architecture > /dev/null

@@ -10,11 +10,14 @@
 #
 # Real-dataset preparation lives in prepare/dvc.yaml, which a plain `dvc repro` / `dvc exp run`
 # never reaches (they read this file): `dvc repro prepare/dvc.yaml:prepare_nuscenes`, see
-# docs/datasets.md. The deps of each stage cover every stages/ module it imports, transitively
-# (tests/test_dvc_static.py checks it). Every plain output is cached: one `cache: false` out
-# turns DVC's run-cache off for its stage, and a queued experiment (which starts from a clean
-# copy) then re-runs that stage and everything after it instead of restoring them. Only the
-# git-tracked metrics and curves are `cache: false`.
+# docs/datasets.md. Every plain output is cached: one `cache: false` out turns DVC's run-cache
+# off for its stage, and a queued experiment (which starts from a clean copy) then re-runs that
+# stage and everything after it instead of restoring them. Only the git-tracked metrics and
+# curves are `cache: false`.
+#
+# Written by `python -m stages.tooling.dvc_yaml` from stages/tooling/stage_table.py: edit the
+# table, not this file (`make check` fails when they differ). The code deps of each stage are
+# the stages/ files its notebook and entry point import, transitively.
 stages:
   generate:
     cmd: >-
@@ -24,15 +27,16 @@ stages:
       - bin/run-notebook
       - notebooks/generate.ipynb
       - stages/config.py
+      - stages/dag/generate.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/synthnight
-      - stages/evaluation/regions.py
-      - stages/dag/generate.py
       - stages/imaging.py
       - stages/io.py
       - stages/tooling/display.py
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
+      - stages/tooling/stage_table.py
     params:
       - generate
     outs:
@@ -49,11 +53,8 @@ stages:
     deps:
       - bin/run-notebook
       - notebooks/baselines.ipynb
-      # the enhancement table scores every seed's SIE (rows `sie seed <s>`, their mean `sie`;
-      # the figures are the first seed's): the folder holds pretrain_sie@<seed>'s outputs
-      - artifacts/pretrain_sie
-      - stages/dag/baselines.py
       - stages/config.py
+      - stages/dag/baselines.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
@@ -61,15 +62,19 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/regions.py
       - stages/evaluation/report.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
       - stages/tooling/display.py
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
+      - stages/tooling/stage_table.py
       - stages/training
+      # the enhancement table scores every seed's SIE (rows `sie seed <s>`, their mean `sie`;
+      # the figures are the first seed's): the folder holds pretrain_sie@<seed>'s outputs
+      - artifacts/pretrain_sie
       - ${data.dir}
     params:
       - baselines
@@ -99,18 +104,19 @@ stages:
       - bin/run-notebook
       - notebooks/train_day.ipynb
       - stages/config.py
+      - stages/dag/train.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/regions.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/train.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
     params:
@@ -138,18 +144,19 @@ stages:
       - bin/run-notebook
       - notebooks/pretrain_sie.ipynb
       - stages/config.py
+      - stages/dag/train.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/regions.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/train.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
     params:
@@ -180,18 +187,19 @@ stages:
       - bin/run-notebook
       - notebooks/train_night.ipynb
       - stages/config.py
+      - stages/dag/train.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/regions.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/train.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
       - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
@@ -216,18 +224,19 @@ stages:
       - bin/run-notebook
       - notebooks/train_denoiser.ipynb
       - stages/config.py
+      - stages/dag/train.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/regions.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/train.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
     params:
@@ -259,18 +268,19 @@ stages:
       - bin/run-notebook
       - notebooks/train_night.ipynb
       - stages/config.py
+      - stages/dag/train.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/regions.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/train.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
       - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
@@ -302,22 +312,22 @@ stages:
       - bin/run-notebook
       - notebooks/score.ipynb
       - stages/config.py
+      - stages/dag/evaluate.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
-      - stages/dag/evaluate.py
-      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
       - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
@@ -340,22 +350,22 @@ stages:
       - bin/run-notebook
       - notebooks/score.ipynb
       - stages/config.py
+      - stages/dag/evaluate.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
-      - stages/dag/evaluate.py
-      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
       - artifacts/train_night/${item.variant}/seed${item.seed}/checkpoints/best.pt
@@ -382,22 +392,22 @@ stages:
       - bin/run-notebook
       - notebooks/score.ipynb
       - stages/config.py
+      - stages/dag/evaluate.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
-      - stages/dag/evaluate.py
-      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
       - artifacts/train_day/seed${item.seed}/checkpoints/best.pt
@@ -414,30 +424,29 @@ stages:
   evaluate:
     cmd: >-
       bin/run-notebook notebooks/evaluate.ipynb artifacts/notebooks/evaluate.ipynb
-      -p params_path params.yaml -p data_dir ${data.dir}
-      -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
-      -p scores_dir artifacts/scores/${data.name}
+      -p params_path params.yaml -p data_dir ${data.dir} -p metrics_dir artifacts/metrics/${data.name}
+      -p predictions_dir artifacts/predictions/${data.name} -p scores_dir artifacts/scores/${data.name}
       -p headline_path metrics/${data.name}.json
     deps:
       - bin/run-notebook
       - notebooks/evaluate.ipynb
       - stages/config.py
+      - stages/dag/evaluate.py
       - stages/datasets/realism.py
       - stages/datasets/schema.py
       - stages/datasets/triplets.py
       - stages/depth
       - stages/enhance
-      - stages/dag/evaluate.py
-      - stages/dag/train.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/regions.py
       - stages/evaluation/sanity.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
+      - stages/tooling/stage_table.py
       - stages/training
       - ${data.dir}
       - artifacts/scores/${data.name}
@@ -457,28 +466,29 @@ stages:
   report:
     cmd: >-
       bin/run-notebook notebooks/report.ipynb artifacts/notebooks/report.ipynb
-      -p params_path params.yaml -p data_dir ${data.dir}
-      -p metrics_dir artifacts/metrics/${data.name} -p predictions_dir artifacts/predictions/${data.name}
-      -p baselines_dir artifacts/baselines/${data.name} -p out_dir artifacts/report -p runs_dir artifacts
+      -p params_path params.yaml -p metrics_dir artifacts/metrics/${data.name}
+      -p baselines_dir artifacts/baselines/${data.name} -p data_dir ${data.dir}
+      -p out_dir artifacts/report -p predictions_dir artifacts/predictions/${data.name}
+      -p runs_dir artifacts
     deps:
       - bin/run-notebook
       - notebooks/report.ipynb
       - stages/config.py
+      - stages/dag/report.py
       - stages/datasets/schema.py
-      # through stages/training: the engine's engine.amp check asks the depth nets' bf16 probe
-      - stages/depth
       - stages/evaluation/curves.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/regions.py
       - stages/evaluation/report.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
       - stages/tooling/display.py
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/report.py
-      - stages/training
+      - stages/tooling/stage_table.py
+      - stages/training/__init__.py
+      - stages/training/tracking.py
       - artifacts/metrics/${data.name}
       - artifacts/predictions/${data.name}
       - artifacts/baselines/${data.name}/enhancement.json

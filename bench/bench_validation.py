@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from stages.dag.train import build_datasets  # noqa: E402
+from stages.methods.training_data import build_datasets  # noqa: E402
 from stages.datasets.schema import DatasetReader  # noqa: E402
 from stages.evaluation.protocol import DepthProtocol  # noqa: E402
 from stages.methods.factory import build_task  # noqa: E402

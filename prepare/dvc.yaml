@@ -9,6 +9,10 @@
 # DAG reads it like SynthNight. The raw folders (`raw.*` in params.yaml) lie outside the
 # repository and are not hashed by DVC: they are the user's read-only copies. Stages run in the
 # repository root (wdir: ..) and read its params.yaml.
+#
+# Written by `python -m stages.tooling.dvc_yaml` from stages/tooling/stage_table.py: edit the
+# table, not this file (`make check` fails when they differ). The code deps of each stage are
+# the stages/ files its notebook and entry point import, transitively.
 vars:
   - ../params.yaml
 stages:
@@ -21,13 +25,15 @@ stages:
       - bin/run-notebook
       - notebooks/prepare_nuscenes.ipynb
       - stages/config.py
+      - stages/dag/prepare_nuscenes.py
       - stages/datasets/nuscenes.py
       - stages/datasets/prepared.py
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/prepare_nuscenes.py
+      - stages/tooling/stage_table.py
     params:
       - params.yaml:
           - prepare_nuscenes
@@ -45,13 +51,15 @@ stages:
       - bin/run-notebook
       - notebooks/prepare_robotcar.ipynb
       - stages/config.py
+      - stages/dag/prepare_robotcar.py
       - stages/datasets/prepared.py
       - stages/datasets/robotcar.py
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/prepare_robotcar.py
+      - stages/tooling/stage_table.py
     params:
       - params.yaml:
           - prepare_robotcar
@@ -69,13 +77,15 @@ stages:
       - bin/run-notebook
       - notebooks/prepare_carla_epe.ipynb
       - stages/config.py
+      - stages/dag/prepare_carla_epe.py
       - stages/datasets/carla_epe.py
       - stages/datasets/prepared.py
       - stages/datasets/schema.py
       - stages/datasets/splits
       - stages/io.py
+      - stages/tooling/layout.py
       - stages/tooling/pipeline.py
-      - stages/dag/prepare_carla_epe.py
+      - stages/tooling/stage_table.py
     params:
       - params.yaml:
           - prepare_carla_epe

@@ -372,7 +372,7 @@ def night_statistics(args: argparse.Namespace) -> None:
     import json
 
     from stages.dag.evaluate import NIGHT_STATISTICS_VARIANT
-    from stages.dag.train import calibration_inputs
+    from stages.methods.training_data import calibration_inputs
     from stages.evaluation.statistics import align_images, paired_bootstrap
     from stages.tooling.pipeline import load_stage_config
     from stages.training.batchnorm import recalibrated_batchnorm

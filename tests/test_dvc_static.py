@@ -1,6 +1,7 @@
 """Static checks on dvc.yaml and prepare/dvc.yaml (fast; the end-to-end run of the DAG is
-tests/test_dvc_pipeline.py): every stage's deps cover every stages/ module its notebook and
-entry point import, transitively; every ``-p`` name is a parameter of that notebook and every
+tests/test_dvc_pipeline.py): both are what the stage table generates
+(stages/tooling/dvc_yaml.py); every stage's deps cover every stages/ module its notebook and
+entry point import, transitively, and list no stages/ file it does not import; every ``-p`` name is a parameter of that notebook and every
 notebook parameter is passed; every command quoted in README.md and docs/ exists (an
 executable, a make target, a python module).
 
@@ -20,7 +21,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from stages.tooling import pipeline
+from stages.tooling import dvc_yaml, pipeline
+from stages.tooling.dvc_yaml import import_closure, imports
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
@@ -28,62 +30,6 @@ PIPELINE_FILES = ("dvc.yaml", "prepare/dvc.yaml")
 
 
 # ---------------------------------------------------------------- import coverage of deps
-
-def _module_file(module: str) -> Path | None:
-    p = ROOT / Path(*module.split("."))
-    if (p / "__init__.py").is_file():
-        return p / "__init__.py"
-    if p.with_suffix(".py").is_file():
-        return p.with_suffix(".py")
-    return None
-
-
-def _imports(source: str, package: str) -> set[str]:
-    """The stages.* modules a source text imports (anywhere, lazy imports included)."""
-    out = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            out |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                parts = package.split(".")
-                mod = ".".join(parts[: len(parts) - node.level + 1] + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
-            out.add(mod)
-            out |= {f"{mod}.{a.name}" for a in node.names}  # `from pkg import submodule`
-    return {m for m in out if m == "stages" or m.startswith("stages.")}
-
-
-def _has_code(path: Path) -> bool:
-    """False for a file holding only a docstring (an empty package marker)."""
-    body = ast.parse(path.read_text()).body
-    return any(not (isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)) for n in body)
-
-
-def import_closure(roots: set[str]) -> set[str]:
-    """Files (relative to the repo) of every stages.* module reachable from ``roots``,
-    packages' __init__ files included when they hold code."""
-    seen: set[str] = set()
-    files: set[str] = set()
-    todo = list(roots)
-    while todo:
-        mod = todo.pop()
-        if mod in seen:
-            continue
-        seen.add(mod)
-        parts = mod.split(".")
-        for i in range(1, len(parts)):  # importing a.b.c runs a/__init__ and a/b/__init__
-            todo.append(".".join(parts[:i]))
-        path = _module_file(mod)
-        if path is None:
-            continue  # a name imported from a module, not a module
-        if _has_code(path):
-            files.add(str(path.relative_to(ROOT)))
-        package = mod if path.name == "__init__.py" else ".".join(parts[:-1])
-        todo.extend(_imports(path.read_text(), package))
-    return files
-
 
 def _stages(pipeline_file: str) -> dict[str, dict]:
     """Stage name -> definition, matrix stages once (their template)."""
@@ -101,16 +47,34 @@ def _notebook_sources(name: str) -> list[str]:
     return ["".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code"]
 
 
-def uncovered_deps(definition: dict) -> list[str]:
-    """The stages/ files a stage imports (from its notebook's cells and its registry entry
-    point) that none of its deps covers."""
+def _code_closure(definition: dict) -> set[str]:
     nb = _notebook_of(definition["cmd"])
     roots = {pipeline.spec(nb).module}
     for src in _notebook_sources(nb):
-        roots |= _imports(src, "")
+        roots |= imports(src, "")
+    return import_closure(roots)
+
+
+def uncovered_deps(definition: dict) -> list[str]:
+    """The stages/ files a stage imports (from its notebook's cells and its registry entry
+    point) that none of its deps covers."""
     deps = [str(d) for d in definition.get("deps", [])]
-    return sorted(f for f in import_closure(roots)
+    return sorted(f for f in _code_closure(definition)
                   if not any(f == d or f.startswith(d.rstrip("/") + "/") for d in deps))
+
+
+def unimported_deps(definition: dict) -> list[str]:
+    """The stages/ code files a stage's deps list (a folder: each code file under it) that its
+    code never imports: editing one would re-run the stage for nothing."""
+    closure = _code_closure(definition)
+    listed = set()
+    for d in map(str, definition.get("deps", [])):
+        path = ROOT / d
+        if not d.startswith("stages/"):
+            continue
+        files = [path] if path.is_file() else [p for p in path.rglob("*.py") if "__pycache__" not in p.parts]
+        listed |= {str(p.relative_to(ROOT)) for p in files if p.suffix == ".py" and dvc_yaml.has_code(p)}
+    return sorted(listed - closure)
 
 
 @pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)
@@ -118,6 +82,54 @@ def test_deps_cover_every_imported_module(pipeline_file):
     missing = {name: uncovered_deps(d) for name, d in _stages(pipeline_file).items()}
     missing = {k: v for k, v in missing.items() if v}
     assert not missing, f"{pipeline_file}: stages import files their deps miss: {missing}"
+
+
+@pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)
+def test_deps_list_no_module_the_stage_does_not_import(pipeline_file):
+    extra = {name: unimported_deps(d) for name, d in _stages(pipeline_file).items()}
+    extra = {k: v for k, v in extra.items() if v}
+    assert not extra, f"{pipeline_file}: stages list files they never import: {extra}"
+
+
+@pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)
+def test_pipeline_file_is_what_the_stage_table_generates(pipeline_file):
+    assert (ROOT / pipeline_file).read_text() == dvc_yaml.render(pipeline_file), (
+        f"{pipeline_file} differs from stages/tooling/stage_table.py: run `make dvc-yaml`")
+
+
+def test_the_check_command_fails_on_a_stale_pipeline_file(tmp_path, capsys):
+    for f in PIPELINE_FILES:
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f).write_text((ROOT / f).read_text())
+    assert dvc_yaml.stale(tmp_path) == []
+    (tmp_path / "dvc.yaml").write_text((ROOT / "dvc.yaml").read_text().replace("      - stages/io.py\n", "", 1))
+    assert dvc_yaml.stale(tmp_path) == ["dvc.yaml"]
+    assert dvc_yaml.main(["--check"]) == 0
+    assert "up to date" in capsys.readouterr().out
+
+
+def test_the_registry_discovery_and_lazy_packages_reach_their_modules():
+    # the method registry imports every method module by a computed name; stages.training
+    # resolves its names lazily: a stage that names Trainer depends on the engine
+    closure = import_closure({"stages.methods.registry"})
+    assert "stages/methods/rnw.py" in closure and "stages/methods/steps.py" in closure
+    assert "stages/training/engine.py" in import_closure({"stages.dag.train"})
+    light = import_closure({"stages.evaluation.curves"})
+    assert "stages/training/tracking.py" in light and "stages/training/engine.py" not in light
+
+
+def test_every_dynamic_import_is_declared():
+    """A module that imports by a computed name (importlib / pkgutil) is either a root of the
+    walk (the stage tooling, which imports the table's modules), a lazy package (which the walk
+    expands) or declared in DYNAMIC_IMPORTS."""
+    found = set()
+    for path in sorted((ROOT / "stages").rglob("*.py")):
+        text = path.read_text()
+        if "import_module(" in text or "pkgutil" in text:
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            found.add(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    tooling = {m for m in found if m.startswith("stages.tooling.") or m == "stages.training"}
+    assert found - tooling == set(dvc_yaml.DYNAMIC_IMPORTS)
 
 
 @pytest.mark.parametrize("pipeline_file", PIPELINE_FILES)

@@ -85,13 +85,20 @@ def test_missing_layers_and_splits_are_skipped(tmp_path):
 
 def test_nothing_to_score_and_bad_names(tmp_path):
     root = make_tiny_dataset(tmp_path / "t")
-    cfg = build(EvaluateConfig, {"splits": ["night_val_missing"]}, "evaluate")
+    cfg = EvaluateConfig(splits=("night_val_missing",))  # past the config's check of the names
     with pytest.raises(ValueError, match="nothing to score"):
         run(cfg, root, tmp_path / "m")
     with pytest.raises(ValueError, match="method name 'a/b'"):
         run(EvaluateConfig(), root, tmp_path / "m", {"a/b": halfway})
     with pytest.raises(ValueError, match="method name 'sanity_x'"):
         run(EvaluateConfig(), root, tmp_path / "m", {"sanity_x": halfway})
+
+
+def test_split_names_are_checked_against_the_schema():
+    with pytest.raises(ConfigError, match=r"^evaluate.splits: 'night_tset' is not a split of the dataset schema; "
+                                          r"the splits are day_train, night_train, night_val, night_test, day_test$"):
+        build(EvaluateConfig, {"splits": ["night_test", "night_tset"]}, "evaluate")
+    assert build(EvaluateConfig, {"splits": ["night_val"]}, "evaluate").splits == ("night_val",)
 
 
 def test_config_validation():

@@ -1,6 +1,6 @@
 """Row ``day_night_bn`` of stage score_day: the day prior with BatchNorm statistics re-estimated
 on the night training frames (the batches md2's night run of the same seed calibrates on), no
-weight changed; and :func:`stages.dag.train.calibration_inputs`, which builds those batches."""
+weight changed; and :func:`stages.methods.training_data.calibration_inputs`, which builds those batches."""
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +12,8 @@ from stages import io
 from stages.config import ConfigError
 from stages.dag.evaluate import DAY_NIGHT_BN, NIGHT_STATISTICS_VARIANT, EvaluateConfig, score, with_night_statistics
 from stages.dag.generate import run as generate, smoke_config
-from stages.dag.train import build_datasets, calibration_inputs, run as train
+from stages.dag.train import run as train
+from stages.methods.training_data import build_datasets, calibration_inputs
 from stages.datasets.schema import DatasetReader
 from stages.evaluation.protocol import split_entries
 from stages.methods.predictor import load_predictor

@@ -176,3 +176,10 @@ def test_report_live_predictions_and_missing_inputs(pipeline):
         run(cfg, tmp / "empty", None, root, tmp / "out3")
     with pytest.raises(ConfigError, match="report.gt_kind"):
         build(ReportConfig, {"gt_kind": "lidar"}, "report")
+
+
+def test_report_split_names_are_checked_against_the_schema():
+    with pytest.raises(ConfigError, match=r"^report.split: 'night' is not a split of the dataset schema; the splits are "):
+        build(ReportConfig, {"split": "night"}, "report")
+    with pytest.raises(ConfigError, match=r"^report.extra_splits: 'day_tst', 'x' are not splits of the dataset schema"):
+        build(ReportConfig, {"extra_splits": ["day_test", "day_tst", "x"]}, "report")

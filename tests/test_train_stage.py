@@ -13,7 +13,8 @@ from stages.datasets.triplets import TripletDataset
 from stages.dag.generate import run as generate, smoke_config
 from stages.methods.config import TrainStageConfig, validation_settings
 from stages.methods.monodepth2 import Monodepth2Task
-from stages.dag.train import engine_config, run, val_indices
+from stages.dag.train import engine_config, run
+from stages.methods.training_data import val_indices
 from stages.training import CheckpointError, load_checkpoint
 
 SMOKE = {
@@ -183,7 +184,7 @@ def test_md2_steps_reduce_the_loss_on_a_smoke_triplet(data):
 
 
 def test_training_draws_change_per_visit_and_are_reproducible(data):
-    from stages.dag.train import build_datasets
+    from stages.methods.training_data import build_datasets
     train, val = build_datasets(cfg({"method": "rnw", "data": {"augment": True}}), data)
     assert val is not None and len(val) == 2
 
@@ -231,7 +232,7 @@ def test_profiles_smoke_sections_run_through_the_stage_registry(data, tmp_path):
 def test_day_matched_validation_feeds_the_day_rendering_and_names_a_split_without_it(data):
     """data.val_views: day_matched (the day prior's selection): validation items are the matched
     day renderings of the night split, with its GT; a split without them is refused by name."""
-    from stages.dag.train import build_datasets
+    from stages.methods.training_data import build_datasets
     from stages.datasets.schema import SchemaError
 
     night = cfg({"data": {"val_split": "night_val", "max_val_images": 3}})

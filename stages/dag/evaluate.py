@@ -91,12 +91,13 @@ import torch
 
 from stages import io
 from stages.config import ConfigError, read_params
-from stages.datasets.schema import DatasetReader
+from stages.datasets.schema import DatasetReader, check_split_names
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol
 from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
-from stages.evaluation.regions import RegionThresholds
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
 from stages.evaluation.statistics import seed_summary
+from stages.imaging import RegionThresholds
+from stages.tooling.layout import prediction_files
 from stages.tooling.pipeline import (DAY_NIGHT_BN, DAY_PRIOR, ORACLE_DAY_VIEWS, ORACLE_PREFIX, seeds_of,
                                      trained_checkpoints)
 
@@ -134,12 +135,12 @@ def with_night_statistics(checkpoint: str | os.PathLike, params_path: str | os.P
 
     The statistics are those every night run of ``seed`` validates with (precise BN over the
     same fixed batches of ``train_night.<NIGHT_STATISTICS_VARIANT>``'s training split, built from
-    ``params_path`` and ``seed`` by :func:`stages.dag.train.calibration_inputs`), so this row and
+    ``params_path`` and ``seed`` by :func:`stages.methods.training_data.calibration_inputs`), so this row and
     the night runs' first validations differ only by what training changed. Returns a
     :class:`~stages.methods.predictor.Predictor` (fast inference form, which copies the
     statistics in; the checkpoint's own net is left as it was)."""
-    from stages.dag.train import calibration_inputs
     from stages.methods.predictor import Predictor, load_predictor
+    from stages.methods.training_data import calibration_inputs
     from stages.tooling.pipeline import load_stage_config
     from stages.training.batchnorm import recalibrated_batchnorm
 
@@ -183,6 +184,7 @@ class EvaluateConfig:
             raise ConfigError(f"{section}.gt_kinds: {list(self.gt_kinds)} must be a non-empty subset of {sorted(GT_LAYERS)}")
         if not self.splits:
             raise ConfigError(f"{section}.splits: give at least one split")
+        check_split_names(self.splits, f"{section}.splits")
         self.thresholds().validate(section)
         self.protocol(self.cap_m or 40.0).validate(section)
 
@@ -212,16 +214,16 @@ class _Saver:
     """Keeps the raw predictions of the first ``n`` frames of a split for the report."""
 
     def __init__(self, root: Path, method: str, frames: set[tuple[str, str]]):
-        self.dir, self.frames = root / method, frames
+        self.root, self.method, self.frames = root, method, frames
 
     def __call__(self, seq: str, frame: str, batch: dict, depth: torch.Tensor, enhanced: torch.Tensor | None) -> None:
         if (seq, frame) not in self.frames:
             return
-        stem = f"{seq}__{frame}"
-        io.write_npy(self.dir / f"{stem}.npy", depth[0].numpy().astype(np.float32))
+        depth_file, enhanced_file = prediction_files(self.root, self.method, seq, frame)
+        io.write_npy(depth_file, depth[0].numpy().astype(np.float32))
         if enhanced is not None:
             img = (enhanced.clamp(0, 1).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-            io.write_png(self.dir / f"{stem}.enhanced.png", img)
+            io.write_png(enhanced_file, img)
 
 
 HEADLINE_METRICS = ("abs_rel", "a1")

@@ -24,11 +24,12 @@ import numpy as np
 import torch
 
 from stages import io
-from stages.datasets.schema import DatasetReader
+from stages.datasets.schema import DatasetReader, check_split_names
 from stages.evaluation import curves
 from stages.evaluation import report as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
 from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
+from stages.tooling.layout import prediction_files
 from stages.tooling.pipeline import DAY_PRIOR, ORACLE_DAY_VIEWS, day_run_dir, night_run_dir, sie_run_dir
 
 
@@ -59,6 +60,10 @@ class ReportConfig:
         default=(("rnw", "md2"), ("steps_nomask", "rnw"), ("steps", "steps_nomask"), ("steps", "rnw")),
         metadata={"help": "variant pairs (A, B) whose per-region AbsRel difference A - B gets a paired interval "
                           "(the paper's Fig. 5: RNW, joint SIE, joint + M_uc); absent variants are skipped"})
+
+    def validate(self, section: str) -> None:
+        check_split_names((self.split,), f"{section}.split")
+        check_split_names(self.extra_splits, f"{section}.extra_splits")
 
 
 def _protocol_from(result: Mapping) -> DepthProtocol:
@@ -91,10 +96,9 @@ def _prediction(method: str, seq: str, frame: str, reader: DatasetReader,
         return depth[0, 0].detach().cpu().double().numpy(), enh
     if predictions_dir is None:
         return None
-    path = predictions_dir / method / f"{seq}__{frame}.npy"
+    path, enh_path = prediction_files(predictions_dir, method, seq, frame)
     if not path.is_file():
         return None
-    enh_path = predictions_dir / method / f"{seq}__{frame}.enhanced.png"
     return io.read_npy(path).astype(np.float64), (io.read_png(enh_path) if enh_path.is_file() else None)
 
 

@@ -45,6 +45,17 @@ class SchemaError(ValueError):
     """A dataset on disk does not follow the schema; the message names the file."""
 
 
+def check_split_names(names: Sequence[str], where: str) -> None:
+    """Refuse a split name the schema does not define (a misspelled split would otherwise be
+    skipped or fail late): ``ConfigError`` naming the parameter ``where`` and :data:`SPLITS`."""
+    from stages.config import ConfigError
+
+    bad = [n for n in names if n not in SPLITS]
+    if bad:
+        raise ConfigError(f"{where}: {', '.join(map(repr, bad))} {'is not a split' if len(bad) == 1 else 'are not splits'} "
+                          f"of the dataset schema; the splits are {', '.join(SPLITS)}")
+
+
 @dataclass(frozen=True)
 class DatasetInfo:
     """Contents of ``dataset.json``. ``height``/``width``: stored image size in pixels;

@@ -12,8 +12,8 @@ above; tests/test_architecture.py fails on an upward edge, naming the file and t
 3      evaluation              stages.evaluation
 4      methods                 stages.methods (one module per method, registry, predictor)
 5      stages, tools, apps     stages.dag (one module per DVC stage), stages.tooling
-                               (pipeline, notebooks, profiles, this one), stages.apps
-                               (predict, walkthrough helpers)
+                               (stage_table, layout, dvc_yaml, pipeline, notebooks,
+                               profiles, this one), stages.apps (predict, walkthrough helpers)
 =====  ======================  ==========================================================
 
 Imports are read from the source with :mod:`ast` (imports inside functions included), so the
@@ -22,7 +22,6 @@ check needs nothing imported.
 from __future__ import annotations
 
 import ast
-import dataclasses
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,11 +103,17 @@ def upward_edges(edges: list[Edge] | None = None) -> list[Edge]:
 
 
 def stage_table() -> list[tuple[str, dict]]:
-    """(stage, its spec as a dict) for every stage of :data:`stages.tooling.pipeline.STAGES`."""
-    from stages.tooling.pipeline import STAGES
+    """(DVC stage, what runs it) for every stage of :data:`stages.tooling.stage_table.DVC_STAGES`:
+    its pipeline file, notebook, module, entry point, config class and params sections."""
+    from stages.tooling.stage_table import DVC_STAGES, RUNNERS
 
-    return [(name, dataclasses.asdict(s) if dataclasses.is_dataclass(s) else dict(vars(s)))
-            for name, s in STAGES.items()]
+    out = []
+    for name, stage in DVC_STAGES.items():
+        r = RUNNERS[stage.runner]
+        out.append((name, {"file": stage.pipeline, "notebook": f"notebooks/{stage.runner}.ipynb",
+                           "runs": f"{r.module}.{r.function}", "config": r.config_class,
+                           "sections": "+".join(r.sections)}))
+    return out
 
 
 def method_table() -> list[tuple[str, str, bool]]:
@@ -137,9 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     for e in up:
         print(f"  {e.file.relative_to(PACKAGE_DIR.parent)}:{e.line}: {e.importer} (layer {layer_of(e.importer)}) "
               f"imports {e.imported} (layer {layer_of(e.imported)})")
-    print("\nstages (stages.tooling.pipeline.STAGES):")
+    print("\nstages (stages.tooling.stage_table; dvc.yaml and prepare/dvc.yaml are written from it):")
     for name, fields in stage_table():
-        print(f"  {name:18s} " + "  ".join(f"{k}={v}" for k, v in fields.items()))
+        print(f"  {name:20s} " + "  ".join(f"{k}={v}" for k, v in fields.items()))
     print("\nmethods (stages.methods.registry):")
     for name, cls, depth in method_table():
         print(f"  {name:10s} {cls}{'  (depth)' if depth else ''}")

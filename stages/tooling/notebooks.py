@@ -26,25 +26,41 @@ from pathlib import Path
 
 import nbformat
 
+from stages.tooling.layout import NOTEBOOK_DEFAULTS
+from stages.tooling.stage_table import RUNNERS, Runner
+
 NOTEBOOK_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 
 
 @dataclass(frozen=True)
 class NotebookSpec:
+    """The words and display cells of one stage notebook; its parameters (paths, variant, seed,
+    further scalars) and params sections come from the stage table
+    (:data:`stages.tooling.stage_table.RUNNERS`)."""
+
     stage: str
     title: str
     purpose: str
     inputs: str
     outputs: str
-    section: str
-    paths: dict[str, str]  # parameter name -> default path (dvc.yaml passes the real ones)
     display: tuple[Show, ...] = ()  # display-only cells, one function call each
-    variant: str | None = None  # default variant for parameterised stages (train_night)
     extra_markdown: str = ""
-    extra_params: tuple[str, ...] = ()  # further lines of the parameters cell
     prepare: str = ""  # code before the run cell (e.g. building the run's inputs)
     run_kwargs: tuple[str, ...] = ()  # extra keyword arguments of run_stage, as source text
-    seeded: bool = False  # a `seed` parameter that replaces engine.seed (dvc.yaml's seeds matrix)
+
+    @property
+    def runner(self) -> Runner:
+        return RUNNERS[self.stage]
+
+    @property
+    def section(self) -> str:
+        """The params sections, as the header names them (``train_common + train_night.<variant>``)."""
+        return " + ".join(s.replace("{variant}", "<variant>") for s in self.runner.sections)
+
+    @property
+    def paths(self) -> dict[str, str]:
+        """Path parameter -> its default (dvc.yaml passes the real ones)."""
+        return self.runner.paths(NOTEBOOK_DEFAULTS)
 
 
 @dataclass(frozen=True)
@@ -75,25 +91,19 @@ def _prepare_spec(stage: str, dataset: str, module: str) -> NotebookSpec:
         "(see docs/datasets.md for the expected folder layout), so every later stage runs unchanged.",
         inputs=f"the raw {dataset} folder (`raw.{module}` in params.yaml), section `{stage}`",
         outputs=f"`data/{module}/`",
-        section=stage,
-        paths={"src_dir": f"/datasets/{module}", "out_dir": f"data/{module}"},
     )
 
 
-def _train_spec(stage: str, title: str, purpose: str, section: str, paths: dict[str, str],
-                variant: str | None = None, seeded: bool = False) -> NotebookSpec:
+def _train_spec(stage: str, title: str, purpose: str) -> NotebookSpec:
+    sections = " + ".join(f"`{s.replace('{variant}', '<variant>')}`" for s in RUNNERS[stage].sections)
     return NotebookSpec(
         stage=stage,
         title=title,
         purpose=purpose + " Resumes from `checkpoints/last.pt` if a run was interrupted; "
         "`best.pt` is selected on the validation split, never on test.",
-        inputs="the dataset (`data.dir`), sections `train_common` + `" + section + "`",
+        inputs="the dataset (`data.dir`), sections " + sections,
         outputs="`checkpoints/{last,best}.pt`, `dvclive/` (losses, learning rates, val metrics: "
         "`dvc plots show`), `summary.json`",
-        section="train_common + " + section,
-        paths=paths,
-        variant=variant,
-        seeded=seeded,
         display=(Show("show_run", "out_dir", module="stages.training.tracking"),),
     )
 
@@ -107,8 +117,6 @@ SPECS: tuple[NotebookSpec, ...] = (
         "poses, and matched day renderings of the night test frames.",
         inputs="params.yaml section `generate`",
         outputs="`data/synthnight/` (the dataset schema), `artifacts/generate/` (contact sheet, realism statistics)",
-        section="generate",
-        paths={"out_dir": "data/synthnight", "figures_dir": "artifacts/generate"},
         display=(
             Show("show_image", "figures_dir", ("contact_sheet.png",)),
             Show("show_markdown", "figures_dir", ("realism.md",)),
@@ -129,10 +137,6 @@ SPECS: tuple[NotebookSpec, ...] = (
         inputs="the dataset (`data.dir`), the pretrain_sie checkpoints, `seeds`, section `baselines`",
         outputs="`artifacts/baselines/<dataset>/enhancement.{json,md,png}`, `sie.png`, `illumination.png`, "
         "the git-tracked `metrics/enhancement_<dataset>.json`",
-        section="baselines",
-        paths={"data_dir": "data/synthnight", "out_dir": "artifacts/baselines/synthnight",
-               "sie_checkpoint": "artifacts/pretrain_sie/seed{seed}/checkpoints/best.pt",
-               "headline_path": "metrics/enhancement_synthnight.json"},
         run_kwargs=("params_path=params_path",),
         display=(
             Show("show_markdown", "out_dir", ("enhancement.md",)),
@@ -146,28 +150,18 @@ SPECS: tuple[NotebookSpec, ...] = (
         "Monodepth2's self-supervised objective on day_train, once per `seed` of the DAG's seeds. "
         "The frozen result is RNW's and STEPS's daytime prior (the discriminator learns what day "
         "disparities look like from it) and the start of every night run of the same seed.",
-        "train_day", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_day/seed1024"},
-        seeded=True,
     ),
     _train_spec(
         "pretrain_sie", "Pretrain the illumination estimator (SIE)",
         "The SCI-style self-supervised illumination estimator alone on night frames (fidelity + "
         "24-neighbour smoothness), once per `seed` of the DAG's seeds. Used by the `steps_separate` "
         "ablation and as the start of STEPS when `sie_init: pretrained`, by the night runs of the same seed.",
-        "pretrain_sie", {"data_dir": "data/synthnight", "out_dir": "artifacts/pretrain_sie/seed1024"},
-        seeded=True,
     ),
     _train_spec(
         "train_night", "Night training (one method per variant)",
         "One night method per `variant`: `md2` (Monodepth2 on raw night frames), `he` (histogram-"
         "equalised inputs), `rnw` (day prior + PatchGAN + static mask + MCIE), `steps` (joint SIE "
         "enhancement + depth with the bridge mask M_uc), and the ablations `steps_*`.",
-        "train_night.<variant>",
-        {"data_dir": "data/synthnight", "out_dir": "artifacts/train_night/steps/seed1024",
-         "day_checkpoint": "artifacts/train_day/seed1024/checkpoints/best.pt",
-         "sie_checkpoint": "artifacts/pretrain_sie/seed1024/checkpoints/best.pt",
-         "denoiser_checkpoint": ""},
-        variant="steps", seeded=True,
     ),
     _train_spec(
         "train_denoiser", "Train the blind-spot denoiser",
@@ -175,7 +169,6 @@ SPECS: tuple[NotebookSpec, ...] = (
         "centre-masked convolutions) on night frames, no clean images needed. Variants with "
         "`denoise: true`, listed in `denoised_night_methods`, pass their night frames through it, "
         "frozen, before anything else.",
-        "train_denoiser", {"data_dir": "data/synthnight", "out_dir": "artifacts/train_denoiser"},
     ),
     NotebookSpec(
         stage="score",
@@ -190,11 +183,6 @@ SPECS: tuple[NotebookSpec, ...] = (
         inputs="the dataset, one `best.pt`, section `evaluate` (row `day_night_bn`: also `train_common` and "
         "`train_night.md2`, for the night runs' calibration batches)",
         outputs="`artifacts/scores/<dataset>/<variant>/seed<seed>/{metrics.json,per_image.json,predictions/}`",
-        section="evaluate",
-        paths={"data_dir": "data/synthnight",
-               "checkpoint": "artifacts/train_night/steps/seed1024/checkpoints/best.pt",
-               "out_dir": "artifacts/scores/synthnight/steps/seed1024"},
-        extra_params=('method = "steps"', "seed = 1024"),
         run_kwargs=("method=method", "seed=seed", "progress=True", "params_path=params_path"),
     ),
     NotebookSpec(
@@ -207,11 +195,6 @@ SPECS: tuple[NotebookSpec, ...] = (
         inputs="the dataset, the `score` and `score_day` outputs, section `evaluate`",
         outputs="`artifacts/metrics/<dataset>/<method>.json` (+ `per_image/`), a few saved predictions "
         "for the report, `metrics/<dataset>.json`",
-        section="evaluate",
-        paths={"data_dir": "data/synthnight", "metrics_dir": "artifacts/metrics/synthnight",
-               "predictions_dir": "artifacts/predictions/synthnight",
-               "scores_dir": "artifacts/scores/synthnight",
-               "headline_path": "metrics/synthnight.json"},
         run_kwargs=("params_path=params_path", "progress=True"),
     ),
     NotebookSpec(
@@ -221,10 +204,6 @@ SPECS: tuple[NotebookSpec, ...] = (
         "per-region errors, the enhancement table, and a figure grid per method.",
         inputs="metrics, saved predictions, baselines, the training runs' curves, section `report`",
         outputs="`artifacts/report/results.md`, `artifacts/report/figures/`",
-        section="report",
-        paths={"metrics_dir": "artifacts/metrics/synthnight", "baselines_dir": "artifacts/baselines/synthnight",
-               "data_dir": "data/synthnight", "out_dir": "artifacts/report",
-               "predictions_dir": "artifacts/predictions/synthnight", "runs_dir": "artifacts"},
         display=(
             Show("show_markdown", "out_dir", ("results.md",)),
             Show("show_images_in", "out_dir", ("figures",)),
@@ -252,15 +231,16 @@ def build_notebook(spec: NotebookSpec) -> nbformat.NotebookNode:
         + (f"\n\n{spec.extra_markdown}" if spec.extra_markdown else "")
     )
     params_lines = ['params_path = "params.yaml"', "overrides = {}  # mapping merged over the params section"]
-    if spec.variant is not None:
-        params_lines.append(f'variant = "{spec.variant}"')
-    if spec.seeded:
+    runner = spec.runner
+    if runner.variant is not None:
+        params_lines.append(f'variant = "{runner.variant}"')
+    if runner.seeded:
         params_lines.append("seed = None  # replaces engine.seed (dvc.yaml passes the seeds matrix's value)")
     params_lines += [f'{name} = "{default}"' for name, default in spec.paths.items()]
-    params_lines += list(spec.extra_params)
+    params_lines += [f"{name} = {json.dumps(getattr(NOTEBOOK_DEFAULTS, field))}" for name, field in runner.scalars]
     params_cell = nbformat.v4.new_code_cell("\n".join(params_lines))
     params_cell.metadata["tags"] = ["parameters"]
-    variant_arg = (", variant=variant" if spec.variant is not None else "") + (", seed=seed" if spec.seeded else "")
+    variant_arg = (", variant=variant" if runner.variant is not None else "") + (", seed=seed" if runner.seeded else "")
     load_cell = (
         "from stages.config import to_dict\n"
         "from stages.tooling.pipeline import load_stage_config, run_stage\n\n"

@@ -1,5 +1,6 @@
-"""The registry of pipeline stages: which module runs a stage, which params section it reads,
-and how a notebook turns (params file, overrides, paths) into a validated config and a run.
+"""How a stage notebook turns (params file, overrides, paths) into a validated config and a run,
+for the stages of the stage table (:mod:`stages.tooling.stage_table`: which module runs a
+stage, which params sections it reads).
 
 Each stage notebook does only::
 
@@ -12,39 +13,20 @@ from __future__ import annotations
 
 import importlib
 import os
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping
 
 from stages.config import ConfigError, InputError, build, deep_merge, read_params, unset_keys
+from stages.tooling.layout import day_checkpoint, day_run_dir, night_checkpoint, night_run_dir, sie_checkpoint, sie_run_dir
+from stages.tooling.stage_table import RUNNERS, Runner
+
+__all__ = ["STAGES", "DAG_KEYS", "load_stage_config", "run_stage", "trained_checkpoints", "seeds_of",
+           # the artifact layout, kept importable from here for the stage modules that gather runs
+           "day_checkpoint", "day_run_dir", "night_run_dir", "sie_checkpoint", "sie_run_dir"]
 
 
-@dataclass(frozen=True)
-class StageSpec:
-    """``module`` exposes ``run(cfg, **paths)`` and the dataclass named ``config_class``.
-    ``sections``: params sections merged in order (later ones override earlier ones); a
-    ``{variant}`` placeholder is filled from the ``variant`` argument."""
-
-    module: str
-    config_class: str
-    sections: tuple[str, ...]
-    function: str = "run"  # the module's entry point: function(cfg, **paths)
-
-
-STAGES: dict[str, StageSpec] = {
-    "generate": StageSpec("stages.dag.generate", "GenerateConfig", ("generate",)),
-    "prepare_nuscenes": StageSpec("stages.dag.prepare_nuscenes", "PrepareNuScenesConfig", ("prepare_nuscenes",)),
-    "prepare_robotcar": StageSpec("stages.dag.prepare_robotcar", "PrepareRobotCarConfig", ("prepare_robotcar",)),
-    "prepare_carla_epe": StageSpec("stages.dag.prepare_carla_epe", "PrepareCarlaEpeConfig", ("prepare_carla_epe",)),
-    "baselines": StageSpec("stages.dag.baselines", "BaselinesConfig", ("baselines",)),
-    "train_day": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "train_day")),
-    "pretrain_sie": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "pretrain_sie")),
-    "train_denoiser": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "train_denoiser")),
-    "train_night": StageSpec("stages.dag.train", "TrainStageConfig", ("train_common", "train_night.{variant}")),
-    "score": StageSpec("stages.dag.evaluate", "EvaluateConfig", ("evaluate",), function="score"),
-    "evaluate": StageSpec("stages.dag.evaluate", "EvaluateConfig", ("evaluate",)),
-    "report": StageSpec("stages.dag.report", "ReportConfig", ("report",)),
-}
+#: the stage notebooks by name: module, config class, params sections, entry point
+#: (:data:`stages.tooling.stage_table.RUNNERS`, the one table of stages)
+STAGES: dict[str, Runner] = RUNNERS
 
 
 # Top-level keys of params.yaml that are not a stage's section: they shape the DAG itself
@@ -85,7 +67,7 @@ def _section(params: Mapping[str, Any], dotted: str, params_path: str | os.PathL
     return node
 
 
-def spec(stage: str) -> StageSpec:
+def spec(stage: str) -> Runner:
     if stage not in STAGES:
         raise ConfigError(f"unknown stage {stage!r}; known stages: {sorted(STAGES)}")
     return STAGES[stage]
@@ -188,30 +170,6 @@ ORACLE_DAY_VIEWS = "oracle_day_views"
 DAY_NIGHT_BN = "day_night_bn"
 
 
-def day_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
-    """The train_day stage's folder of one seed, as dvc.yaml names it. Every seed of ``seeds``
-    has its own day prior, and the night run of seed s starts from day prior s (a seeded
-    chain: the seeds' spread includes the day prior's)."""
-    return str(Path(root) / "train_day" / f"seed{seed}")
-
-
-def day_checkpoint(seed: int, root: str | os.PathLike = "artifacts") -> str:
-    """The day prior of ``seed``: ``<root>/train_day/seed<seed>/checkpoints/best.pt``."""
-    return str(Path(day_run_dir(seed, root)) / "checkpoints" / "best.pt")
-
-
-def sie_run_dir(seed: int, root: str | os.PathLike = "artifacts") -> str:
-    """The pretrain_sie stage's folder of one seed, as dvc.yaml names it. Like the day prior,
-    every seed has its own pretrained SIE, and the STEPS-family night runs of seed s start
-    from SIE s, so the spread over seeds covers the enhancer's too."""
-    return str(Path(root) / "pretrain_sie" / f"seed{seed}")
-
-
-def sie_checkpoint(seed: int, root: str | os.PathLike = "artifacts") -> str:
-    """The pretrained SIE of ``seed``: ``<root>/pretrain_sie/seed<seed>/checkpoints/best.pt``."""
-    return str(Path(sie_run_dir(seed, root)) / "checkpoints" / "best.pt")
-
-
 def seeds_of(params: Mapping[str, Any], params_path: str | os.PathLike = "<params>") -> list[int]:
     """The ``seeds`` list every night variant is trained with (dvc.yaml's matrix).
 
@@ -225,11 +183,6 @@ def seeds_of(params: Mapping[str, Any], params_path: str | os.PathLike = "<param
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"{params_path}: seeds {seeds} lists a seed more than once")
     return list(seeds)
-
-
-def night_run_dir(variant: str, seed: int, root: str | os.PathLike = "artifacts") -> str:
-    """The train_night stage's folder of one (variant, seed), as dvc.yaml names it."""
-    return str(Path(root) / "train_night" / variant / f"seed{seed}")
 
 
 def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "params.yaml",
@@ -279,8 +232,7 @@ def trained_checkpoints(params_path: str | os.PathLike | Mapping[str, Any] = "pa
     if repeated:
         raise ConfigError(f"{params_path}: {repeated} listed more than once in night_methods / denoised_night_methods")
     seeds = seeds_of(params, params_path)
-    return {(m, seed): str(Path(night_run_dir(m, seed, root)) / "checkpoints" / "best.pt")
-            for m in every for seed in seeds}
+    return {(m, seed): night_checkpoint(m, seed, root) for m in every for seed in seeds}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,13 +1,35 @@
 """One training engine for every trained stage: see :mod:`stages.training.engine` for the
 loop, :mod:`stages.training.task` for what a method implements, :mod:`stages.training.data`
-for the data order, :mod:`stages.training.checkpoint` for the files."""
-from stages.training.checkpoint import CheckpointError, load_checkpoint, load_weights, save_checkpoint
-from stages.training.data import build_eval_loader, build_loader, to_device
-from stages.training.engine import NonFiniteLossError, TrainConfig, Trainer, lr_factor, seed_everything
-from stages.training.task import Task, TaskBase
-from stages.training.tracking import DvcLiveLogger, NullLogger, read_history
+for the data order, :mod:`stages.training.checkpoint` for the files.
 
-__all__ = ["CheckpointError", "DvcLiveLogger", "NonFiniteLossError", "NullLogger", "Task", "TaskBase",
-           "TrainConfig", "Trainer", "build_eval_loader", "build_loader", "load_checkpoint",
-           "load_weights", "lr_factor", "read_history", "save_checkpoint", "seed_everything",
-           "to_device"]
+The names below are imported on first use (PEP 562), so that a light reader of one submodule
+(the report's learning curves: :func:`stages.training.tracking.read_history`) does not pull in
+the engine and the depth nets."""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "CheckpointError": "checkpoint", "load_checkpoint": "checkpoint", "load_weights": "checkpoint",
+    "save_checkpoint": "checkpoint",
+    "build_eval_loader": "data", "build_loader": "data", "to_device": "data",
+    "NonFiniteLossError": "engine", "TrainConfig": "engine", "Trainer": "engine", "lr_factor": "engine",
+    "seed_everything": "engine",
+    "Task": "task", "TaskBase": "task",
+    "DvcLiveLogger": "tracking", "NullLogger": "tracking", "read_history": "tracking",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
