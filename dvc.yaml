@@ -62,8 +62,8 @@ stages:
       - stages/enhance
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/report.py
       - stages/evaluation/statistics.py
+      - stages/evaluation/tables_and_figures.py
       - stages/imaging.py
       - stages/io.py
       - stages/methods
@@ -114,6 +114,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/display_run.py
       - stages/tooling/layout.py
       - stages/tooling/pipeline.py
       - stages/tooling/stage_table.py
@@ -154,6 +155,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/display_run.py
       - stages/tooling/layout.py
       - stages/tooling/pipeline.py
       - stages/tooling/stage_table.py
@@ -197,6 +199,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/display_run.py
       - stages/tooling/layout.py
       - stages/tooling/pipeline.py
       - stages/tooling/stage_table.py
@@ -234,6 +237,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/display_run.py
       - stages/tooling/layout.py
       - stages/tooling/pipeline.py
       - stages/tooling/stage_table.py
@@ -278,6 +282,7 @@ stages:
       - stages/imaging.py
       - stages/io.py
       - stages/methods
+      - stages/tooling/display_run.py
       - stages/tooling/layout.py
       - stages/tooling/pipeline.py
       - stages/tooling/stage_table.py
@@ -479,8 +484,8 @@ stages:
       - stages/evaluation/curves.py
       - stages/evaluation/metrics.py
       - stages/evaluation/protocol.py
-      - stages/evaluation/report.py
       - stages/evaluation/statistics.py
+      - stages/evaluation/tables_and_figures.py
       - stages/imaging.py
       - stages/io.py
       - stages/tooling/display.py

@@ -62,7 +62,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from stages.depth.nets import DepthNet, bf16_supported  # noqa: E402
+from stages.depth.fused_inference import bf16_supported  # noqa: E402
+from stages.depth.nets import DepthNet  # noqa: E402
 
 CONFIGS = {  # name: (layers, width)
     "r18w0.5": (18, 0.5),
@@ -103,7 +104,7 @@ def transposed_border_flops(inference_net, x) -> int:
     """FlopCounterMode counts a transposed conv as kernel x *padded input* positions; the
     sub-pixel up-convs pad the input by 1 and crop, so the border positions produce nothing.
     Returns the FLOPs counted for those positions (to subtract)."""
-    from stages.depth.nets import FusedConv
+    from stages.depth.fused_inference import FusedConv
 
     extra = []
 
@@ -146,7 +147,7 @@ def steps_predictor(net: DepthNet, inference_net, layers: int, width: float, h: 
     (the optimised copy of ``net``), with an untrained SIE (the weights do not change the cost)."""
     from stages.config import build
     from stages.methods.common import build_sie
-    from stages.methods.config import TrainStageConfig
+    from stages.methods.train_stage_config import TrainStageConfig
     from stages.methods.predictor import Predictor
 
     cfg = build(TrainStageConfig, {"method": "steps", "init": "scratch", "sie_init": "scratch",

@@ -69,16 +69,16 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from stages.config import build, deep_merge, read_params  # noqa: E402
-from stages.depth.nets import bf16_supported  # noqa: E402
+from stages.depth.fused_inference import bf16_supported  # noqa: E402
 from stages.datasets.schema import scale_intrinsics  # noqa: E402
 from stages.depth.geometry import full_size_intrinsics  # noqa: E402
 from stages.methods.common import build_depth_net, build_sie  # noqa: E402
-from stages.methods.config import TrainStageConfig  # noqa: E402
+from stages.methods.train_stage_config import TrainStageConfig  # noqa: E402
 from stages.methods.factory import build_task  # noqa: E402
-from stages.methods import monodepth2 as md2_module  # noqa: E402
-from stages.methods.monodepth2 import Monodepth2Task  # noqa: E402
-from stages.methods.rnw import RNWTask  # noqa: E402
-from stages.methods.steps import STEPSTask  # noqa: E402
+from stages.methods.depth import md2 as md2_module  # noqa: E402
+from stages.methods.depth.md2 import Monodepth2Task  # noqa: E402
+from stages.methods.depth.rnw import RNWTask  # noqa: E402
+from stages.methods.depth.steps import STEPSTask  # noqa: E402
 from stages.training import Trainer  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))

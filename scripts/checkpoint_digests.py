@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     import stages
     from fixtures_tiny import make_tiny_dataset
     from stages.config import build, deep_merge
-    from stages.methods.config import TrainStageConfig
+    from stages.methods.train_stage_config import TrainStageConfig
     from stages.dag.train import run
 
     print(f"stages from {Path(stages.__file__).parent}")

@@ -80,7 +80,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stages.datasets.schema import DatasetReader, scale_intrinsics  # noqa: E402
-from stages.evaluation.report import colorize, error_to_rgb, image_grid  # noqa: E402
+from stages.evaluation.tables_and_figures import colorize, error_to_rgb, image_grid  # noqa: E402
 from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.depth.feature_metric import feature_metric_loss  # noqa: E402
 from stages.depth.geometry import warp  # noqa: E402
@@ -88,7 +88,7 @@ from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp, disp_to_d
 from stages.depth.losses import per_pixel_min_reprojection, photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
 from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
-from stages.methods.monodepth2 import multiscale_photometric_loss  # noqa: E402
+from stages.methods.depth.md2 import multiscale_photometric_loss  # noqa: E402
 from stages.methods.predictor import load_predictor  # noqa: E402
 
 DEPTH_BINS_M = (0.0, 5.0, 10.0, 20.0, 40.0)
@@ -314,7 +314,7 @@ def scale0_min_error(target: torch.Tensor, sources: list[torch.Tensor], disp: to
                      poses: list[torch.Tensor], K: torch.Tensor) -> torch.Tensor:
     """Monodepth2's per-pixel minimum at the finest scale: over the warped sources and the
     un-warped ones (the automask, with the training loss's tie offset), as
-    :func:`~stages.methods.monodepth2.multiscale_photometric_loss` takes it at scale 0
+    :func:`~stages.methods.depth.md2.multiscale_photometric_loss` takes it at scale 0
     (:func:`~stages.depth.losses.per_pixel_min_reprojection`, the training loss's own minimum).
 
     Args:
@@ -466,8 +466,8 @@ def features(args: argparse.Namespace) -> None:
 
 def _feature_net(path: str):
     """(net in eval mode, file, its run's config) of a feature_net run or of a depth run with
-    the feature-metric term (stages.methods.checkpoints.load_feature_net), or exit naming the file."""
-    from stages.methods.checkpoints import load_feature_net
+    the feature-metric term (stages.methods.upstream_checkpoints.load_feature_net), or exit naming the file."""
+    from stages.methods.upstream_checkpoints import load_feature_net
     from stages.training import CheckpointError
 
     try:

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from stages.datasets.triplets import TripletDataset  # noqa: E402
 from stages.enhance.sie import batch_statistics, enhance, sie_loss_from_config  # noqa: E402
-from stages.methods.checkpoints import checkpoint_config, load_sie, without_weight_files  # noqa: E402
+from stages.methods.upstream_checkpoints import checkpoint_config, load_sie, without_weight_files  # noqa: E402
 from stages.training import load_checkpoint  # noqa: E402
 
 

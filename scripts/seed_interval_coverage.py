@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from stages.evaluation.report import load_per_image, seeded_runs  # noqa: E402
+from stages.evaluation.tables_and_figures import load_per_image, seeded_runs  # noqa: E402
 from stages.evaluation.statistics import paired_bootstrap, seed_image_matrices, seed_t_interval  # noqa: E402
 
 

@@ -16,7 +16,7 @@ def test_no_package_imports_one_above_it():
 def test_an_upward_edge_is_caught():
     # datasets (layer 1) importing the evaluation package (layer 3), as before stages/imaging.py
     fake = Edge("stages.datasets.triplets", "stages.evaluation.metrics", Path("stages/datasets/triplets.py"), 40)
-    down = Edge("stages.methods.steps", "stages.enhance.sie", Path("stages/methods/steps.py"), 1)
+    down = Edge("stages.methods.depth.steps", "stages.enhance.sie", Path("stages/methods/depth/steps.py"), 1)
     assert upward_edges([fake, down]) == [fake]
     assert layer_of("stages.imaging") == 0 and layer_of("stages.dag.train") == architecture.TOP
 

@@ -1,5 +1,5 @@
 """Tests of stages/enhance/denoiser.py: pixel-shuffle downsampling, the blind-spot network,
-self-supervised training (its task: stages/methods/denoiser_training.py), inference and
+self-supervised training (its task: stages/methods/auxiliary/denoiser.py), inference and
 weight files."""
 import math
 
@@ -19,7 +19,7 @@ from stages.enhance.denoiser import (
     pixel_shuffle_up,
     self_supervised_loss,
 )
-from stages.methods.denoiser_training import DenoiserTask
+from stages.methods.auxiliary.denoiser import DenoiserTask
 
 
 def clean_image(batch: int = 1, size: int = 24) -> torch.Tensor:

@@ -13,7 +13,7 @@ from stages.depth.geometry import pose_from_axis_angle, warp
 from stages.depth.losses import (SSIM_C1, SSIM_C2, edge_aware_smoothness, min_reprojection_loss, photometric_error,
                                  robust_l1, ssim_dissimilarity)
 from stages.depth.nets import disp_to_depth
-from stages.methods.monodepth2 import multiscale_photometric_loss
+from stages.methods.depth.md2 import multiscale_photometric_loss
 
 
 def reference_ssim_dissimilarity(x, y):

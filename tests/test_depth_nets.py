@@ -5,13 +5,10 @@ import torch
 from torch import nn
 
 from stages.depth.geometry import compose, invert, pose_from_axis_angle
-from stages.depth import nets
+from stages.depth import fused_inference
+from stages.depth.fused_inference import PREPACKED_OPS, DispHead, FusedConv, InferenceDepthNet
 from stages.depth.nets import (
-    PREPACKED_OPS,
     DepthNet,
-    DispHead,
-    FusedConv,
-    InferenceDepthNet,
     PoseNet,
     UpConv,
     check_input_size,
@@ -246,7 +243,7 @@ def test_disp_head_matches_conv_then_sigmoid():
         DispHead(nn.Conv2d(7, 2, 3, padding=1))
 
 
-@pytest.mark.skipif(not nets.bf16_supported(), reason="this CPU has no native bfloat16 (AVX512-BF16 / AMX)")
+@pytest.mark.skipif(not fused_inference.bf16_supported(), reason="this CPU has no native bfloat16 (AVX512-BF16 / AMX)")
 @pytest.mark.parametrize("prepack", [False, True])
 def test_bfloat16_inference_copy_is_close_to_float32(prepack):
     torch.manual_seed(3)
@@ -397,7 +394,7 @@ def test_load_imagenet_weights_errors(tmp_path):
 def test_init_depth_sets_the_untrained_prediction_and_inverts_disp_to_depth():
     from stages.depth.nets import depth_to_disp, disp_to_depth
     from stages.methods.common import build_depth_net
-    from stages.methods.config import ModelConfig
+    from stages.methods.train_stage_config import ModelConfig
 
     for d in (0.5, 1.5, 30.0):
         assert float(disp_to_depth(torch.tensor(depth_to_disp(d)))) == pytest.approx(d, rel=1e-5)
@@ -422,7 +419,7 @@ def test_init_depth_sets_the_untrained_prediction_and_inverts_disp_to_depth():
 
 def test_init_depth_outside_the_depth_range_is_refused():
     from stages.config import ConfigError, build
-    from stages.methods.config import ModelConfig
+    from stages.methods.train_stage_config import ModelConfig
 
     with pytest.raises(ConfigError, match="init_depth"):
         build(ModelConfig, {"init_depth": 500.0}, "train_common.model")

@@ -8,7 +8,7 @@ from fixtures_scripts import load_script
 from stages.depth.geometry import warp
 from stages.depth.losses import photometric_error
 from stages.depth.nets import depth_to_disp
-from stages.methods.monodepth2 import multiscale_photometric_loss
+from stages.methods.depth.md2 import multiscale_photometric_loss
 
 
 @pytest.fixture(scope="module")

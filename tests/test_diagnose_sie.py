@@ -13,7 +13,7 @@ def _run(folder, method: str, bias: float):
     """A stage folder whose best.pt holds an SIE (3 channels wide) with Phi_E's first-layer
     bias set to ``bias``: -1 closes every channel on [0, 1] inputs, +1 opens them all."""
     from stages.enhance.sie import SIE
-    from stages.methods.config import task_hparams
+    from stages.methods.train_stage_config import task_hparams
     from stages.training import save_checkpoint
     from stages.training.checkpoint import FORMAT
 

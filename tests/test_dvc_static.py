@@ -112,7 +112,7 @@ def test_the_registry_discovery_and_lazy_packages_reach_their_modules():
     # the method registry imports every method module by a computed name; stages.training
     # resolves its names lazily: a stage that names Trainer depends on the engine
     closure = import_closure({"stages.methods.registry"})
-    assert "stages/methods/rnw.py" in closure and "stages/methods/steps.py" in closure
+    assert "stages/methods/depth/rnw.py" in closure and "stages/methods/depth/steps.py" in closure
     assert "stages/training/engine.py" in import_closure({"stages.dag.train"})
     light = import_closure({"stages.evaluation.curves"})
     assert "stages/training/tracking.py" in light and "stages/training/engine.py" not in light

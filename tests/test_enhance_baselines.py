@@ -99,7 +99,7 @@ def _sie_checkpoint(path, offset: float):
     from test_methods_config import tiny_cfg
 
     from stages.enhance.sie import SIE
-    from stages.methods.config import task_hparams
+    from stages.methods.train_stage_config import task_hparams
     from stages.training import save_checkpoint
     from stages.training.checkpoint import FORMAT
 

@@ -11,7 +11,7 @@ from stages.training import CheckpointError
 from stages.depth.feature_metric import (FeatureAutoencoder, feature_metric_loss, feature_net_loss,
                                          feature_regularisation)
 from stages.depth.nets import depth_to_disp
-from stages.methods.monodepth2 import Monodepth2Task
+from stages.methods.depth.md2 import Monodepth2Task
 from test_methods_config import batch, tiny_cfg
 
 
@@ -167,7 +167,7 @@ def test_other_nets_start_alike_with_and_without_the_term():
     # the feature net draws from its own stream: RNW's discriminator, built after it, and the
     # global stream after construction are the same with the term on or off
     from stages.depth.nets import DepthNet
-    from stages.methods.rnw import RNWTask
+    from stages.methods.depth.rnw import RNWTask
 
     def build(**loss):
         torch.manual_seed(0)
@@ -188,8 +188,8 @@ def test_feature_net_loss_does_not_reach_a_joint_sie(monkeypatch):
     # STEPS feeds the depth net I' = I / x, which carries the SIE's graph; the feature net's own
     # loss must see those frames detached, or it would train the enhancer
     from stages.depth.nets import DepthNet
-    from stages.methods import monodepth2
-    from stages.methods.steps import STEPSTask
+    from stages.methods.depth import md2 as monodepth2
+    from stages.methods.depth.steps import STEPSTask
 
     seen = {}
 

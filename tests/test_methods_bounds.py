@@ -1,4 +1,4 @@
-"""The diagnostic bounds (stages/methods/bounds.py): the supervised loss is zero exactly at the
+"""The diagnostic bounds (stages/methods/depth/md2_gt_*.py): the supervised loss is zero exactly at the
 GT and learns, the GT-pose task feeds the true poses to md2's objective, and both train through
 the train stage (which hands the supervised one its GT depth)."""
 from __future__ import annotations
@@ -10,9 +10,10 @@ from stages.config import build, deep_merge
 from stages.dag.train import run
 from stages.datasets.triplets import TripletDataset
 from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp
-from stages.methods.bounds import GTDepthBoundTask, GTPoseBoundTask, log_depth_l1
-from stages.methods.config import TrainStageConfig
-from stages.methods.monodepth2 import multiscale_photometric_loss
+from stages.methods.depth.md2_gt_depth import GTDepthBoundTask, log_depth_l1
+from stages.methods.depth.md2_gt_pose import GTPoseBoundTask
+from stages.methods.train_stage_config import TrainStageConfig
+from stages.methods.depth.md2 import multiscale_photometric_loss
 from stages.methods.registry import method_class
 from tests.fixtures_tiny import make_tiny_dataset
 

@@ -12,7 +12,7 @@ from torch.utils.data import Dataset
 
 from stages.config import ConfigError, build, deep_merge
 from stages.datasets.schema import scale_intrinsics
-from stages.methods.config import TrainStageConfig, config_from_hparams, task_hparams
+from stages.methods.train_stage_config import TrainStageConfig, config_from_hparams, task_hparams
 
 H, W = 64, 64
 

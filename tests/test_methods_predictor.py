@@ -11,8 +11,8 @@ from stages.evaluation.metrics import DepthProtocol
 from stages.evaluation.protocol import evaluate_predictions
 from stages.datasets.schema import DatasetReader
 from stages.methods import load_predictor
-from stages.methods.monodepth2 import Monodepth2Task
-from stages.methods.steps import STEPSTask
+from stages.methods.depth.md2 import Monodepth2Task
+from stages.methods.depth.steps import STEPSTask
 from stages.training import CheckpointError, Trainer, save_checkpoint
 from stages.training.checkpoint import FORMAT
 from fixtures_tiny import make_tiny_dataset
@@ -75,12 +75,12 @@ def test_fast_path_equals_the_plain_net(tmp_path):
 
 
 def test_predictor_precision(steps_run, monkeypatch):
-    from stages.depth import nets
+    from stages.depth import fused_inference
 
     _, best = steps_run
     b = batch(2, dark=0.3, frame_ids=(0,))
     ref = load_predictor(best)(b)
-    if nets.bf16_supported():
+    if fused_inference.bf16_supported():
         out = load_predictor(best, precision="bf16")(b)
         assert out["depth"].dtype == torch.float32
         assert torch.allclose(out["depth"], ref["depth"], rtol=0.03)

@@ -1,4 +1,4 @@
-"""``method: sie_md2`` (stages/methods/sie_md2.py): the pretrained SIE frozen in front of
+"""``method: sie_md2`` (stages/methods/depth/sie_md2.py): the pretrained SIE frozen in front of
 Monodepth2, the method added in one module plus a params section. Its registration, checkpoint
 needs, config checks, training step, and its checkpoint through the predictor."""
 from __future__ import annotations
@@ -12,7 +12,7 @@ from stages.imaging import to_gray
 from stages.methods import load_predictor
 from stages.methods.factory import build_task
 from stages.methods.registry import method_class
-from stages.methods.sie_md2 import SIEMonodepth2Task
+from stages.methods.depth.sie_md2 import SIEMonodepth2Task
 from stages.tooling.profiles import render
 from stages.tooling.pipeline import load_stage_config
 from stages.training import CheckpointError, Trainer, save_checkpoint

@@ -10,12 +10,12 @@ import torch.nn.functional as F
 from stages.depth.geometry import pose_from_axis_angle
 from stages.depth.nets import DepthNet, PoseNet
 from stages.evaluation.metrics import EvaluationError
-from stages.methods import steps as steps_mod
+from stages.methods.depth import steps as steps_mod
 from stages.methods.factory import build_task
-from stages.methods.monodepth2 import (Monodepth2Task, multiscale_photometric_loss, pose_pairs,
+from stages.methods.depth.md2 import (Monodepth2Task, multiscale_photometric_loss, pose_pairs,
                                        poses_from_output)
-from stages.methods.rnw import RNWTask
-from stages.methods.steps import STEPSTask
+from stages.methods.depth.rnw import RNWTask
+from stages.methods.depth.steps import STEPSTask
 from stages.training import CheckpointError, Trainer
 from test_methods_config import H, W, TinyTriplets, batch, tiny_cfg
 
@@ -124,7 +124,7 @@ def test_second_order_smoothness_option():
 
 @pytest.mark.parametrize("resolution", ["full", "per_scale_sfm"])
 def test_out_of_view_terms_lose_the_minimum(resolution):
-    from stages.methods.monodepth2 import OUT_OF_VIEW_ERROR
+    from stages.methods.depth.md2 import OUT_OF_VIEW_ERROR
 
     torch.manual_seed(0)
     target, K, disps, eye = _identity_setup()
@@ -505,3 +505,10 @@ def test_batchnorm_inputs_are_the_target_frame_the_depth_net_is_fed(method, over
     assert batchnorm_layers(depth) and batchnorm_layers(depth) == batchnorm_layers(depth.encoder)
     raw = b["color"][:, 0]
     assert (method == "md2" and not overrides) == torch.equal(fed, raw)  # enhanced where the method enhances
+
+
+def test_every_method_is_registered_under_its_module_name():
+    from stages.methods.registry import method_class, method_names
+
+    misnamed = {n: method_class(n).__module__ for n in method_names() if method_class(n).__module__.rsplit(".", 1)[1] != n}
+    assert not misnamed, f"methods registered under a name other than their module's: {misnamed}"

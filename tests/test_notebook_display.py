@@ -1,5 +1,5 @@
 """The display cells of the stage notebooks: each is one import and one call of a tested
-function (stages/tooling/display.py, stages.training.tracking.show_run), and those functions
+function (stages/tooling/display.py, stages.tooling.display_run.show_run), and those functions
 show what they are given or fail naming the missing file."""
 import ast
 import json
@@ -14,7 +14,7 @@ import cv2  # noqa: E402
 from IPython.display import Image, Markdown  # noqa: E402
 
 from stages.tooling import display, notebooks  # noqa: E402
-from stages.training import tracking  # noqa: E402
+from stages.tooling import display_run  # noqa: E402
 
 
 @pytest.fixture
@@ -43,7 +43,7 @@ def test_every_display_cell_is_one_import_and_one_call_of_that_function():
         assert len(body) == 2, f"{stage}: display cell is not import + call:\n{source}"
         imported, call = body
         assert isinstance(imported, ast.ImportFrom) and imported.module in (
-            "stages.tooling.display", "stages.training.tracking"), f"{stage}:\n{source}"
+            "stages.tooling.display", "stages.tooling.display_run"), f"{stage}:\n{source}"
         assert isinstance(call, ast.Expr) and isinstance(call.value, ast.Call)
         assert call.value.func.id == imported.names[0].name, f"{stage}:\n{source}"
 
@@ -77,9 +77,9 @@ def test_show_run_prints_the_summary_and_draws_the_logged_groups(tmp_path, shown
     curve = tmp_path / "dvclive" / "plots" / "metrics" / "train" / "G.tsv"
     curve.parent.mkdir(parents=True)
     curve.write_text("step\tG\n1\t0.5\n2\t0.4\n3\t0.3\n")
-    tracking.show_run(tmp_path)
+    display_run.show_run(tmp_path)
     assert json.loads(capsys.readouterr().out) == {"steps": 3, "final_val": {"abs_rel": 0.2}}
     assert len(shown) == 1  # train only: nothing was logged under val
     assert [ax.get_title() for ax in shown[0].axes] == ["train/G"]
     with pytest.raises(FileNotFoundError, match="summary.json"):
-        tracking.show_run(tmp_path / "elsewhere")
+        display_run.show_run(tmp_path / "elsewhere")

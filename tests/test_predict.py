@@ -15,7 +15,7 @@ from fixtures_tiny import make_tiny_dataset
 from stages import io
 from stages.dag import train
 from stages.config import ConfigError, build, deep_merge
-from stages.methods.config import TrainStageConfig
+from stages.methods.train_stage_config import TrainStageConfig
 from stages.methods.predictor import load_predictor
 from stages.apps.predict import PredictError, collect_inputs, colorize_depth, main, predict
 from stages.training import CheckpointError
@@ -265,11 +265,11 @@ def test_cli_errors_name_the_file(checkpoints, tmp_path, capsys):
 
 
 def test_cli_precision_bf16(checkpoints, tmp_path, capsys, monkeypatch):
-    from stages.depth import nets
+    from stages.depth import fused_inference
 
     io.write_png(tmp_path / "a.png", _image(0, 40, 72))
     argv = [str(checkpoints["md2"]), str(tmp_path / "a.png"), "--save", "depth_npy", "--no-progress"]
-    if nets.bf16_supported():
+    if fused_inference.bf16_supported():
         assert main([*argv, "--out", str(tmp_path / "fp32")]) == 0
         assert main([*argv, "--out", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
         d32, d16 = (np.load(tmp_path / k / "a_depth.npy") for k in ("fp32", "bf16"))

@@ -5,7 +5,7 @@ from fixtures_tiny import make_tiny_dataset
 from stages.dag import baselines, evaluate
 from stages import io
 from stages.config import ConfigError, build
-from stages.evaluation import report as rep
+from stages.evaluation import tables_and_figures as rep
 from stages.evaluation.metrics import DepthProtocol
 from stages.dag.report import ReportConfig, run
 

@@ -1,5 +1,5 @@
 """Tests of stages/enhance/sie.py (the self-supervised illumination estimator and its loss),
-its pretraining task (stages/methods/sie_pretraining.py) and the grayscale / crop helpers it
+its pretraining task (stages/methods/auxiliary/sie.py) and the grayscale / crop helpers it
 uses (stages/imaging.py)."""
 import math
 
@@ -21,7 +21,7 @@ from stages.enhance.sie import (
     smoothness_loss,
 )
 from stages.imaging import random_crop, to_gray
-from stages.methods.sie_pretraining import SIETask
+from stages.methods.auxiliary.sie import SIETask
 
 
 def dark_image(batch: int = 2, size: int = 24) -> torch.Tensor:

@@ -11,8 +11,8 @@ from stages.config import build, deep_merge
 from stages.datasets.schema import SchemaError
 from stages.datasets.triplets import TripletDataset
 from stages.dag.generate import run as generate, smoke_config
-from stages.methods.config import TrainStageConfig, validation_settings
-from stages.methods.monodepth2 import Monodepth2Task
+from stages.methods.train_stage_config import TrainStageConfig, validation_settings
+from stages.methods.depth.md2 import Monodepth2Task
 from stages.dag.train import engine_config, run
 from stages.methods.training_data import val_indices
 from stages.training import CheckpointError, load_checkpoint

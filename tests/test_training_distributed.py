@@ -100,7 +100,7 @@ def _steps_worker(out: str) -> None:
 
     dist.init_process_group("gloo")
     cfg = tiny_cfg(method="steps", sie_init="scratch", engine={"max_steps": 2, "ckpt_every": 2})
-    from stages.methods.steps import STEPSTask
+    from stages.methods.depth.steps import STEPSTask
 
     torch.manual_seed(0)
     task = STEPSTask(cfg, day_prior=_prior(cfg))
@@ -130,7 +130,7 @@ def test_steps_trains_under_two_gloo_processes(tmp_path):
 def _fresh_sie_parameters() -> dict:
     from test_methods_config import tiny_cfg
 
-    from stages.methods.steps import STEPSTask
+    from stages.methods.depth.steps import STEPSTask
     from test_methods_tasks import _prior
 
     cfg = tiny_cfg(method="steps", sie_init="scratch")

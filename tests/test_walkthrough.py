@@ -294,7 +294,7 @@ def test_profile_sie_config_is_the_pipelines_pretrain_sie_config(tmp_path):
 
 def test_load_pretrained_sie_returns_the_saved_weights_or_none(tmp_path):
     from stages.enhance.sie import SIE
-    from stages.methods.config import task_hparams
+    from stages.methods.train_stage_config import task_hparams
     from stages.training import CheckpointError, save_checkpoint
     from stages.training.checkpoint import FORMAT
 
@@ -318,7 +318,7 @@ def test_load_pretrained_sie_returns_the_saved_weights_or_none(tmp_path):
 
 def _tiny_steps_task():
     from stages.depth.nets import DepthNet
-    from stages.methods.steps import STEPSTask
+    from stages.methods.depth.steps import STEPSTask
 
     torch.manual_seed(5)
     cfg = tiny_cfg(method="steps", mask="muc", sie_init="scratch")

@@ -67,7 +67,7 @@ from tqdm import tqdm
 from stages import io
 from stages.config import ConfigError, build, to_dict
 from stages.depth.nets import MIN_INPUT_SIZE, disp_to_depth
-from stages.methods.checkpoints import resolve_checkpoint
+from stages.methods.upstream_checkpoints import resolve_checkpoint
 from stages.methods.predictor import Predictor, load_predictor
 from stages.training import CheckpointError
 

@@ -338,7 +338,7 @@ def load_pretrained_sie(path: str | os.PathLike):
     Raises:
         CheckpointError: the file exists but holds no SIE that fits.
     """
-    from stages.methods import checkpoints
+    from stages.methods import upstream_checkpoints as checkpoints
 
     path = Path(path)
     if not path.is_file():

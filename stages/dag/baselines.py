@@ -57,7 +57,7 @@ from stages.enhance import classical
 from stages.enhance.masks import hard_band_mask
 from stages.evaluation.protocol import split_entries
 from stages.imaging import RegionThresholds, exposure_shares, luminance
-from stages.evaluation.report import enhancement_table, image_grid
+from stages.evaluation.tables_and_figures import enhancement_table, image_grid
 
 METHODS = ("none", "he", "clahe", "mcie", "nlm", "nlm+clahe")
 #: the learned enhancer's row, scored when the stage is given the pretrain_sie checkpoint
@@ -129,7 +129,7 @@ class SIEEnhancer:
     """
 
     def __init__(self, checkpoint: str | os.PathLike):
-        from stages.methods.checkpoints import load_pretrained_sie
+        from stages.methods.upstream_checkpoints import load_pretrained_sie
 
         self.sie, cfg = load_pretrained_sie(checkpoint)
         self.sie.eval()

@@ -1,7 +1,7 @@
 """Stage ``report``: ``results.md`` with the paper-shaped tables and a figure per method.
 
 Reads the evaluate stage's metrics files and saved predictions, and the baselines stage's
-enhancement statistics (formats in :mod:`stages.evaluation.report`). Writes in ``out_dir``:
+enhancement statistics (formats in :mod:`stages.evaluation.tables_and_figures`). Writes in ``out_dir``:
 
 * ``results.md``: the Table I-shaped comparison (``split``, ``gt_kind``), the dense-vs-sparse
   table, the per-region table (RMSE / AbsRel in normal, under-, over-exposed pixels), the
@@ -26,7 +26,7 @@ import torch
 from stages import io
 from stages.datasets.schema import DatasetReader, check_split_names
 from stages.evaluation import curves
-from stages.evaluation import report as rep
+from stages.evaluation import tables_and_figures as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
 from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
 from stages.tooling.layout import prediction_files

@@ -45,7 +45,7 @@ from stages import io
 from stages.config import to_dict
 from stages.datasets.schema import DatasetReader
 from stages.evaluation.metrics import DepthProtocol
-from stages.methods.config import TrainStageConfig, validation_settings
+from stages.methods.train_stage_config import TrainStageConfig, validation_settings
 from stages.methods.factory import build_task
 from stages.methods.training_data import build_datasets
 from stages.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint, seed_everything

@@ -136,7 +136,7 @@ def flattening_table(live_dirs: Mapping[str, Mapping[int, Path]], metrics: tuple
                      tolerance: float = FLAT_TOLERANCE) -> str:
     """Markdown: per run, the metric, its last two validations, their relative change and
     "yes" when it is within ``tolerance``."""
-    from stages.evaluation.report import fmt, markdown_table
+    from stages.evaluation.tables_and_figures import fmt, markdown_table
 
     rows = []
     for variant, by_seed in live_dirs.items():

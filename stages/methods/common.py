@@ -28,7 +28,7 @@ from stages.depth.resnet import load_imagenet_weights
 from stages.enhance import classical
 from stages.enhance import denoiser as denoiser_mod
 from stages.enhance.sie import SIE, SIEConfig
-from stages.methods.config import EnhancementConfig, ModelConfig, TrainStageConfig
+from stages.methods.train_stage_config import EnhancementConfig, ModelConfig, TrainStageConfig
 
 
 # ----------------------------------------------------------------------------- networks

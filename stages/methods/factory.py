@@ -7,13 +7,13 @@ method's ``checkpoint_needs`` says what it needs and why; ``python -m stages.too
 lists the registered methods).
 
 Checkpoint arguments are files or training-stage output folders (see
-:func:`~stages.methods.checkpoints.resolve_checkpoint`).
+:func:`~stages.methods.upstream_checkpoints.resolve_checkpoint`).
 """
 from __future__ import annotations
 
 from stages.evaluation.metrics import DepthProtocol
-from stages.methods.checkpoints import PathLike, require
-from stages.methods.config import TrainStageConfig
+from stages.methods.upstream_checkpoints import PathLike, require
+from stages.methods.train_stage_config import TrainStageConfig
 from stages.methods.registry import method_class
 from stages.training import TaskBase
 

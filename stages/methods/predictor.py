@@ -2,7 +2,7 @@
 and run exactly the preprocessing it trained with.
 
 Every checkpoint written by :mod:`stages.dag.train` stores the resolved stage config (as the
-task's hparams, see :func:`~stages.methods.config.task_hparams`), so the networks, the
+task's hparams, see :func:`~stages.methods.train_stage_config.task_hparams`), so the networks, the
 input resolution, the classical enhancement, the denoiser and the SIE are all rebuilt from
 it; no params file is needed. The method's task class says which modules its inference
 needs (``inference_modules``) and runs it (``frame0``): the same code validation runs.
@@ -25,9 +25,9 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from stages.methods.checkpoints import checkpoint_config, resolve_checkpoint, without_weight_files
+from stages.methods.upstream_checkpoints import checkpoint_config, resolve_checkpoint, without_weight_files
 from stages.methods.common import frames_of
-from stages.methods.config import TrainStageConfig
+from stages.methods.train_stage_config import TrainStageConfig
 from stages.methods.registry import method_class
 from stages.training import CheckpointError, load_checkpoint
 

@@ -1,10 +1,12 @@
 """The method registry: ``method`` name -> the task class that owns it.
 
 Every trained stage names its method in the ``method`` key of its params section
-(``md2``, ``rnw``, ``steps``, ``sie``, ``denoiser``, ...). Each method module of this package
-registers its task class once, with :func:`register`; :func:`method_class` looks it up. The
-modules of the package are imported on the first look-up, so adding a method is one module
-plus a params section: nothing else lists the methods.
+(``md2``, ``rnw``, ``steps``, ``sie``, ``denoiser``, ...). Each method module registers its
+task class once, with :func:`register`, under the module's own name (``methods/depth/md2.py``
+registers ``md2``; tests/test_methods_tasks.py holds it); :func:`method_class` looks it up.
+The modules of the package and its subpackages (``depth/``: the depth methods, ``auxiliary/``:
+the networks trained alone) are imported on the first look-up, so adding a method is one
+module plus a params section: nothing else lists the methods.
 
 A registered class is a training-engine task (:class:`stages.training.TaskBase`) that also
 answers, without being built, for its stage config ``cfg``:
@@ -13,7 +15,7 @@ answers, without being built, for its stage config ``cfg``:
 ``is_depth``                   a depth method (validated on depth GT, has a predictor)
 ``validate_config(cfg, sec)``  the method's own checks on the whole stage config
 ``checkpoint_needs(cfg)``      {kind: why} of the checkpoints :meth:`build` needs, kinds
-                               from :data:`~stages.methods.checkpoints.CHECKPOINT_STAGES`
+                               from :data:`~stages.methods.upstream_checkpoints.CHECKPOINT_STAGES`
 ``build(cfg, files, proto)``   the task, its checkpoints loaded (``files``: kind -> path)
 ``uses_day_frames(cfg)``       its batches need unpaired day frames (the GAN prior)
 ``train_frame_ids(cfg)``       frame ids of its training samples, 0 first
@@ -21,7 +23,7 @@ answers, without being built, for its stage config ``cfg``:
 
 and, for depth methods, the inference both validation and :class:`~stages.methods.Predictor`
 run: ``inference_modules(cfg)`` (the modules a checkpoint must provide) and
-``frame0(cfg, nets, color, with_mask)`` (see :class:`~stages.methods.monodepth2.Monodepth2Task`).
+``frame0(cfg, nets, color, with_mask)`` (see :class:`~stages.methods.depth.md2.Monodepth2Task`).
 """
 from __future__ import annotations
 
@@ -53,14 +55,15 @@ def register(name: str) -> Callable[[T], T]:
 
 
 def _discover() -> None:
-    """Import every module of :mod:`stages.methods` once, so each registers its method."""
+    """Import every module of :mod:`stages.methods` and its subpackages once, so each registers
+    its method."""
     global _discovered
     if _discovered:
         return
     import stages.methods as package
 
-    for info in pkgutil.iter_modules(package.__path__):
-        importlib.import_module(f"{package.__name__}.{info.name}")
+    for info in pkgutil.walk_packages(package.__path__, prefix=f"{package.__name__}."):
+        importlib.import_module(info.name)
     _discovered = True
 
 

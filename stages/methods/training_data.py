@@ -14,7 +14,7 @@ from torch.utils.data import Dataset, Subset
 from stages.config import ConfigError
 from stages.datasets.schema import DatasetReader, SchemaError
 from stages.datasets.triplets import TripletDataset
-from stages.methods.config import TrainStageConfig
+from stages.methods.train_stage_config import TrainStageConfig
 from stages.methods.factory import build_task
 from stages.methods.registry import method_class
 from stages.training.data import build_calibration_loader

@@ -10,7 +10,9 @@ above; tests/test_architecture.py fails on an upward edge, naming the file and t
 1      data, nets, engine      stages.datasets, stages.depth, stages.training
 2      image operators         stages.enhance (SIE, denoiser, classical, masks)
 3      evaluation              stages.evaluation
-4      methods                 stages.methods (one module per method, registry, predictor)
+4      methods                 stages.methods (depth/: the depth methods, auxiliary/: the
+                               networks trained alone, one module per method, named as it;
+                               the registry, configs, predictor at the top)
 5      stages, tools, apps     stages.dag (one module per DVC stage), stages.tooling
                                (stage_table, layout, dvc_yaml, pipeline, notebooks,
                                profiles, this one), stages.apps (predict, walkthrough helpers)

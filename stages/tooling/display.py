@@ -9,8 +9,8 @@ None, so that the call's value adds no ``Out[]`` line to the cell. A missing fil
 FileNotFoundError naming it: a display cell that shows nothing would hide a broken stage.
 
 A training run (summary and learning curves) is shown by
-:func:`stages.training.tracking.show_run`, beside the DVCLive layout it reads, so that the
-notebooks of stages that train nothing do not import the training package.
+:func:`stages.tooling.display_run.show_run`, apart, so that the notebooks of stages that train
+nothing do not depend on the training package.
 """
 from __future__ import annotations
 

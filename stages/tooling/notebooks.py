@@ -69,7 +69,7 @@ class Show:
     path parameter, or an item of ``result``) and the file-name ``parts`` joined onto it, e.g.
     ``Show("show_image", "figures_dir", ("contact_sheet.png",))`` becomes
     ``show_image(figures_dir, "contact_sheet.png")``. ``module`` is :mod:`stages.tooling.display`
-    for files, :mod:`stages.training.tracking` for a training run."""
+    for files, :mod:`stages.tooling.display_run` for a training run."""
 
     function: str
     target: str
@@ -104,7 +104,7 @@ def _train_spec(stage: str, title: str, purpose: str) -> NotebookSpec:
         inputs="the dataset (`data.dir`), sections " + sections,
         outputs="`checkpoints/{last,best}.pt`, `dvclive/` (losses, learning rates, val metrics: "
         "`dvc plots show`), `summary.json`",
-        display=(Show("show_run", "out_dir", module="stages.training.tracking"),),
+        display=(Show("show_run", "out_dir", module="stages.tooling.display_run"),),
     )
 
 

@@ -733,7 +733,7 @@ class Trainer:
         cfg, task = self.cfg, self.task
         self.info, self.device = info, info.device
         if cfg.amp and self.device.type == "cpu":
-            from stages.depth.nets import bf16_supported
+            from stages.depth.fused_inference import bf16_supported
 
             if not bf16_supported():
                 raise ConfigError("engine.amp: true asks for bfloat16 autocast, which this CPU has no native "

@@ -1,7 +1,8 @@
-"""Diagnostic bounds of the self-supervised depth objective: never methods, never in a table of
+"""``md2_gt_depth``, one of the two diagnostic bounds of the self-supervised depth objective
+(the other: :mod:`stages.methods.depth.md2_gt_pose`): never methods, never in a table of
 methods (docs/diagnostics.md section 12).
 
-Both are Monodepth2 (:class:`~stages.methods.monodepth2.Monodepth2Task`) with one of its
+Both are Monodepth2 (:class:`~stages.methods.depth.md2.Monodepth2Task`) with one of its
 self-supervised parts replaced by the ground truth, so that a run says which part limits the
 day prior:
 
@@ -33,7 +34,7 @@ import torch.nn.functional as F
 
 from stages.config import ConfigError
 from stages.depth.nets import disp_to_depth
-from stages.methods.monodepth2 import Monodepth2Task
+from stages.methods.depth.md2 import Monodepth2Task
 from stages.methods.registry import register
 
 #: GT depths used by the supervised bound, metres: SynthNight's evaluation cap (40 m) and the
@@ -91,17 +92,3 @@ class GTDepthBoundTask(Monodepth2Task):
         gt = F.interpolate(batch["depth_gt"].to(target), size=target.shape[-2:], mode="nearest")
         loss = log_depth_l1(disps, gt, self.cfg.model.min_depth, self.cfg.model.max_depth)
         return {"loss": loss, "log_l1": loss.detach(), "disps": disps}  # type: ignore[dict-item]
-
-
-@register("md2_gt_pose")
-class GTPoseBoundTask(Monodepth2Task):
-    """md2's photometric objective with the true relative poses (see the module docstring)."""
-
-    def relative_poses(self, target: torch.Tensor, sources: Sequence[torch.Tensor], ids: Sequence[int],
-                       batch: Mapping[str, Any]) -> list[torch.Tensor]:
-        """``batch["pose_gt"]`` (B, F, 4, 4) ``T_target_to_source`` of frames 1.. (frame 0 is the
-        target), in the order of ``ids``."""
-        if "pose_gt" not in batch:
-            raise ValueError("method md2_gt_pose needs a dataset with poses (poses.txt per sequence)")
-        pose_gt = batch["pose_gt"].to(target)
-        return [pose_gt[:, k + 1] for k in range(len(ids))]

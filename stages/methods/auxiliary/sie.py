@@ -14,9 +14,9 @@ from torch import Tensor
 from stages.enhance.sie import SIE, SIEConfig, batch_statistics, enhance, sie_loss_from_config
 from stages.evaluation.metrics import DepthProtocol
 from stages.imaging import random_crop, to_gray
-from stages.methods.checkpoints import PathLike
-from stages.methods.config import TrainStageConfig
-from stages.methods.network_training import NetworkTrainingTask
+from stages.methods.upstream_checkpoints import PathLike
+from stages.methods.train_stage_config import TrainStageConfig
+from stages.methods.auxiliary.network_training import NetworkTrainingTask
 from stages.methods.registry import register
 
 
@@ -42,7 +42,7 @@ def _batch_gray(batch: Mapping[str, Any], frames: str) -> tuple[Tensor, Tensor |
 class SIETask(NetworkTrainingTask):
     """Training-engine task that pre-trains the SIE alone on night frames (one optimiser, "G").
 
-    :class:`~stages.methods.network_training.NetworkTrainingTask` with ``modules()`` =
+    :class:`~stages.methods.auxiliary.network_training.NetworkTrainingTask` with ``modules()`` =
     {"sie"}; model selection on the validation "loss" (min). The batch is the triplet-dataset dict: "gray"
     (B, F, 1, H, W) in [0, 1] (or "color" (B, F, 3, H, W), converted with :func:`to_gray`).
     """

@@ -1,7 +1,7 @@
 """RNW (Wang et al., ICCV 2021, "Regularizing Nighttime Weirdness") as a task of the
 training engine: ``method: rnw``.
 
-MonoDepth2 (:class:`~stages.methods.monodepth2.Monodepth2Task`) on MCIE-enhanced frames
+MonoDepth2 (:class:`~stages.methods.depth.md2.Monodepth2Task`) on MCIE-enhanced frames
 (``input_enhancement: mcie``), with RNW's static mask on the identity errors
 (``loss.static_mask``) and a daytime depth prior through a GAN (docs/method.md sections 2 and 4):
 
@@ -23,9 +23,9 @@ from torch import nn
 
 from stages.depth.discriminator import ImagePool, PatchDiscriminator, lsgan_loss, position_disparity_input
 from stages.depth.nets import DepthNet
-from stages.methods.checkpoints import PathLike, load_day_prior
-from stages.methods.config import TrainStageConfig
-from stages.methods.monodepth2 import Monodepth2Task
+from stages.methods.upstream_checkpoints import PathLike, load_day_prior
+from stages.methods.train_stage_config import TrainStageConfig
+from stages.methods.depth.md2 import Monodepth2Task
 from stages.methods.registry import register
 
 

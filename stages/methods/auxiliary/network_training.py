@@ -1,6 +1,6 @@
 """The shared frame of the stages that train one image network alone (SIE pretraining,
-:mod:`stages.methods.sie_pretraining`, and the denoiser, :mod:`stages.methods.denoiser_training`,
-on night frames; FeatDepth's feature net, :mod:`stages.methods.feature_net_training`, on the
+:mod:`stages.methods.auxiliary.sie`, and the denoiser, :mod:`stages.methods.auxiliary.denoiser`,
+on night frames; FeatDepth's feature net, :mod:`stages.methods.auxiliary.feature_net`, on the
 day prior's): not a method itself (nothing is registered here)."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any, Mapping
 from torch import nn
 
 from stages.config import to_dict
-from stages.methods.config import TrainStageConfig, task_hparams
+from stages.methods.train_stage_config import TrainStageConfig, task_hparams
 from stages.training.task import TaskBase
 
 
@@ -57,7 +57,7 @@ class NetworkTrainingTask(TaskBase):
                        "weight_decay": self.cfg.weight_decay, "name": self.module_name}]}
 
     def hparams(self) -> dict:
-        """The stage config (flattened, :func:`~stages.methods.config.task_hparams`) when built
+        """The stage config (flattened, :func:`~stages.methods.train_stage_config.task_hparams`) when built
         for a stage, else the network config."""
         return task_hparams(self.stage_cfg) if self.stage_cfg is not None else to_dict(self.cfg)
 

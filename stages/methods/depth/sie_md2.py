@@ -2,7 +2,7 @@
 
 The pretrained SIE (the ``pretrain_sie`` checkpoint) frozen in front of MonoDepth2: every frame
 of the triplet (after the optional frozen denoiser and classical enhancement) is enhanced with
-the SIE's stage-1 illumination, I' = clamp(I / x, 0, 1) (:func:`~stages.methods.steps.sie_enhance_frame`,
+the SIE's stage-1 illumination, I' = clamp(I / x, 0, 1) (:func:`~stages.methods.depth.steps.sie_enhance_frame`,
 the inference STEPS runs), and MonoDepth2's objective trains the depth and pose nets on I'.
 No GAN prior, no photometric mask, no SIE loss. Against ``md2`` it measures what the enhancer
 alone brings; against ``steps`` how much of STEPS is the enhancer rather than the joint
@@ -20,12 +20,12 @@ import torch
 from torch import nn
 
 from stages.enhance.sie import SIE
-from stages.methods.checkpoints import PathLike, load_sie
+from stages.methods.upstream_checkpoints import PathLike, load_sie
 from stages.methods.common import build_sie, frames_of, preprocess
-from stages.methods.config import TrainStageConfig
-from stages.methods.monodepth2 import Monodepth2Task
+from stages.methods.train_stage_config import TrainStageConfig
+from stages.methods.depth.md2 import Monodepth2Task
 from stages.methods.registry import register
-from stages.methods.steps import sie_enhance_frame, sie_frame0
+from stages.methods.depth.steps import sie_enhance_frame, sie_frame0
 
 
 @register("sie_md2")

@@ -18,9 +18,9 @@ from torch import Tensor
 from stages.config import ConfigError
 from stages.depth.feature_metric import FeatureAutoencoder, feature_net_loss
 from stages.evaluation.metrics import DepthProtocol
-from stages.methods.checkpoints import PathLike
-from stages.methods.config import TrainStageConfig
-from stages.methods.network_training import NetworkTrainingTask
+from stages.methods.upstream_checkpoints import PathLike
+from stages.methods.train_stage_config import TrainStageConfig
+from stages.methods.auxiliary.network_training import NetworkTrainingTask
 from stages.methods.registry import register
 
 

@@ -16,9 +16,9 @@ from stages.enhance.denoiser import (BlindSpotDenoiser, DenoiserConfig, check_im
                                      noise_sigma, self_supervised_loss)
 from stages.evaluation.metrics import DepthProtocol
 from stages.imaging import random_crop
-from stages.methods.checkpoints import PathLike
-from stages.methods.config import TrainStageConfig
-from stages.methods.network_training import NetworkTrainingTask
+from stages.methods.upstream_checkpoints import PathLike
+from stages.methods.train_stage_config import TrainStageConfig
+from stages.methods.auxiliary.network_training import NetworkTrainingTask
 from stages.methods.registry import register
 
 
@@ -36,7 +36,7 @@ def _target_frames(batch: Mapping[str, Any]) -> Tensor:
 class DenoiserTask(NetworkTrainingTask):
     """Training-engine task that trains the blind-spot denoiser on night frames (optimiser "G").
 
-    :class:`~stages.methods.network_training.NetworkTrainingTask` with ``modules()`` =
+    :class:`~stages.methods.auxiliary.network_training.NetworkTrainingTask` with ``modules()`` =
     {"denoiser"}; model selection on the validation self-supervised "l1" (min). Uses the target frame of the triplet batch,
     "color" (B, F, 3, H, W) in [0, 1] (a plain (B, 3, H, W) is accepted too).
     """

@@ -19,7 +19,7 @@ from stages.depth.nets import DepthNet
 from stages.enhance import denoiser as denoiser_mod
 from stages.enhance.sie import SIE
 from stages.methods.common import build_denoiser, build_depth_net, build_sie
-from stages.methods.config import TrainStageConfig, config_from_hparams
+from stages.methods.train_stage_config import TrainStageConfig, config_from_hparams
 from stages.training import CheckpointError, load_checkpoint, load_weights
 from stages.training.checkpoint import FORMAT
 

@@ -1,6 +1,6 @@
 """STEPS (Zheng et al., ICRA 2023) as a task of the training engine: ``method: steps``.
 
-RNW's frame (:class:`~stages.methods.rnw.RNWTask`: MonoDepth2 + frozen day prior + PatchGAN)
+RNW's frame (:class:`~stages.methods.depth.rnw.RNWTask`: MonoDepth2 + frozen day prior + PatchGAN)
 with the self-supervised illumination estimator (SIE) in front of the depth and pose nets
 (docs/method.md sections 1-4):
 
@@ -32,11 +32,11 @@ from stages.config import ConfigError
 from stages.enhance.masks import bridge_mask, hard_band_mask
 from stages.enhance.sie import SIE, enhance, sie_loss_from_config
 from stages.imaging import to_gray
-from stages.methods.checkpoints import PathLike, load_sie
+from stages.methods.upstream_checkpoints import PathLike, load_sie
 from stages.methods.common import build_sie, depth_prediction, frame0_input, frames_of, preprocess
-from stages.methods.config import LossConfig, TrainStageConfig
+from stages.methods.train_stage_config import LossConfig, TrainStageConfig
 from stages.methods.registry import register
-from stages.methods.rnw import RNWTask
+from stages.methods.depth.rnw import RNWTask
 
 
 def muc(mask_illumination: torch.Tensor, loss: LossConfig) -> torch.Tensor:
@@ -78,7 +78,7 @@ def sie_frame0(cfg: TrainStageConfig, nets: Mapping[str, Callable], color: torch
     """The frame-0 inference of a method with the SIE in front of its depth net (STEPS,
     SIE+MD2): :func:`~stages.methods.common.frame0_input`, :func:`sie_enhance_frame` (with
     ``mask_loss``: every stage and M_uc), the depth net on I'. See
-    :meth:`~stages.methods.monodepth2.Monodepth2Task.frame0` for the arguments and outputs."""
+    :meth:`~stages.methods.depth.md2.Monodepth2Task.frame0` for the arguments and outputs."""
     out = sie_enhance_frame(nets["sie"], frame0_input(color, cfg, nets.get("denoiser")), mask_loss)
     out.update(depth_prediction(out["enhanced"], cfg, nets["depth"]))
     return out

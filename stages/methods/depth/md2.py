@@ -35,10 +35,10 @@ from stages.depth.losses import (StaticMask, edge_aware_second_order_smoothness,
 from stages.config import ConfigError
 from stages.depth.nets import DepthNet, PoseNet, disp_to_depth
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError, aggregate, evaluate_image
-from stages.methods.checkpoints import PathLike, load_denoiser, load_feature_net, resolve_checkpoint
+from stages.methods.upstream_checkpoints import PathLike, load_denoiser, load_feature_net, resolve_checkpoint
 from stages.methods.common import (build_denoiser, build_depth_net, build_pose_net, depth_prediction, frame0_input,
                                    frames_of, preprocess)
-from stages.methods.config import PHOTOMETRIC_RESOLUTIONS, SMOOTHNESS_ORDERS, TrainStageConfig, task_hparams
+from stages.methods.train_stage_config import PHOTOMETRIC_RESOLUTIONS, SMOOTHNESS_ORDERS, TrainStageConfig, task_hparams
 from stages.methods.registry import register
 from stages.training import CheckpointError, TaskBase, load_weights
 
@@ -348,7 +348,7 @@ class Monodepth2Task(TaskBase):
 
     @classmethod
     def checkpoint_needs(cls, cfg: TrainStageConfig) -> dict[str, str]:
-        """{checkpoint kind: why} for :meth:`build` (kinds of stages.methods.checkpoints)."""
+        """{checkpoint kind: why} for :meth:`build` (kinds of stages.methods.upstream_checkpoints)."""
         needs = {}
         if cfg.init == "day":
             needs["day"] = f"init: day (method {cfg.method!r}) starts from the day model (or set init: scratch)"

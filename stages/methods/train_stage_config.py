@@ -44,7 +44,7 @@ from stages.methods.registry import method_class
 from stages.training import TrainConfig
 
 #: ``loss.photometric_resolution``: where the photometric terms of scale s are computed
-#: (stages/methods/monodepth2.py, multiscale_photometric_loss).
+#: (stages/methods/depth/md2.py, multiscale_photometric_loss).
 PHOTOMETRIC_RESOLUTIONS = ("full", "per_scale", "per_scale_grid", "per_scale_sfm")
 #: edge-aware smoothness of the first (Monodepth2) or the second differences of the disparity
 SMOOTHNESS_ORDERS = (1, 2)
