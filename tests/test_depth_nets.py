@@ -261,7 +261,7 @@ def test_bfloat16_inference_copy_is_close_to_float32(prepack):
 
 def test_bfloat16_is_refused_where_the_cpu_would_emulate_it(monkeypatch):
     net = DepthNet(18, width=0.125, num_scales=2)
-    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    monkeypatch.setattr(fused_inference, "bf16_supported", lambda: False)
     with pytest.raises(ValueError, match="no native bfloat16"):
         net.fuse_for_inference(dtype=torch.bfloat16)
     with pytest.raises(ValueError, match="dtype must be one of"):

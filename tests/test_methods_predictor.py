@@ -89,7 +89,7 @@ def test_predictor_precision(steps_run, monkeypatch):
         load_predictor(best, precision="fp16")
     with pytest.raises(ValueError, match="needs the fast inference net"):
         load_predictor(best, fast=False, precision="bf16")
-    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    monkeypatch.setattr(fused_inference, "bf16_supported", lambda: False)
     with pytest.raises(ValueError, match="no native bfloat16"):
         load_predictor(best, precision="bf16")
 

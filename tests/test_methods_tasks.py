@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from stages.depth.geometry import pose_from_axis_angle
 from stages.depth.nets import DepthNet, PoseNet
 from stages.evaluation.metrics import EvaluationError
-from stages.methods.depth import steps as steps_mod
+from stages.methods.depth import sie_front
 from stages.methods.factory import build_task
 from stages.methods.depth.md2 import (Monodepth2Task, multiscale_photometric_loss, pose_pairs,
                                        poses_from_output)
@@ -348,7 +348,7 @@ def test_zero_bridge_mask_gives_zero_photometric_loss(monkeypatch):
     b = batch(2, dark=0.3)
     normal = task.training_step(b, 0)
     assert float(normal["photometric"]) > 0
-    monkeypatch.setattr(steps_mod, "bridge_mask", lambda x, *a, **k: torch.zeros_like(x))
+    monkeypatch.setattr(sie_front, "bridge_mask", lambda x, *a, **k: torch.zeros_like(x))
     masked = task.training_step(b, 0)
     assert float(masked["photometric"]) == 0.0
     # smoothness is not masked
@@ -363,7 +363,7 @@ def test_bridge_mask_is_taken_from_frame0_last_stage_illumination(monkeypatch):
         seen["x"] = x
         return torch.ones_like(x)
 
-    monkeypatch.setattr(steps_mod, "bridge_mask", spy)
+    monkeypatch.setattr(sie_front, "bridge_mask", spy)
     b = batch(2, dark=0.3)
     task.sie.eval()  # BatchNorm running statistics: the SIE's output per frame does not depend on F
     task.training_step(b, 0)

@@ -274,7 +274,7 @@ def test_cli_precision_bf16(checkpoints, tmp_path, capsys, monkeypatch):
         assert main([*argv, "--out", str(tmp_path / "bf16"), "--precision", "bf16"]) == 0
         d32, d16 = (np.load(tmp_path / k / "a_depth.npy") for k in ("fp32", "bf16"))
         assert d16.shape == d32.shape and np.allclose(d16, d32, rtol=0.05)
-    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    monkeypatch.setattr(fused_inference, "bf16_supported", lambda: False)
     err = _error(capsys, [*argv, "--out", str(tmp_path / "no"), "--precision", "bf16"])
     assert "--precision bf16" in err and "no native bfloat16" in err
     assert not (tmp_path / "no").exists()

@@ -2,7 +2,7 @@
 
 The pretrained SIE (the ``pretrain_sie`` checkpoint) frozen in front of MonoDepth2: every frame
 of the triplet (after the optional frozen denoiser and classical enhancement) is enhanced with
-the SIE's stage-1 illumination, I' = clamp(I / x, 0, 1) (:func:`~stages.methods.depth.steps.sie_enhance_frame`,
+the SIE's stage-1 illumination, I' = clamp(I / x, 0, 1) (:func:`~stages.methods.depth.sie_front.sie_enhance_frame`,
 the inference STEPS runs), and MonoDepth2's objective trains the depth and pose nets on I'.
 No GAN prior, no photometric mask, no SIE loss. Against ``md2`` it measures what the enhancer
 alone brings; against ``steps`` how much of STEPS is the enhancer rather than the joint
@@ -25,7 +25,7 @@ from stages.methods.common import build_sie, frames_of, preprocess
 from stages.methods.train_stage_config import TrainStageConfig
 from stages.methods.depth.md2 import Monodepth2Task
 from stages.methods.registry import register
-from stages.methods.depth.steps import sie_enhance_frame, sie_frame0
+from stages.methods.depth.sie_front import sie_enhance_frame, sie_frame0
 
 
 @register("sie_md2")
