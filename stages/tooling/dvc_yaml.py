@@ -19,16 +19,14 @@ that package (the walk cannot tell which one provides ``name``). The stage modul
 """
 from __future__ import annotations
 
-import argparse
 import ast
 import json
 import re
 import shlex
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from stages.tooling import layout
+from stages.tooling import generated, layout
 from stages.tooling.stage_table import DVC_STAGES, RUNNERS, DvcStage, Note
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -320,22 +318,15 @@ def stale(out_dir: Path = ROOT) -> list[str]:
     return [f for f in PIPELINES if not (out_dir / f).is_file() or (out_dir / f).read_text() != render(f)]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m stages.tooling.dvc_yaml",
-                                     description="Write or check dvc.yaml and prepare/dvc.yaml from the stage table.")
-    parser.add_argument("--check", action="store_true", help="exit 1 if a pipeline file differs from the table")
-    args = parser.parse_args(argv)
-    if args.check:
-        bad = stale()
-        if bad:
-            print(f"out-of-date pipeline files: {bad}; run `make dvc-yaml`", file=sys.stderr)
-            return 1
-        print("pipeline files up to date")
-        return 0
+def write_all() -> list[str]:
+    """Rewrite every pipeline file from the table; their paths."""
     for f in PIPELINES:
         (ROOT / f).write_text(render(f))
-        print(f"wrote {f}")
-    return 0
+    return list(PIPELINES)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return generated.main(argv, "pipeline files", "dvc-yaml", stale, write_all, prog="python -m stages.tooling.dvc_yaml")
 
 
 if __name__ == "__main__":

@@ -17,15 +17,14 @@ passed with ``-y``) is validated like params.yaml itself.
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import nbformat
 
+from stages.tooling import generated
 from stages.tooling.layout import NOTEBOOK_DEFAULTS
 from stages.tooling.stage_table import RUNNERS, Runner
 
@@ -332,19 +331,7 @@ def stale(out_dir: Path = NOTEBOOK_DIR) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Write or check the stage notebooks.")
-    parser.add_argument("--check", action="store_true", help="fail if a notebook is out of date")
-    args = parser.parse_args(argv)
-    if args.check:
-        bad = stale()
-        if bad:
-            print(f"out-of-date notebooks: {bad}; run `make notebooks`", file=sys.stderr)
-            return 1
-        print("notebooks up to date")
-        return 0
-    for path in write_all():
-        print(f"wrote {path}")
-    return 0
+    return generated.main(argv, "notebooks", "notebooks", stale, write_all, prog="python -m stages.tooling.notebooks")
 
 
 if __name__ == "__main__":
