@@ -251,7 +251,7 @@ class InferenceDepthNet(nn.Module):
     With ``dtype=torch.bfloat16`` the weights and activations are bfloat16 (the one change that
     does alter the function, by rounding: disparities within about 0.5% of float32's); on a CPU
     with native bfloat16 (:func:`bf16_supported`) oneDNN then runs it about 1.5x faster
-    (docs/performance.md, *Session 26*). The input may be float32 and the outputs are float32.
+    (docs/performance.md). The input may be float32 and the outputs are float32.
 
     Forward:
         x: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32, at least 64.
