@@ -26,11 +26,11 @@ def test_before_times_the_pre_batching_objective_beside_the_batched_one(capsys):
 
 
 def test_amp_pair_times_each_variant_again_in_bf16_autocast(capsys, monkeypatch):
-    from stages.depth import nets
+    from stages.depth import fused_inference
 
     # the bf16 path on any CPU (emulated where it lacks bf16: slow, but it runs)
     monkeypatch.setattr(bench_train, "bf16_supported", lambda: True)
-    monkeypatch.setattr(nets, "bf16_supported", lambda: True)
+    monkeypatch.setattr(fused_inference, "bf16_supported", lambda: True)
     assert bench_train.main([*TINY, "--variants", "md2", "--amp-pair"]) == 0
     out = capsys.readouterr().out
     assert "measured md2:" in out and "measured md2 (amp):" in out

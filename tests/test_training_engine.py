@@ -581,9 +581,9 @@ def test_optimizer_skipped_with_none_is_not_updated(tmp_path):
 # ----------------------------------------------------------------------------- precision, logs
 
 def test_cpu_bfloat16_autocast_step(tmp_path, monkeypatch):
-    from stages.depth import nets
+    from stages.depth import fused_inference
 
-    monkeypatch.setattr(nets, "bf16_supported", lambda: True)  # emulated where the CPU lacks it: slow, exact enough
+    monkeypatch.setattr(fused_inference, "bf16_supported", lambda: True)  # emulated where the CPU lacks it: slow, exact enough
     task = new_task(amp_probe=True)
     w0 = task.gen[0].weight.detach().clone()
     s = Trainer(task, make_cfg(max_steps=2, amp=True), tmp_path, ToyData(), logger="none", progress=False).fit()
@@ -595,9 +595,9 @@ def test_cpu_bfloat16_autocast_step(tmp_path, monkeypatch):
 
 def test_cpu_autocast_is_refused_without_native_bfloat16(tmp_path, monkeypatch):
     from stages.config import ConfigError
-    from stages.depth import nets
+    from stages.depth import fused_inference
 
-    monkeypatch.setattr(nets, "bf16_supported", lambda: False)
+    monkeypatch.setattr(fused_inference, "bf16_supported", lambda: False)
     with pytest.raises(ConfigError, match=r"engine.amp: true .*no native.*set engine.amp=false"):
         Trainer(new_task(), make_cfg(max_steps=2, amp=True), tmp_path, ToyData(), logger="none", progress=False).fit()
     assert not (tmp_path / "checkpoints").exists()  # refused before anything was written
