@@ -52,7 +52,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from stages.evaluation.report import load_per_image, seeded_runs  # noqa: E402
+from stages.evaluation.tables_and_figures import load_per_image, seeded_runs  # noqa: E402
 from stages.evaluation.statistics import (ChainDifference, chain_differences, paired_bootstrap,  # noqa: E402
                                          pooled_sigma, seed_image_matrices, seed_t_interval, sequence_tau)
 
