@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from stages.evaluation.report import markdown_table
+from stages.evaluation.tables_and_figures import markdown_table
 from stages.io import read_json, write_text
 
 REPO = Path(__file__).resolve().parents[2]
@@ -117,7 +117,7 @@ def _interval(cell: str) -> dict[str, float]:
 
 
 def extract_ablation_metrics(report: str) -> dict[str, Any]:
-    """The numbers of a ``make ablations`` report (stages/evaluation/report.py's markdown) as a
+    """The numbers of a ``make ablations`` report (stages/evaluation/tables_and_figures.py's markdown) as a
     metrics file: ``night_test.dense.<method>`` (mean and sample std over seeds of AbsRel, SqRel,
     RMSE, RMSElog, a1), ``differences`` (paired bootstrap mean and 95% interval, the Student-t
     interval over the seeds) and ``table2`` (one entry per step, in order). Values are the
