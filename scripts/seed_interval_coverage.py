@@ -52,9 +52,14 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from stages.config import InputError  # noqa: E402
 from stages.evaluation.tables_and_figures import load_per_image, seeded_runs  # noqa: E402
 from stages.evaluation.statistics import (ChainDifference, chain_differences, paired_bootstrap,  # noqa: E402
                                          pooled_sigma, seed_image_matrices, seed_t_interval, sequence_tau)
+
+
+class CoverageError(InputError, ValueError):
+    """Score files that cannot be paired, or too few chains; the message names the file or option."""
 
 
 def paired_differences(metrics_dir: Path, a: str, b: str, split: str = "night_test", gt_kind: str = "dense",
@@ -63,17 +68,17 @@ def paired_differences(metrics_dir: Path, a: str, b: str, split: str = "night_te
     rows in A's seed order.
 
     Raises:
-        ValueError: a method without per-image files in ``metrics_dir``, or the two methods
+        CoverageError: a method without per-image files in ``metrics_dir``, or the two methods
             trained with different seeds (the seed-level interval needs paired seeds).
     """
     runs = seeded_runs(load_per_image(metrics_dir), split, gt_kind, key)
     for m in (a, b):
         if m not in runs:
-            raise ValueError(f"{metrics_dir}/per_image/{m}.json: no seeded per-image {key} on {split} / {gt_kind}"
+            raise CoverageError(f"{metrics_dir}/per_image/{m}.json: no seeded per-image {key} on {split} / {gt_kind}"
                              f" (methods with seeds there: {sorted(runs)})")
     _, ma, mb, paired = seed_image_matrices(runs[a], runs[b])
     if not paired:
-        raise ValueError(f"{a} ran seeds {sorted(runs[a])} and {b} {sorted(runs[b])}: they must be the same seeds"
+        raise CoverageError(f"{a} ran seeds {sorted(runs[a])} and {b} {sorted(runs[b])}: they must be the same seeds"
                          " (two or more)")
     return ma - mb
 
@@ -83,9 +88,9 @@ def coverage(d: np.ndarray, seeds: int, trials: int, n_boot: int, rng: np.random
     """Coverage of 0 by the bootstrap and the t interval over ``trials`` null benchmarks
     calibrated on the (S, N) differences ``d`` (module docstring); also ``sigma_seed``."""
     if d.shape[0] < 2:
-        raise ValueError(f"coverage: needs two or more seeds to estimate the seed-level spread, got {d.shape[0]}")
+        raise CoverageError(f"coverage: needs two or more seeds to estimate the seed-level spread, got {d.shape[0]}")
     if seeds < 2:
-        raise ValueError(f"coverage: --seeds must be >= 2, got {seeds}")
+        raise CoverageError(f"coverage: --seeds must be >= 2, got {seeds}")
     seed_means = d.mean(axis=1)
     sigma_seed = float(seed_means.std(ddof=1))
     residuals = d - seed_means[:, None]
@@ -147,7 +152,7 @@ def chain_coverage(d: np.ndarray, keys: list[str], seeds: int, pairs: int, trial
     aa_false_positive (over every pair), power_at_mde, mde (mean over the null benchmarks), nu,
     sigma_chain and n_seq."""
     if d.shape[0] < 2 or seeds < 2 or pairs < 1:
-        raise ValueError(f"chain_coverage: needs two or more observed chains ({d.shape[0]}), --seeds >= 2 "
+        raise CoverageError(f"chain_coverage: needs two or more observed chains ({d.shape[0]}), --seeds >= 2 "
                          f"({seeds}) and --pairs >= 1 ({pairs})")
     seqs = [k.split("/", 1)[0] for k in keys]
     names = list(dict.fromkeys(seqs))

@@ -22,8 +22,11 @@ MODULE_PACKAGES = ("stages/tooling", "stages/apps")
 
 
 def defines_main(path: Path) -> bool:
-    tree = ast.parse(path.read_text(encoding="utf-8"))
-    return any(isinstance(node, ast.FunctionDef) and node.name == "main" for node in tree.body)
+    """A command line: a module-level ``main`` and an ``if __name__ == "__main__":`` block."""
+    text = path.read_text(encoding="utf-8")
+    tree = ast.parse(text)
+    return ('if __name__ == "__main__":' in text
+            and any(isinstance(node, ast.FunctionDef) and node.name == "main" for node in tree.body))
 
 
 def script_paths() -> list[Path]:

@@ -12,7 +12,7 @@ from stages.dag import evaluate
 from stages.dag.report import ReportConfig
 from stages.dag.report import run as report_run
 from stages.datasets import schema
-from stages.evaluation import report as rep
+from stages.evaluation import tables_and_figures as rep
 from stages.evaluation.metrics import DepthProtocol, aggregate, evaluate_image
 
 

@@ -8,7 +8,7 @@ import torch
 from stages.config import ConfigError, build, deep_merge
 from stages.dag.generate import run as generate, smoke_config
 from stages.dag.train import build_datasets, engine_config
-from stages.methods.config import TrainStageConfig
+from stages.methods.train_stage_config import TrainStageConfig
 from stages.training import build_loader
 from stages.training.data import calibration_indices
 from stages.training.streams import redrawn_seed, stream_seed

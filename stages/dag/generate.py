@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -308,7 +309,7 @@ def run(cfg: GenerateConfig, out_dir: str | os.PathLike, figures_dir: str | os.P
     schema.finish_dataset_dir(root)
     # the default profile's test set is the committed one on every CPU type (a mismatch raises)
     manifest_note = check_manifest(root, dataclasses.asdict(cfg))
-    print(manifest_note)
+    print(manifest_note, file=sys.stderr)  # a status line: stdout is the caller's (scripts parse it)
     figures.mkdir(parents=True, exist_ok=True)
     report = realism_report(root, jobs, cfg.realism_stride)
     io.write_json(figures / "realism.json", report)

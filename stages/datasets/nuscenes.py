@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, Iterable
 import cv2
 import numpy as np
 
+from stages.config import InputError
 from stages.datasets import schema
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -42,7 +43,7 @@ CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BA
 LIDAR = "LIDAR_TOP"
 
 
-class NuScenesError(ValueError):
+class NuScenesError(InputError, ValueError):
     """The nuScenes folder is missing something or disagrees with itself; names the file."""
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stages.config import InputError
 from stages.datasets import schema
 
 NATIVE_SIZE = (1280, 960)  # (W, H) of the Bumblebee XB3 images
@@ -32,7 +33,7 @@ DEPTH_PNG_SCALE = 256.0
 DEPTH_MAX_M = 1000.0
 
 
-class RobotCarError(ValueError):
+class RobotCarError(InputError, ValueError):
     """A RobotCar file is missing or not in the expected format; the message names it."""
 
 
