@@ -71,7 +71,7 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/protocol.py
+      - stages/evaluation/scoring.py
       - stages/evaluation/statistics.py
       - stages/evaluation/tables_and_figures.py
       - stages/imaging.py
@@ -334,8 +334,8 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/protocol.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/scoring.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
@@ -372,8 +372,8 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/protocol.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/scoring.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
@@ -414,8 +414,8 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/protocol.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/scoring.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
@@ -453,8 +453,8 @@ stages:
       - stages/depth
       - stages/enhance
       - stages/evaluation/metrics.py
-      - stages/evaluation/protocol.py
       - stages/evaluation/sanity.py
+      - stages/evaluation/scoring.py
       - stages/evaluation/statistics.py
       - stages/imaging.py
       - stages/io.py
@@ -493,7 +493,7 @@ stages:
       - stages/datasets/schema.py
       - stages/evaluation/curves.py
       - stages/evaluation/metrics.py
-      - stages/evaluation/protocol.py
+      - stages/evaluation/scoring.py
       - stages/evaluation/statistics.py
       - stages/evaluation/tables_and_figures.py
       - stages/imaging.py

@@ -37,7 +37,7 @@ import torch  # noqa: E402
 
 from stages.methods.training_data import build_datasets  # noqa: E402
 from stages.datasets.schema import DatasetReader  # noqa: E402
-from stages.evaluation.protocol import DepthProtocol  # noqa: E402
+from stages.evaluation.scoring import DepthProtocol  # noqa: E402
 from stages.methods.factory import build_task  # noqa: E402
 from stages.methods.registry import method_class  # noqa: E402
 from stages.tooling import pipeline  # noqa: E402

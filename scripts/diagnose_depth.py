@@ -86,7 +86,7 @@ from stages.depth.geometry import warp  # noqa: E402
 from stages.depth.nets import MAX_DEPTH_M, MIN_DEPTH_M, depth_to_disp, disp_to_depth  # noqa: E402
 from stages.depth.losses import per_pixel_min_reprojection, photometric_error  # noqa: E402
 from stages.evaluation.metrics import DepthProtocol, align_prediction  # noqa: E402
-from stages.evaluation.protocol import frame_batch, split_entries  # noqa: E402
+from stages.evaluation.scoring import frame_batch, split_entries  # noqa: E402
 from stages.methods.depth.md2 import multiscale_photometric_loss  # noqa: E402
 from stages.methods.predictor import load_predictor  # noqa: E402
 

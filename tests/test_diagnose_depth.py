@@ -96,7 +96,7 @@ def test_night_statistics_scores_a_day_prior_with_its_own_and_with_night_statist
     import json
 
     from stages.datasets.schema import DatasetReader
-    from stages.evaluation.protocol import split_entries
+    from stages.evaluation.scoring import split_entries
 
     data, params, day = _smoke_day_run(tmp_path)
     # a stand-in for a night run's score folder: the same images, AbsRel 0.25 everywhere

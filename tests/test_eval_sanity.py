@@ -5,7 +5,7 @@ import torch
 from fixtures_tiny import CAMERA_HEIGHT_M, make_tiny_dataset
 from stages.datasets.schema import DatasetReader
 from stages.evaluation.metrics import DepthProtocol
-from stages.evaluation.protocol import evaluate_predictions, frame_batch
+from stages.evaluation.scoring import evaluate_predictions, frame_batch
 from stages.evaluation.sanity import constant_predictor, ground_plane_depth, ground_plane_predictor, noisy_gt_predictor
 
 

@@ -151,7 +151,7 @@ def test_per_image_rows_pair_and_seeds_average(tmp_path):
 def test_day_prior_is_also_scored_on_the_matched_day_views(tmp_path):
     from stages.datasets.schema import DatasetReader
     from stages.dag.evaluate import ORACLE_DAY_VIEWS
-    from stages.evaluation.protocol import frame_batch
+    from stages.evaluation.scoring import frame_batch
 
     root = make_tiny_dataset(tmp_path / "tiny", depth_cap_m=30.0)
     reader = DatasetReader(root)

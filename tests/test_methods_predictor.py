@@ -8,7 +8,7 @@ import torch
 from stages.depth.nets import DepthNet
 from stages.enhance.denoiser import BlindSpotDenoiser
 from stages.evaluation.metrics import DepthProtocol
-from stages.evaluation.protocol import evaluate_predictions
+from stages.evaluation.scoring import evaluate_predictions
 from stages.datasets.schema import DatasetReader
 from stages.methods import load_predictor
 from stages.methods.depth.md2 import Monodepth2Task

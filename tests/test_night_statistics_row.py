@@ -15,7 +15,7 @@ from stages.dag.generate import run as generate, smoke_config
 from stages.dag.train import run as train
 from stages.methods.training_data import build_datasets, calibration_inputs
 from stages.datasets.schema import DatasetReader
-from stages.evaluation.protocol import split_entries
+from stages.evaluation.scoring import split_entries
 from stages.methods.predictor import load_predictor
 from stages.tooling import pipeline, profiles
 from stages.training.batchnorm import recalibrated_batchnorm

@@ -55,7 +55,7 @@ from stages.config import ConfigError, read_params, to_dict
 from stages.datasets.schema import DatasetReader
 from stages.enhance import classical
 from stages.enhance.masks import hard_band_mask
-from stages.evaluation.protocol import split_entries
+from stages.evaluation.scoring import split_entries
 from stages.imaging import RegionThresholds, exposure_shares, luminance
 from stages.evaluation.tables_and_figures import enhancement_table, image_grid
 

@@ -34,7 +34,7 @@ Layout of the outputs (``<ds>`` is ``data.name``, e.g. synthnight)::
      "skipped": {"day_test/sparse": "why"},
      "seeds": [1024, 1, 2]}              # seeded rows (variants, day, oracle): the runs averaged
 
-where ``<result>`` is :func:`stages.evaluation.protocol.evaluate_predictions`'s dict (the 7
+where ``<result>`` is :func:`stages.evaluation.scoring.evaluate_predictions`'s dict (the 7
 metrics, median-ratio statistics, per-region figures and the protocol record). For a variant
 every number of ``<result>`` is the mean over its seeds and ``<result>["seed_std"]`` holds the
 sample standard deviation over seeds (ddof 1, :func:`stages.evaluation.statistics.seed_summary`;
@@ -91,7 +91,7 @@ protocol, recorded in its results (``protocol.name``), so the two are never aver
 
 Methods given as functions: ``run(..., methods={"steps": predict_fn, ...})`` with
 ``predict_fn(batch) -> depth (B, 1, h, w)`` metres, or a dict with "depth" and "enhanced" (see
-:mod:`stages.evaluation.protocol`). The sanity rows (``sanity_noisy_gt``,
+:mod:`stages.evaluation.scoring`). The sanity rows (``sanity_noisy_gt``,
 ``sanity_ground_plane``, ``sanity_constant``) are always scored by ``evaluate``.
 """
 from __future__ import annotations
@@ -110,7 +110,7 @@ from stages import io
 from stages.config import ConfigError, read_params
 from stages.datasets.schema import DatasetReader, check_split_names
 from stages.evaluation.metrics import MD4ALL_CAP_M, MD4ALL_MIN_DEPTH_M, METRIC_NAMES, DepthProtocol
-from stages.evaluation.protocol import GT_LAYERS, evaluate_split, has_gt, split_entries
+from stages.evaluation.scoring import GT_LAYERS, evaluate_split, has_gt, split_entries
 from stages.evaluation.sanity import constant_predictor, ground_plane_predictor, noisy_gt_predictor
 from stages.evaluation.statistics import chain_comparisons, pooled_sigma, seed_summary, seeded_values
 from stages.imaging import RegionThresholds

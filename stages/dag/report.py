@@ -28,7 +28,7 @@ from stages.datasets.schema import DatasetReader, check_split_names
 from stages.evaluation import curves
 from stages.evaluation import tables_and_figures as rep
 from stages.evaluation.metrics import DepthProtocol, EvaluationError
-from stages.evaluation.protocol import GT_LAYERS, frame_batch, split_entries, split_output
+from stages.evaluation.scoring import GT_LAYERS, frame_batch, split_entries, split_output
 from stages.tooling.layout import prediction_files
 from stages.tooling.pipeline import DAY_PRIOR, ORACLE_DAY_VIEWS, day_run_dir, night_run_dir, sie_run_dir
 

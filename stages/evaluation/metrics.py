@@ -1,4 +1,5 @@
-"""Depth metrics and the evaluation protocol as named parameters.
+"""Depth metrics and the evaluation protocol as named parameters (:class:`DepthProtocol`);
+:mod:`stages.evaluation.scoring` runs it over a split.
 
 The protocol (docs/method.md section 5, as released by RNW / STEPS, itself Monodepth2's):
 

@@ -5,7 +5,7 @@ Inputs it reads:
 
 * metrics files ``<metrics_dir>/<method>.json`` written by :mod:`stages.dag.evaluate`:
   ``{"method", "dataset", "kind": "method"|"sanity", "<split>": {"<gt_kind>": result}}``
-  with ``result`` as returned by :func:`stages.evaluation.protocol.evaluate_predictions`;
+  with ``result`` as returned by :func:`stages.evaluation.scoring.evaluate_predictions`;
 * saved predictions ``<predictions_dir>/<method>/<seq>__<frame>.npy`` ((h, w) float32
   depth, metres) and optionally ``<seq>__<frame>.enhanced.png`` (the method's enhanced
   input), with ``<predictions_dir>/index.json`` = ``{"split", "frames": [[seq, frame], ...]}``;

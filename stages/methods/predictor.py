@@ -13,7 +13,7 @@ Example::
     out = predictor(batch)            # batch["color"]: (B, F, 3, h, w) or (B, 3, h, w) in [0, 1]
     out["depth"]                      # (B, 1, H, W) metres (up to scale), H x W = trained size
 
-A predictor is also a ``predict_fn`` for :func:`stages.evaluation.protocol.evaluate_predictions`
+A predictor is also a ``predict_fn`` for :func:`stages.evaluation.scoring.evaluate_predictions`
 (it returns a dict with "depth" and, for methods with an enhancer, "enhanced").
 """
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""Protocol runner: score a depth predictor on one split of a dataset against one GT kind.
+"""Scoring: run a depth predictor over one split of a dataset and score it against one GT kind
+under a :class:`~stages.evaluation.metrics.DepthProtocol` (the protocol itself, its valid mask,
+alignment and per-image metrics live in :mod:`stages.evaluation.metrics`).
 
 A *predictor* is a callable ``predict_fn(batch) -> depth`` where ``batch`` has the triplet
 dataset's keys for ``frame_ids=(0,)`` (see the project conventions) and ``depth`` is a

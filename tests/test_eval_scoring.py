@@ -6,7 +6,7 @@ from fixtures_tiny import make_tiny_dataset, tiny_intrinsics
 from stages import io
 from stages.datasets.schema import DatasetReader, SchemaError, scale_intrinsics
 from stages.evaluation.metrics import METRIC_NAMES, DepthProtocol, EvaluationError
-from stages.evaluation.protocol import (evaluate_predictions, evaluate_split, frame_batch, frame_batches, has_gt,
+from stages.evaluation.scoring import (evaluate_predictions, evaluate_split, frame_batch, frame_batches, has_gt,
                                        split_entries)
 from stages.imaging import RegionThresholds
 
